@@ -1,0 +1,119 @@
+"""Typed settings with their defaults in one place.
+
+A map stores the `MapSettings` it was built with; every later command reads them back from the map
+instead of guessing, so a query always uses the encoder, vocabulary size and radius the map was made with.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from .errors import VprdbError
+
+PositionKind = Literal["frames", "metres"]
+UtilityDistance = Literal["official", "raw"]
+SelectionMode = Literal["vanilla", "es", "ps", "es+ps", "clusters"]
+SELECTION_MODES: tuple[str, ...] = ("vanilla", "es", "ps", "es+ps", "clusters")
+
+WORK_WIDTH = 640
+WORK_HEIGHT = 480
+
+
+@dataclass(frozen=True)
+class MapSettings:
+    """What a map is built with; fixed at `vprdb init` and saved in the map."""
+
+    encoder: str = "effnet-lite0-vlad"
+    encoder_weights: str | None = None  # user checkpoint (netvlad-vgg16); carriers need none
+    num_clusters: int = 16
+    extractor: str = "xfeat"
+    extractor_weights: str | None = None  # user checkpoint (superpoint)
+    max_keypoints: int = 2048
+    matcher: str = "mnn-ransac"
+    position_kind: PositionKind = "frames"
+    positive_radius: float = 2.0  # P: frames or metres; negatives lie farther than 2P
+    utility_distance: UtilityDistance = "official"
+    width: int = WORK_WIDTH
+    height: int = WORK_HEIGHT
+    jpeg_quality: int = 90
+    vocabulary_frames: int = 200  # first-traverse frames the k-means vocabulary is fitted on
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.num_clusters not in (8, 16, 32, 64, 128):
+            raise VprdbError(f"num_clusters must be one of 8, 16, 32, 64, 128 (got {self.num_clusters})")
+        if self.positive_radius <= 0:
+            raise VprdbError(f"positive_radius must be > 0 (got {self.positive_radius})")
+        if self.position_kind not in ("frames", "metres"):
+            raise VprdbError(f"position_kind must be 'frames' or 'metres' (got {self.position_kind!r})")
+        if self.utility_distance not in ("official", "raw"):
+            raise VprdbError(f"utility_distance must be 'official' or 'raw' (got {self.utility_distance!r})")
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> MapSettings:
+        return from_dict(cls, json.loads(text))
+
+
+@dataclass(frozen=True)
+class QuerySettings:
+    """How a query is answered; defaults follow the paper (C=20, X=10, ES+PS)."""
+
+    mode: SelectionMode = "es+ps"
+    matcher: str | None = None  # None: the map's matcher
+    top_c: int = 20
+    top_x: int | None = None  # None: 10 for ps, X'-1 for es+ps
+    clusters: tuple[int, ...] = ()  # for mode "clusters" (the Cluster Consistency baseline)
+    threads: int = 2  # candidates verified in parallel (OpenCV releases the GIL)
+
+    def __post_init__(self) -> None:
+        if self.mode not in SELECTION_MODES:
+            raise VprdbError(f"mode must be one of {', '.join(SELECTION_MODES)} (got {self.mode!r})")
+        if self.top_c < 1:
+            raise VprdbError(f"top_c must be >= 1 (got {self.top_c})")
+        if self.mode == "clusters" and not self.clusters:
+            raise VprdbError("mode 'clusters' needs a cluster list (--clusters 0,3,5)")
+
+
+@dataclass(frozen=True)
+class SequenceSettings:
+    """The causal place filter (`--sequence`); defaults fixed before looking at any evaluation."""
+
+    max_speed: int = 3  # places per frame the motion model may move, forward or backward
+    jump_probability: float = 0.05  # mass spread uniformly over all places each frame
+    likelihood_floor: float = 0.02  # relative likelihood of places outside the top-C shortlist
+    score_temperature: float = 0.05  # scales matching scores into likelihoods
+    trust_mass: float = 0.3  # belief mass above which the sequence answer is trusted
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "fast": {"encoder": "effnet-lite0-vlad", "extractor": "xfeat", "max_keypoints": 1024},
+    "accurate": {"encoder": "effnet-lite2-vlad", "extractor": "aliked-n16", "matcher": "lightglue"},
+    "paper": {"encoder": "netvlad-vgg16", "extractor": "superpoint", "matcher": "mnn-ransac"},
+}
+
+
+def from_dict(cls: type, values: dict[str, Any]) -> Any:
+    """Build a settings dataclass, refusing unknown keys with a clear message."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise VprdbError(f"unknown {cls.__name__} keys: {', '.join(unknown)}")
+    clean = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    return cls(**clean)
+
+
+def map_settings(preset: str = "default", **overrides: Any) -> MapSettings:
+    """Settings of a named preset, with explicit overrides merged on top (None means 'not given')."""
+    if preset not in PRESETS:
+        raise VprdbError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    values = dict(PRESETS[preset])
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return from_dict(MapSettings, values)
+

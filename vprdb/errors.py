@@ -1,0 +1,13 @@
+"""The one exception type the CLI shows to users as a single line."""
+
+
+class VprdbError(Exception):
+    """A user-facing error: the message names the file or setting and the reason."""
+
+
+class MapBusyError(VprdbError):
+    """The map is held by another writer (DuckDB allows one writer per file)."""
+
+
+class BadFrameError(VprdbError):
+    """One input frame cannot be used; the run may skip it and go on."""
