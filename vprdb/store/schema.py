@@ -1,0 +1,90 @@
+"""The map's tables (SQLAlchemy Core), shared by every backend.
+
+Arrays are stored as raw little-endian numpy bytes (see `blobs.py`); ids come from sequences because
+DuckDB has no SERIAL. The Alembic migrations in `migrations/versions/` create exactly these tables
+(a test compares them), so this module is what queries are written against, never what builds a map.
+"""
+
+from __future__ import annotations
+
+import sqlalchemy as sa
+
+metadata = sa.MetaData()
+
+traverse_id_seq = sa.Sequence("traverse_id_seq", metadata=metadata)
+place_id_seq = sa.Sequence("place_id_seq", metadata=metadata)
+
+# One row (id = 1): what the map was built with, its vocabulary and its map-level utility sums.
+map_meta = sa.Table(
+    "map_meta",
+    metadata,
+    sa.Column("id", sa.SmallInteger, primary_key=True, autoincrement=False),
+    sa.Column("settings", sa.Text, nullable=False),  # MapSettings.to_json()
+    sa.Column("model_versions", sa.Text, nullable=False),  # JSON object: vprdb and model versions
+    sa.Column("created_at", sa.DateTime, nullable=False),  # UTC
+    sa.Column("vocabulary", sa.LargeBinary),  # (K, D) float32 centroids, set on the first traverse
+    sa.Column("vocab_dim", sa.Integer),  # D of the vocabulary
+    sa.Column("geo_lat", sa.Double),  # origin of the local metric frame of a GPS map
+    sa.Column("geo_lon", sa.Double),
+    sa.Column("es_sum", sa.LargeBinary, nullable=False),  # (K,) float64
+    sa.Column("es_places", sa.BigInteger, nullable=False),  # places the ES sums cover
+)
+
+traverses = sa.Table(
+    "traverses",
+    metadata,
+    sa.Column("id", sa.BigInteger, traverse_id_seq, primary_key=True,
+              server_default=traverse_id_seq.next_value()),
+    sa.Column("name", sa.Text, nullable=False, unique=True),
+    sa.Column("conditions", sa.Text, nullable=False),
+    sa.Column("created_at", sa.DateTime, nullable=False),  # UTC
+)
+
+places = sa.Table(
+    "places",
+    metadata,
+    sa.Column("id", sa.BigInteger, place_id_seq, primary_key=True, server_default=place_id_seq.next_value()),
+    sa.Column("traverse_id", sa.BigInteger, sa.ForeignKey("traverses.id"), nullable=False),
+    sa.Column("seq_index", sa.BigInteger, nullable=False),
+    sa.Column("image", sa.LargeBinary, nullable=False),  # JPEG at working resolution
+    sa.Column("original_path", sa.Text, nullable=False),
+    sa.Column("sha256", sa.String(64), nullable=False),
+    sa.Column("x", sa.Double),
+    sa.Column("y", sa.Double),
+    sa.Column("lat", sa.Double),
+    sa.Column("lon", sa.Double),
+    sa.Column("timestamp", sa.Double),  # seconds, as the source gave them
+    sa.Column("vlad", sa.LargeBinary, nullable=False),  # (K*D,) float32
+    sa.Column("assignment", sa.LargeBinary, nullable=False),  # (h, w) int16 cluster map
+    sa.Column("assign_h", sa.Integer, nullable=False),
+    sa.Column("assign_w", sa.Integer, nullable=False),
+    sa.Column("neg_count", sa.BigInteger, nullable=False),
+    sa.Column("num_keypoints", sa.Integer, nullable=False),
+    sa.UniqueConstraint("traverse_id", "sha256", name="uq_places_traverse_sha256"),
+)
+
+place_clusters = sa.Table(
+    "place_clusters",
+    metadata,
+    sa.Column("place_id", sa.BigInteger, sa.ForeignKey("places.id"), primary_key=True),
+    sa.Column("cluster", sa.SmallInteger, primary_key=True, autoincrement=False),
+    sa.Column("present", sa.Boolean, nullable=False),
+    sa.Column("residual", sa.LargeBinary, nullable=False),  # (D,) float32 raw residual sum V_K
+    sa.Column("ps_sum", sa.Double, nullable=False),
+    sa.Column("num_keypoints", sa.Integer, nullable=False),
+)
+
+# Only clusters that own keypoints get a row; a query reads the rows of the clusters it keeps.
+keypoints = sa.Table(
+    "keypoints",
+    metadata,
+    sa.Column("place_id", sa.BigInteger, sa.ForeignKey("places.id"), primary_key=True),
+    sa.Column("cluster", sa.SmallInteger, primary_key=True, autoincrement=False),
+    sa.Column("count", sa.Integer, nullable=False),
+    sa.Column("dim", sa.Integer, nullable=False),
+    sa.Column("xy", sa.LargeBinary, nullable=False),  # (n, 2) float32 pixels
+    sa.Column("descriptors", sa.LargeBinary, nullable=False),  # (n, dim) float16
+    sa.Column("scores", sa.LargeBinary, nullable=False),  # (n,) float16
+)
+
+MAP_TABLES: tuple[str, ...] = tuple(metadata.tables)
