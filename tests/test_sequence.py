@@ -1,0 +1,213 @@
+"""The causal place filter on synthetic streams with known ground truth and noisy matching scores."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vprdb.config import SequenceSettings
+from vprdb.errors import VprdbError
+from vprdb.sequence import PlaceFilter
+
+TOLERANCE = 2  # places along the chain, as GardensPoint's +-2 frames
+SETTINGS = SequenceSettings(score_temperature=0.01)  # the temperature proposed in vprdb/sequence.py
+
+
+class Route:
+    """A map of one or more traverses whose place ids are shuffled against their chain order."""
+
+    def __init__(self, lengths: list[int], seed: int = 0) -> None:
+        perm = np.random.default_rng(seed).permutation(sum(lengths))
+        self.traverse = np.empty(perm.size, np.int64)
+        self.seq = np.empty(perm.size, np.int64)
+        start = 0
+        self.ids = []
+        for t, n in enumerate(lengths):
+            ids = perm[start : start + n]
+            self.traverse[ids], self.seq[ids] = t, np.arange(n) * 10  # gaps in seq_index are fine
+            self.ids.append(ids)
+            start += n
+        self.size = perm.size
+
+    def place(self, traverse: int, i: int) -> int:
+        return int(self.ids[traverse][i])
+
+    def correct(self, answer: int, traverse: int, i: int) -> bool:
+        return self.traverse[answer] == traverse and abs(self.seq[answer] // 10 - i) <= TOLERANCE
+
+
+def noisy_frame(route: Route, truth: int, rng: np.random.Generator, c: int = 20):
+    """A shortlist like retrieval + matching gives: the truth often scores high, decoys sometimes do.
+
+    Scores follow inliers / keypoints at ~2k keypoints a side: chance ~0.004, a right night match
+    0.015-0.04. The truth is in the shortlist 90% of the time and scores like a right match 60% of
+    that; a random wrong candidate scores like a right match 30% of the time.
+    """
+    others = rng.choice(np.delete(np.arange(route.size), truth), c, replace=False)
+    places = others.copy()
+    scores = 0.004 + rng.exponential(0.002, c)
+    if rng.random() < 0.9:
+        places[0] = truth
+        if rng.random() < 0.6:
+            scores[0] = rng.uniform(0.015, 0.04)
+    if rng.random() < 0.3:
+        scores[1] = rng.uniform(0.015, 0.04)
+    order = rng.permutation(c)
+    return places[order], scores[order]
+
+
+def run(route: Route, truth: list[tuple[int, int]], settings=SETTINGS, seed: int = 1):
+    """Feed a stream of (traverse, index) truths; return the steps and per-frame correctness."""
+    rng = np.random.default_rng(seed)
+    filt = PlaceFilter(route.traverse, route.seq, settings)
+    steps, seq_ok, frame_ok = [], [], []
+    for traverse, i in truth:
+        step = filt.update(*noisy_frame(route, route.place(traverse, i), rng))
+        steps.append(step)
+        seq_ok.append(route.correct(step.answer, traverse, i))
+        frame_ok.append(route.correct(step.frame_place, traverse, i))
+    return steps, np.array(seq_ok), np.array(frame_ok)
+
+
+def forward(start: int, stop: int, speed: int = 1, traverse: int = 0) -> list[tuple[int, int]]:
+    return [(traverse, i) for i in range(start, stop, speed)]
+
+
+def recovery(ok: np.ndarray, since: int) -> int:
+    """Frames from `since` until the answer is right three frames running."""
+    return next(t for t in range(since, ok.size) if ok[t : t + 3].all()) - since
+
+
+SEEDS = range(5)
+
+
+def test_filter_beats_single_frame_on_a_noisy_forward_stream():
+    route = Route([300])
+    runs = [run(route, forward(0, 300), seed=seed) for seed in SEEDS]
+    seq = np.mean([seq_ok.mean() for _, seq_ok, _ in runs])
+    frame = np.mean([frame_ok.mean() for _, _, frame_ok in runs])
+    assert frame < 0.6  # the stream is genuinely hard frame by frame (measured 0.47)
+    assert seq >= 0.9  # measured 0.93
+    assert seq - frame >= 0.3
+
+
+@pytest.mark.parametrize(
+    ("name", "truth"),
+    [
+        ("twice the map rate", forward(0, 300, speed=2)),
+        ("reversed", [(0, i) for i in range(299, -1, -1)]),
+        ("stopping for 60 frames", forward(50, 100) + [(0, 100)] * 60 + forward(100, 150)),
+    ],
+)
+def test_filter_follows_streams_of_other_speeds(name, truth):
+    route = Route([300])
+    for seed in SEEDS:
+        _, seq_ok, frame_ok = run(route, truth, seed=seed)
+        assert seq_ok[10:].mean() >= 0.75, f"{name}, seed {seed}"
+        assert seq_ok.mean() >= frame_ok.mean() + 0.25, f"{name}, seed {seed}"
+
+
+def test_filter_holds_a_stopped_stream_in_place():
+    route = Route([300])
+    truth = forward(50, 100) + [(0, 100)] * 60
+    for seed in SEEDS:
+        _, seq_ok, _ = run(route, truth, seed=seed)
+        assert seq_ok[50:].mean() >= 0.9, f"seed {seed}"
+
+
+def test_filter_recovers_within_a_few_frames_after_a_kidnapping():
+    route = Route([400])
+    truth = forward(20, 120) + forward(280, 380)
+    for seed in SEEDS:
+        steps, seq_ok, _ = run(route, truth, seed=seed)
+        assert seq_ok[20:100].mean() >= 0.85
+        frames = recovery(seq_ok, 100)
+        assert frames <= 10, f"seed {seed}: recovered after {frames} frames"
+        assert any(s.jumped for s in steps[100 : 100 + frames + 1])
+        assert seq_ok[100 + frames :].mean() >= 0.85
+
+
+def test_a_stream_that_starts_mid_route_is_found_quickly():
+    route = Route([300])
+    for seed in SEEDS:
+        _, seq_ok, _ = run(route, forward(150, 250), seed=seed)
+        frames = recovery(seq_ok, 0)
+        assert frames <= 10, f"seed {seed}: found after {frames} frames"
+        assert seq_ok[frames:].mean() >= 0.85
+
+
+def test_motion_stays_within_a_traverse():
+    route = Route([5, 5])
+    exact = SequenceSettings(jump_probability=0.0, likelihood_floor=1e-12)
+    filt = PlaceFilter(route.traverse, route.seq, exact)
+    end_of_first = route.place(0, 4)
+    filt.update(np.array([end_of_first]), np.array([1.0]))
+    everything = np.arange(route.size)
+    filt.update(everything, np.ones(route.size))  # an uninformative frame: the posterior is the prior
+    belief = filt.belief
+    # The chain's last place spreads over the four places it can reach, none of them on traverse 1.
+    assert belief[route.ids[1]].sum() < 1e-9
+    np.testing.assert_allclose(belief[route.ids[0][1:]], 0.25, atol=1e-9)
+
+
+def test_a_kidnapping_across_traverses_is_recovered():
+    route = Route([200, 200], seed=3)
+    truth = forward(10, 110, traverse=1) + forward(50, 150, traverse=0)
+    for seed in SEEDS:
+        steps, seq_ok, _ = run(route, truth, seed=seed)
+        assert seq_ok[10:100].mean() >= 0.85
+        frames = recovery(seq_ok, 100)
+        assert frames <= 10, f"seed {seed}: recovered after {frames} frames"
+        assert any(s.jumped for s in steps[100 : 100 + frames + 1])
+        assert seq_ok[100 + frames :].mean() >= 0.85
+
+
+def test_a_flat_motion_model_reduces_to_the_single_frame_answer():
+    route = Route([300])
+    steps, seq_ok, frame_ok = run(route, forward(0, 300), SequenceSettings(jump_probability=1.0))
+    assert all(s.place == s.frame_place and s.answer == s.frame_place for s in steps)
+    np.testing.assert_array_equal(seq_ok, frame_ok)
+
+
+def test_a_settled_track_is_trusted_and_a_fresh_filter_is_not():
+    route = Route([300])
+    steps, _, _ = run(route, forward(0, 300))
+    assert steps[0].trusted == "frame" or steps[0].mass >= SETTINGS.trust_mass
+    assert np.mean([s.trusted == "sequence" for s in steps[20:]]) >= 0.9
+    assert all(0.0 < s.mass <= 1.0 + 1e-12 for s in steps)
+
+
+def test_reset_makes_the_belief_uniform():
+    route = Route([100, 50])
+    rng = np.random.default_rng(0)
+    filt = PlaceFilter(route.traverse, route.seq, SETTINGS)
+    for i in range(20):
+        filt.update(*noisy_frame(route, route.place(0, i), rng))
+    assert filt.belief.max() > 10 / route.size
+    np.testing.assert_allclose(filt.belief.sum(), 1.0)
+    filt.reset()
+    np.testing.assert_array_equal(filt.belief, np.full(route.size, 1 / route.size))
+    assert not filt.update(*noisy_frame(route, route.place(1, 40), rng)).jumped
+
+
+@pytest.mark.parametrize(
+    ("places", "scores", "reason"),
+    [
+        (np.array([0, 10]), np.array([0.1, 0.2]), "0..9"),
+        (np.array([1, 1]), np.array([0.1, 0.2]), "distinct"),
+        (np.array([1, 2]), np.array([0.1, -0.2]), ">= 0"),
+        (np.array([1, 2]), np.array([0.1]), "equal-length"),
+        (np.array([0.5]), np.array([0.1]), "integer"),
+    ],
+)
+def test_bad_shortlists_are_refused_with_the_reason(places, scores, reason):
+    filt = PlaceFilter(np.zeros(10, int), np.arange(10))
+    with pytest.raises(VprdbError, match=reason):
+        filt.update(places, scores)
+
+
+def test_out_of_range_settings_are_refused():
+    with pytest.raises(VprdbError, match="jump_probability"):
+        PlaceFilter(np.zeros(10, int), np.arange(10), SequenceSettings(jump_probability=1.5))
+    with pytest.raises(VprdbError, match="likelihood_floor"):
+        PlaceFilter(np.zeros(10, int), np.arange(10), SequenceSettings(likelihood_floor=0.0))
