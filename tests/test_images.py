@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import resource
 import struct
-import time
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -222,25 +222,41 @@ def test_the_nordland_64x32_images_decode():
         assert to_working(image).shape == (480, 640, 3)
 
 
-def test_a_huge_jpeg_decodes_at_reduced_scale_in_bounded_time_and_memory():
+PEAK_SCRIPT = """
+import resource, sys, time
+import numpy as np
+from vprdb.images import decode_image, to_working
+data = open(sys.argv[1], "rb").read()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+start = time.perf_counter()
+image = decode_image(data, "huge.jpg")
+seconds = time.perf_counter() - start
+grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before
+work = to_working(image)
+print(image.shape[0], image.shape[1], seconds, grown, work[240, 100, 0], work[100, 500, 1])
+"""
+
+
+def test_a_huge_jpeg_decodes_at_reduced_scale_in_bounded_time_and_memory(tmp_path):
     big = np.zeros((6000, 8000, 3), np.uint8)
     big[:, :4000] = (0, 0, 200)  # left half red (BGR)
-    big[:3000, 4000:] = (0, 200, 0)
-    ok, buffer = cv2.imencode(".jpg", big)
-    assert ok
-    data = buffer.tobytes()
-    del big, buffer
-    peak_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
-    start = time.perf_counter()
-    image = decode_image(data, "huge.jpg")
-    seconds = time.perf_counter() - start
-    grown_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_before) / 1024
-    assert image.shape == (750, 1000, 3)  # 1/8 scale, still above 640x480
+    big[:3000, 4000:] = (0, 200, 0)  # top right green
+    path = tmp_path / "huge.jpg"
+    assert cv2.imwrite(str(path), big)
+    del big
+    # A fresh process, so that the peak resident size measures the decode alone.
+    out = subprocess.run(
+        [sys.executable, "-c", PEAK_SCRIPT, str(path)],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=Path(__file__).resolve().parents[1],
+    ).stdout.split()
+    h, w, seconds, grown_kib, red, green = int(out[0]), int(out[1]), float(out[2]), *map(int, out[3:])
+    assert (h, w) == (750, 1000)  # 1/8 scale, still above 640x480
     assert seconds < 0.5
-    assert grown_mib < 60  # a full decode would need 137 MiB for the pixels alone
-    work = to_working(image)
-    assert work.shape == (480, 640, 3)
-    assert work[240, 100, 0] > 180 and work[100, 500, 1] > 180
+    assert grown_kib / 1024 < 40  # a full decode would need 137 MiB for the pixels alone
+    assert red > 180 and green > 180
 
 
 def test_reduction_never_goes_below_the_size_asked_for():
