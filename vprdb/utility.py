@@ -215,6 +215,11 @@ def keypoint_mask(kept: np.ndarray, keypoint_clusters: np.ndarray) -> np.ndarray
     return kept[ids]
 
 
+def _capacity_for(n: int) -> int:
+    """The power of two (at least 16) that holds n places."""
+    return max(16, 1 << (n - 1).bit_length())
+
+
 class IncrementalUtility:
     """The utility state of a growing map, updated exactly on every insertion.
 
@@ -263,8 +268,8 @@ class IncrementalUtility:
             shapes = (state.ps_sum.shape, state.neg_count.shape, state.es_sum.shape)
             if shapes != ((n, self.num_clusters), (n,), (self.num_clusters,)):
                 raise VprdbError(f"utility state shapes {shapes} do not match {n} places")
-        self._allocate(slices.shape[2], max(16, slices.shape[0]))
         n = slices.shape[0]
+        self._allocate(slices.shape[2], _capacity_for(n + 1))
         self._slices[:, :n] = slices.transpose(1, 0, 2)
         self._sq_norms[:, :n] = (self._slices[:, :n] ** 2).sum(-1)
         self._presence[:n] = presence
@@ -334,7 +339,7 @@ class IncrementalUtility:
         if p.shape != (k,) or pos.shape != (2,):
             raise VprdbError(f"presence must be ({k},) and position (2,), got {p.shape} and {pos.shape}")
         if self._dim is None:
-            self._allocate(x.shape[1], 16)
+            self._allocate(x.shape[1], _capacity_for(1))
         elif self._n == self.capacity:
             self._grow()
 
