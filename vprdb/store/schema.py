@@ -7,6 +7,8 @@ DuckDB has no SERIAL. The Alembic migrations in `migrations/versions/` create ex
 
 from __future__ import annotations
 
+from datetime import UTC, datetime
+
 import sqlalchemy as sa
 
 metadata = sa.MetaData()
@@ -88,3 +90,8 @@ keypoints = sa.Table(
 )
 
 MAP_TABLES: tuple[str, ...] = tuple(metadata.tables)
+
+
+def utc_now() -> datetime:
+    """Naive UTC, the form every DateTime column holds (no time zone support needed in DuckDB)."""
+    return datetime.now(UTC).replace(tzinfo=None)

@@ -1,0 +1,245 @@
+"""`MapStore`: a map's domain verbs over SQLAlchemy; the only place the pipeline meets the database.
+
+Reads run in short transactions of their own, so a DuckDB file is held only while one read runs;
+writes go through `writer()`, one transaction that holds the map's write lock (DuckDB: the file's
+single read-write connection; PostgreSQL: a transaction-scoped advisory lock).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import sqlalchemy as sa
+from sqlalchemy.engine import Connection
+
+from .. import __version__
+from ..config import MapSettings
+from ..errors import VprdbError
+from ..models.base import LocalFeatures
+from . import engine as eng
+from . import migrate
+from .blobs import from_blob, stack_blobs, to_blob
+from .index import GlobalIndex
+from .reads import keypoints_of, utility_rows
+from .records import PlaceInfo, TraverseInfo, UtilityRows
+from .schema import MAP_TABLES, keypoints, map_meta, place_clusters, places, traverses, utc_now
+from .writer import MapWriter
+
+# pg_advisory_xact_lock key of a map's writers: "vprdb" in ASCII; one map per database.
+PG_WRITE_LOCK_KEY = 0x7670726462
+
+
+class MapStore:
+    def __init__(self, name: str, url: sa.URL, settings: MapSettings, readonly: bool) -> None:
+        self._name = name
+        self._url = url
+        self._settings = settings
+        self._readonly = readonly
+        self._engine = eng.make_engine(url, readonly)
+
+    # ------------------------------------------------------------------------------ lifecycle
+    @classmethod
+    def create(cls, target: str | Path, settings: MapSettings) -> MapStore:
+        """A new, empty map at `target`, its schema built by the migrations; refuses an existing map."""
+        name, url = eng.resolve(target)
+        path = eng.duckdb_path(url)
+        if path is not None:
+            if path.exists():
+                raise VprdbError(f"{name} already exists; choose another path or remove it")
+            path.parent.mkdir(parents=True, exist_ok=True)
+        engine = eng.make_engine(url, readonly=False)
+        try:
+            with eng.connect(engine, name, readonly=False) as conn, conn.begin():
+                inspector = sa.inspect(conn)
+                if any(inspector.has_table(t) for t in (migrate.VERSION_TABLE, *MAP_TABLES)):
+                    raise VprdbError(f"{name} already holds a vprdb map (or tables of the same names)")
+                migrate.run_upgrade(conn)
+                conn.execute(sa.insert(map_meta).values(
+                    id=1, settings=settings.to_json(), model_versions=json.dumps({"vprdb": __version__}),
+                    created_at=utc_now(), es_sum=to_blob(np.zeros(settings.num_clusters), "f8"), es_places=0,
+                ))
+        except BaseException:
+            engine.dispose()
+            if path is not None:
+                for p in (path, path.with_name(path.name + ".wal")):
+                    p.unlink(missing_ok=True)
+            raise
+        engine.dispose()
+        return cls(name, url, settings, readonly=False)
+
+    @classmethod
+    def open(cls, target: str | Path, readonly: bool = False) -> MapStore:
+        """An existing map at this vprdb's schema revision (else a one-line error saying what to do)."""
+        name, url = eng.resolve(target)
+        path = eng.duckdb_path(url)
+        if path is not None and not path.exists():
+            raise VprdbError(f"map {name} does not exist")
+        if path is not None and not eng.looks_like_duckdb_file(path):
+            raise VprdbError(f"{name} is not a vprdb map")
+        engine = eng.make_engine(url, readonly)
+        try:
+            with eng.connect(engine, name, readonly) as conn, conn.begin():
+                migrate.check_revision(name, migrate.current_revision(conn))
+                text = conn.execute(sa.select(map_meta.c.settings).where(map_meta.c.id == 1)).scalar()
+        finally:
+            engine.dispose()
+        if text is None:
+            raise VprdbError(f"{name} is not a vprdb map (it has no map record)")
+        return cls(name, url, MapSettings.from_json(text), readonly)
+
+    def close(self) -> None:
+        self._engine.dispose()
+
+    def __enter__(self) -> MapStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def settings(self) -> MapSettings:
+        return self._settings
+
+    @property
+    def target(self) -> str:
+        return self._name
+
+    @property
+    def readonly(self) -> bool:
+        return self._readonly
+
+    @contextmanager
+    def _read(self) -> Iterator[Connection]:
+        with eng.connect(self._engine, self._name, self._readonly) as conn, conn.begin():
+            yield conn
+
+    # ---------------------------------------------------------------------------------- writes
+    @contextmanager
+    def writer(self) -> Iterator[MapWriter]:
+        """One transaction with the map's write lock held; an exception rolls everything back."""
+        if self._readonly:
+            raise VprdbError(f"map {self._name} is open read-only")
+        with eng.connect(self._engine, self._name, readonly=False) as conn, conn.begin():
+            if conn.dialect.name == "postgresql":
+                conn.execute(sa.select(sa.func.pg_advisory_xact_lock(PG_WRITE_LOCK_KEY)))
+            yield MapWriter(conn, self._settings)
+
+    # ----------------------------------------------------------------------------------- reads
+    def _meta(self, *columns: sa.Column) -> sa.Row:
+        with self._read() as conn:
+            return conn.execute(sa.select(*columns).where(map_meta.c.id == 1)).one()
+
+    def vocabulary(self) -> np.ndarray | None:
+        blob, dim = self._meta(map_meta.c.vocabulary, map_meta.c.vocab_dim)
+        return None if blob is None else from_blob(blob, "f4", (self._settings.num_clusters, dim))
+
+    def geo_origin(self) -> tuple[float, float] | None:
+        lat, lon = self._meta(map_meta.c.geo_lat, map_meta.c.geo_lon)
+        return None if lat is None else (float(lat), float(lon))
+
+    def model_versions(self) -> dict[str, str]:
+        return json.loads(self._meta(map_meta.c.model_versions)[0])
+
+    def es_state(self) -> tuple[np.ndarray, int]:
+        blob, n = self._meta(map_meta.c.es_sum, map_meta.c.es_places)
+        return from_blob(blob, "f8"), int(n)
+
+    def traverses(self) -> list[TraverseInfo]:
+        counts = (sa.select(places.c.traverse_id, sa.func.count().label("n"))
+                  .group_by(places.c.traverse_id).subquery())
+        stmt = (sa.select(traverses, sa.func.coalesce(counts.c.n, 0))
+                .outerjoin(counts, counts.c.traverse_id == traverses.c.id).order_by(traverses.c.id))
+        with self._read() as conn:
+            return [TraverseInfo(int(r[0]), r[1], r[2], r[3], int(r[4])) for r in conn.execute(stmt)]
+
+    def traverse_id(self, name: str) -> int | None:
+        with self._read() as conn:
+            found = conn.execute(sa.select(traverses.c.id).where(traverses.c.name == name)).scalar()
+        return None if found is None else int(found)
+
+    def place_count(self) -> int:
+        with self._read() as conn:
+            return int(conn.execute(sa.select(sa.func.count()).select_from(places)).scalar_one())
+
+    def known_sha256(self, traverse_id: int) -> set[str]:
+        with self._read() as conn:
+            stmt = sa.select(places.c.sha256).where(places.c.traverse_id == traverse_id)
+            return set(conn.execute(stmt).scalars())
+
+    def utility_rows(self, after_id: int = 0) -> UtilityRows:
+        with self._read() as conn:
+            return utility_rows(conn, self._settings.num_clusters, after_id)
+
+    def global_index(self) -> GlobalIndex:
+        """Every place's VLAD vector, read in one query into one contiguous matrix."""
+        with self._read() as conn:
+            rows = conn.execute(sa.select(places.c.id, places.c.vlad).order_by(places.c.id)).all()
+        if not rows:
+            return GlobalIndex(np.zeros(0, np.int64), np.zeros((0, 0), np.float32))
+        ids, vlads = zip(*rows, strict=True)
+        return GlobalIndex(np.array(ids, np.int64), stack_blobs(vlads, "f4", (len(ids), len(vlads[0]) // 4)))
+
+    def keypoints(
+        self, place_ids: Sequence[int], kept: Mapping[int, np.ndarray] | None = None
+    ) -> dict[int, tuple[LocalFeatures, np.ndarray]]:
+        """Each place's keypoints of its kept clusters (all when `kept` is None), and their clusters.
+
+        One query for all places. Keypoints come back grouped by cluster (ascending), in their original
+        order within a cluster; descriptors and scores went through float16.
+        """
+        with self._read() as conn:
+            return keypoints_of(conn, place_ids, kept)
+
+    def keypoint_counts(self) -> tuple[np.ndarray, np.ndarray]:
+        """(place_ids (N,), keypoints per cluster (N, K)), without reading any keypoint."""
+        k = self._settings.num_clusters
+        stmt = (sa.select(place_clusters.c.place_id, place_clusters.c.num_keypoints)
+                .order_by(place_clusters.c.place_id, place_clusters.c.cluster))
+        with self._read() as conn:
+            rows = conn.execute(stmt).all()
+        ids = np.array([r[0] for r in rows[::k]], np.int64)
+        return ids, np.array([r[1] for r in rows], np.int64).reshape(len(ids), k)
+
+    def place(self, place_id: int) -> PlaceInfo:
+        cols = [places.c[n] for n in ("id", "traverse_id")] + [traverses.c.name] + [
+            places.c[n] for n in ("seq_index", "x", "y", "lat", "lon", "timestamp", "original_path", "sha256",
+                                  "num_keypoints")]
+        stmt = sa.select(*cols).join(traverses, traverses.c.id == places.c.traverse_id).where(
+            places.c.id == place_id)
+        with self._read() as conn:
+            row = conn.execute(stmt).one_or_none()
+        if row is None:
+            raise VprdbError(f"{self._name}: no place with id {place_id}")
+        return PlaceInfo(*row)
+
+    def _place_column(self, place_id: int, *columns: sa.Column) -> sa.Row:
+        with self._read() as conn:
+            row = conn.execute(sa.select(*columns).where(places.c.id == place_id)).one_or_none()
+        if row is None:
+            raise VprdbError(f"{self._name}: no place with id {place_id}")
+        return row
+
+    def place_image(self, place_id: int) -> bytes:
+        """The stored JPEG at working resolution."""
+        return self._place_column(place_id, places.c.image)[0]
+
+    def place_assignment(self, place_id: int) -> np.ndarray:
+        """(h, w) int16 hard cluster assignment of the place's feature grid."""
+        blob, h, w = self._place_column(place_id, places.c.assignment, places.c.assign_h, places.c.assign_w)
+        return from_blob(blob, "i2", (h, w))
+
+    def table_bytes(self) -> dict[str, int]:
+        """Approximate bytes per table: the lengths of its blobs plus 8 bytes per other value."""
+        out = {}
+        with self._read() as conn:
+            for table in (map_meta, traverses, places, place_clusters, keypoints):
+                blobs = [c for c in table.c if isinstance(c.type, sa.LargeBinary)]
+                others = len(table.c) - len(blobs)
+                parts = [sa.func.coalesce(sa.func.sum(sa.func.octet_length(c)), 0) for c in blobs]
+                row = conn.execute(sa.select(sa.func.count(), *parts).select_from(table)).one()
+                out[table.name] = int(row[0]) * 8 * others + sum(int(v) for v in row[1:])
+        return out

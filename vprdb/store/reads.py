@@ -1,0 +1,87 @@
+"""Queries shared by `MapStore` (short read transactions) and `MapWriter` (inside its transaction)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import sqlalchemy as sa
+from sqlalchemy.engine import Connection
+
+from ..errors import VprdbError
+from ..models.base import LocalFeatures
+from .blobs import from_blob, stack_blobs
+from .records import UtilityRows
+from .schema import keypoints, place_clusters, places
+
+
+def utility_rows(conn: Connection, num_clusters: int, after_id: int = 0) -> UtilityRows:
+    """Every place with id > after_id: two queries, one over places and one over their cluster rows."""
+    k = num_clusters
+    prow = conn.execute(
+        sa.select(places.c.id, places.c.traverse_id, places.c.seq_index, places.c.x, places.c.y,
+                  places.c.vlad, places.c.neg_count)
+        .where(places.c.id > after_id).order_by(places.c.id)
+    ).all()
+    crow = conn.execute(
+        sa.select(place_clusters.c.present, place_clusters.c.residual, place_clusters.c.ps_sum)
+        .where(place_clusters.c.place_id > after_id)
+        .order_by(place_clusters.c.place_id, place_clusters.c.cluster)
+    ).all()
+    n = len(prow)
+    if len(crow) != n * k:
+        raise VprdbError(f"the map holds {len(crow)} cluster rows for {n} places of {k} clusters")
+    ids, tids, seqs, xs, ys, vlads, negs = _columns(prow, 7)
+    present, residuals, ps = _columns(crow, 3)
+    dim = len(residuals[0]) // 4 if n else 0
+    return UtilityRows(
+        place_ids=np.array(ids, np.int64),
+        traverse_ids=np.array(tids, np.int64),
+        seq_index=np.array(seqs, np.int64),
+        positions=np.array([xs, ys], np.float64).T.reshape(n, 2),  # None becomes NaN
+        presence=np.array(present, bool).reshape(n, k),
+        vlad=stack_blobs(vlads, "f4", (n, k * dim)),
+        residuals=stack_blobs(residuals, "f4", (n, k, dim)),
+        ps_sum=np.array(ps, np.float64).reshape(n, k),
+        neg_count=np.array(negs, np.int64),
+    )
+
+
+def _columns(rows: Sequence[Sequence], width: int) -> list[tuple]:
+    return list(zip(*rows, strict=True)) if rows else [()] * width
+
+
+def keypoints_of(
+    conn: Connection, place_ids: Sequence[int], kept: Mapping[int, np.ndarray] | None
+) -> dict[int, tuple[LocalFeatures, np.ndarray]]:
+    """Keypoints of the places, only of their kept clusters, in one query; grouped by cluster."""
+    ids = [int(i) for i in place_ids]
+    if not ids:
+        return {}
+    cols = (keypoints.c.place_id, keypoints.c.cluster, keypoints.c.count, keypoints.c.dim,
+            keypoints.c.xy, keypoints.c.descriptors, keypoints.c.scores)
+    if kept is None:
+        where = keypoints.c.place_id.in_(ids)
+    else:
+        pairs = [(i, int(c)) for i in ids for c in np.flatnonzero(np.asarray(kept[i], bool))]
+        where = sa.tuple_(keypoints.c.place_id, keypoints.c.cluster).in_(pairs) if pairs else sa.false()
+    stmt = sa.select(*cols).where(where).order_by(keypoints.c.place_id, keypoints.c.cluster)
+    rows = conn.execute(stmt).all()
+    grouped: dict[int, list] = {i: [] for i in ids}
+    for row in rows:
+        grouped[int(row[0])].append(row)
+    # a place with nothing kept still gets descriptors of the right width, (0, dim)
+    dim = rows[0][3] if rows else conn.execute(sa.select(keypoints.c.dim).limit(1)).scalar() or 0
+    return {i: _features(grouped[i], dim) for i in ids}
+
+
+def _features(rows: list, dim: int) -> tuple[LocalFeatures, np.ndarray]:
+    """(place_id, cluster, count, dim, xy, descriptors, scores) rows of one place -> its features."""
+    if not rows:
+        none = np.zeros(0, np.float32)
+        return LocalFeatures(none.reshape(0, 2), none.reshape(0, dim), none), np.zeros(0, np.int16)
+    xy = np.concatenate([from_blob(r[4], "f4", (r[2], 2)) for r in rows])
+    desc = np.concatenate([from_blob(r[5], "f2", (r[2], r[3])) for r in rows]).astype(np.float32)
+    scores = np.concatenate([from_blob(r[6], "f2") for r in rows]).astype(np.float32)
+    clusters = np.concatenate([np.full(r[2], r[1], np.int16) for r in rows])
+    return LocalFeatures(xy, desc, scores), clusters

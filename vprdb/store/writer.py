@@ -1,0 +1,196 @@
+"""`MapWriter`: every write to a map, inside one transaction that holds the map's write lock.
+
+Bulk paths are set-based: rows go in with one executemany per table, and utility increments are
+staged and applied with one UPDATE ... FROM per table. On DuckDB the staging is a zero-copy scan of
+numpy arrays registered on the raw connection; other backends stage through a temporary table.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from itertools import count
+
+import numpy as np
+import sqlalchemy as sa
+from sqlalchemy.engine import Connection
+
+from ..config import MapSettings
+from ..errors import VprdbError
+from .blobs import to_blob
+from .reads import utility_rows
+from .records import PlaceRecord, UtilityRows
+from .schema import keypoints, map_meta, place_clusters, place_id_seq, places, traverses, utc_now
+
+_stage_names = count()
+
+
+class MapWriter:
+    def __init__(self, conn: Connection, settings: MapSettings) -> None:
+        self._conn = conn
+        self._k = settings.num_clusters
+
+    # ------------------------------------------------------------------------------ map metadata
+    def set_vocabulary(self, centroids: np.ndarray) -> None:
+        centroids = np.asarray(centroids, np.float32)
+        if centroids.ndim != 2 or centroids.shape[0] != self._k:
+            raise VprdbError(f"vocabulary must be ({self._k}, D) centroids, got shape {centroids.shape}")
+        self._meta(vocabulary=to_blob(centroids, "f4"), vocab_dim=int(centroids.shape[1]))
+
+    def set_geo_origin(self, lat: float, lon: float) -> None:
+        self._meta(geo_lat=float(lat), geo_lon=float(lon))
+
+    def set_model_versions(self, versions: Mapping[str, str]) -> None:
+        """Merge `versions` (model name -> version or weights digest) into the map's record."""
+        old = json.loads(self._conn.execute(sa.select(map_meta.c.model_versions)).scalar_one())
+        self._meta(model_versions=json.dumps({**old, **versions}, sort_keys=True))
+
+    def set_es(self, es_sum: np.ndarray, n_places: int) -> None:
+        es_sum = np.asarray(es_sum, np.float64)
+        if es_sum.shape != (self._k,):
+            raise VprdbError(f"ES sums must be ({self._k},), got shape {es_sum.shape}")
+        self._meta(es_sum=to_blob(es_sum, "f8"), es_places=int(n_places))
+
+    def _meta(self, **values) -> None:
+        self._conn.execute(sa.update(map_meta).where(map_meta.c.id == 1).values(**values))
+
+    # ---------------------------------------------------------------------------------- places
+    def ensure_traverse(self, name: str, conditions: str = "") -> int:
+        found = self._conn.execute(sa.select(traverses.c.id).where(traverses.c.name == name)).scalar()
+        if found is not None:
+            return int(found)
+        return int(self._conn.execute(
+            sa.insert(traverses).values(name=name, conditions=conditions, created_at=utc_now())
+            .returning(traverses.c.id)
+        ).scalar_one())
+
+    def rows_after(self, last_place_id: int) -> UtilityRows:
+        """Places committed (by any writer) after `last_place_id`, as this transaction sees them."""
+        return utility_rows(self._conn, self._k, last_place_id)
+
+    def add_places(self, records: Sequence[PlaceRecord]) -> list[int]:
+        """Store whole places (image, descriptions, cluster rows, keypoints by cluster); ids in order."""
+        if not records:
+            return []
+        ids = self._allocate_ids(len(records))
+        place_rows, cluster_rows, keypoint_rows = [], [], []
+        for pid, rec in zip(ids, records, strict=True):
+            place_row, clusters, kps = _rows(pid, rec, self._k)
+            place_rows.append(place_row)
+            cluster_rows += clusters
+            keypoint_rows += kps
+        self._conn.execute(sa.insert(places), place_rows)
+        self._conn.execute(sa.insert(place_clusters), cluster_rows)
+        if keypoint_rows:
+            self._conn.execute(sa.insert(keypoints), keypoint_rows)
+        return ids
+
+    def _allocate_ids(self, n: int) -> list[int]:
+        stmt = sa.select(place_id_seq.next_value()).select_from(sa.func.generate_series(1, n))
+        return sorted(int(i) for i in self._conn.execute(stmt).scalars())
+
+    # --------------------------------------------------------------------------------- utility
+    def add_utility(self, place_ids: np.ndarray, ps_delta: np.ndarray, neg_delta: np.ndarray) -> None:
+        """ps_sum[place, K] += ps_delta and neg_count[place] += neg_delta, set-based."""
+        place_ids = np.asarray(place_ids, np.int64)
+        ps_delta = np.asarray(ps_delta, np.float64)
+        neg_delta = np.asarray(neg_delta, np.int64)
+        t = place_ids.shape[0]
+        if ps_delta.shape != (t, self._k) or neg_delta.shape != (t,):
+            raise VprdbError(f"utility deltas must be ({t}, {self._k}) and ({t},), "
+                             f"got {ps_delta.shape} and {neg_delta.shape}")
+        if np.unique(place_ids).size != t:
+            raise VprdbError("utility deltas must name each place once")
+        rows, cols = np.nonzero(ps_delta)
+        ps_stage = {"place_id": place_ids[rows], "cluster": cols.astype(np.int16),
+                    "delta": ps_delta[rows, cols]}
+        nz = np.flatnonzero(neg_delta)
+        neg_stage = {"id": place_ids[nz], "delta": neg_delta[nz]}
+        apply = _apply_duckdb if self._conn.dialect.name == "duckdb" else _apply_generic
+        if rows.size:
+            apply(self._conn, place_clusters, "ps_sum", ps_stage)
+        if nz.size:
+            apply(self._conn, places, "neg_count", neg_stage)
+
+
+def _rows(pid: int, rec: PlaceRecord, k: int) -> tuple[dict, list[dict], list[dict]]:
+    """The rows of one place: itself, its K cluster rows, and one keypoint row per non-empty cluster."""
+    d, f = rec.description, rec.features
+    where = f"place {rec.original_path!r}"
+    residuals = np.asarray(d.residuals, np.float32)
+    if residuals.ndim != 2 or residuals.shape[0] != k or d.presence.shape != (k,):
+        raise VprdbError(f"{where}: residuals must be ({k}, D) and presence ({k},), "
+                         f"got {residuals.shape} and {d.presence.shape}")
+    clusters = np.asarray(rec.keypoint_clusters, np.int64)
+    if clusters.shape != (len(f),) or (clusters.size and (clusters.min() < 0 or clusters.max() >= k)):
+        raise VprdbError(f"{where}: keypoint clusters must be {len(f)} values in [0, {k})")
+    ps_sum = np.asarray(rec.ps_sum, np.float64)
+    if ps_sum.shape != (k,):
+        raise VprdbError(f"{where}: ps_sum must be ({k},), got {ps_sum.shape}")
+    assignment = np.asarray(d.assignment, np.int16)
+    place = {
+        "id": pid, "traverse_id": rec.traverse_id, "seq_index": rec.seq_index, "image": rec.image_jpeg,
+        "original_path": rec.original_path, "sha256": rec.sha256,
+        "x": _opt(rec.x), "y": _opt(rec.y), "lat": _opt(rec.lat), "lon": _opt(rec.lon),
+        "timestamp": _opt(rec.timestamp),
+        "vlad": to_blob(d.vlad, "f4"), "assignment": to_blob(assignment, "i2"),
+        "assign_h": int(assignment.shape[0]), "assign_w": int(assignment.shape[1]),
+        "neg_count": int(rec.neg_count), "num_keypoints": len(f),
+    }
+    order = np.argsort(clusters, kind="stable")
+    counts = np.bincount(clusters, minlength=k)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    presence = np.asarray(d.presence, bool)
+    cluster_rows = [
+        {"place_id": pid, "cluster": c, "present": bool(presence[c]), "residual": to_blob(residuals[c], "f4"),
+         "ps_sum": float(ps_sum[c]), "num_keypoints": int(counts[c])}
+        for c in range(k)
+    ]
+    dim = int(f.descriptors.shape[1]) if f.descriptors.ndim == 2 else 0
+    keypoint_rows = []
+    for c in np.flatnonzero(counts):
+        sel = order[starts[c]:starts[c + 1]]
+        keypoint_rows.append({
+            "place_id": pid, "cluster": int(c), "count": int(counts[c]), "dim": dim,
+            "xy": to_blob(f.keypoints[sel], "f4"), "descriptors": to_blob(f.descriptors[sel], "f2"),
+            "scores": to_blob(f.scores[sel], "f2"),
+        })
+    return place, cluster_rows, keypoint_rows
+
+
+def _opt(value: float | None) -> float | None:
+    return None if value is None else float(value)
+
+
+def _apply_duckdb(conn: Connection, table: sa.Table, column: str, stage: dict[str, np.ndarray]) -> None:
+    """One UPDATE ... FROM a numpy table registered on the raw DuckDB connection (no row copies).
+
+    `stage` holds the table's key columns, by their names, and "delta".
+    """
+    raw = conn.connection.dbapi_connection
+    name = f"vprdb_stage_{next(_stage_names)}"
+    on = " AND ".join(f"t.{key} = s.{key}" for key in stage if key != "delta")
+    raw.register(name, stage)
+    try:
+        raw.execute(f"UPDATE {table.name} AS t SET {column} = t.{column} + s.delta "
+                    f"FROM {name} AS s WHERE {on}")
+    finally:
+        raw.unregister(name)
+
+
+def _apply_generic(conn: Connection, table: sa.Table, column: str, stage: dict[str, np.ndarray]) -> None:
+    """Stage the deltas in a temporary table (one executemany), then one UPDATE ... FROM."""
+    keys = [key for key in stage if key != "delta"]
+    delta_type = sa.Double if stage["delta"].dtype.kind == "f" else sa.BigInteger
+    tmp = sa.Table(f"vprdb_stage_{next(_stage_names)}", sa.MetaData(),
+                   *(sa.Column(key, sa.BigInteger) for key in keys), sa.Column("delta", delta_type),
+                   prefixes=["TEMPORARY"])
+    tmp.create(conn)
+    try:
+        columns = {key: stage[key].tolist() for key in stage}
+        conn.execute(sa.insert(tmp), [dict(zip(columns, row, strict=True)) for row in zip(*columns.values(),
+                                                                                            strict=True)])
+        conn.execute(sa.update(table).values({column: table.c[column] + tmp.c.delta})
+                     .where(*(table.c[key] == tmp.c[key] for key in keys)))
+    finally:
+        tmp.drop(conn)
