@@ -489,8 +489,10 @@ def open_source(
     if every < 1:
         raise VprdbError(f"every must be >= 1 (got {every})")
     spec = os.fspath(spec)
-    table = PositionTable(positions) if positions is not None else None
     suffix = os.path.splitext(spec)[1].lower()
+    if positions is not None and suffix in (".csv", ".mat"):
+        raise VprdbError(f"{display_name(spec)}: carries its own positions; drop --positions")
+    table = PositionTable(positions) if positions is not None else None
     if follow and not os.path.isdir(spec):
         raise VprdbError(f"{display_name(spec)}: --follow needs a folder")
     if spec == "-":
@@ -499,11 +501,9 @@ def open_source(
     if os.path.isdir(spec):
         return _joined(_folder(spec, every, follow, poll_s, stop), table)
     if os.path.isfile(spec):
-        if suffix in (".csv", ".mat"):
-            if table is not None:
-                raise VprdbError(f"{display_name(spec)}: carries its own positions; drop --positions")
-            if suffix == ".csv":
-                return _manifest(Path(spec), every, allow_outside)
+        if suffix == ".csv":
+            return _manifest(Path(spec), every, allow_outside)
+        if suffix == ".mat":
             return _mat(Path(spec), mat_part, images_root, every, allow_outside)
         if suffix in VIDEO_EXTENSIONS:
             return _joined(_video(spec, every), table)
