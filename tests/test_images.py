@@ -109,6 +109,19 @@ def test_a_jpeg_missing_only_its_last_bytes_is_refused():
         decode_image(jpeg_bytes(textured())[:-2], "nearly.jpg")
 
 
+def test_a_progressive_jpeg_decodes_and_a_cut_one_is_refused():
+    bgr = cv2.cvtColor(textured(), cv2.COLOR_RGB2BGR)
+    data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    assert decode_image(data, "p.jpg").shape == (120, 160, 3)
+    with pytest.raises(BadFrameError, match="truncated JPEG"):
+        decode_image(data[: len(data) * 2 // 3], "p.jpg")
+
+
+def test_bytes_after_the_end_of_a_jpeg_are_tolerated():
+    data = jpeg_bytes(textured()) + b"\x00" * 64 + b"trailer written by some cameras"
+    assert decode_image(data, "trailer.jpg").shape == (120, 160, 3)
+
+
 def test_a_zero_byte_file_is_called_empty():
     with pytest.raises(BadFrameError, match=r"^zero\.jpg: empty file$"):
         decode_image(b"", "zero.jpg")
