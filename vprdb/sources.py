@@ -178,7 +178,7 @@ def _entry_frames(
     entries: Iterable[tuple[int, str, dict]], root: str, every: int, allow_outside: bool
 ) -> Iterator[Frame]:
     """Frames of paths listed relative to `root` (manifest rows, .mat lists), read and contained."""
-    root = os.path.realpath(root)
+    real_root = os.path.realpath(root)
     for index, entry, fields in entries:
         if index % every:
             continue
@@ -186,9 +186,9 @@ def _entry_frames(
         if not entry:
             yield replace(frame, error="empty path")
             continue
-        resolved = os.path.realpath(os.path.join(root, entry))
-        frame.path = resolved
-        if not allow_outside and not _inside(resolved, root):
+        frame.path = os.path.normpath(os.path.join(root, entry))
+        resolved = os.path.realpath(frame.path)
+        if not allow_outside and not _inside(resolved, real_root):
             frame.error = OUTSIDE
         if frame.error is None:
             frame.data, frame.error = read_file(resolved)
