@@ -1,0 +1,148 @@
+"""Schema revisions on real DuckDB files: the round trip, and maps this vprdb must refuse."""
+
+from __future__ import annotations
+
+import shutil
+
+import duckdb
+import pytest
+import sqlalchemy as sa
+
+from vprdb.config import MapSettings
+from vprdb.errors import VprdbError
+from vprdb.store import MapStore, downgrade_map, migrate, upgrade_map
+from vprdb.store.schema import metadata
+
+SETTINGS = MapSettings()
+
+NEXT_REVISION = '''
+"""A later vprdb's schema: one more nullable column."""
+import sqlalchemy as sa
+from alembic import op
+
+revision = "0002"
+down_revision = "{head}"
+branch_labels = None
+depends_on = None
+
+
+def upgrade() -> None:
+    op.add_column("traverses", sa.Column("note", sa.Text))
+
+
+def downgrade() -> None:
+    op.drop_column("traverses", "note")
+'''
+
+
+def columns(path) -> dict[str, set[str]]:
+    with duckdb.connect(str(path), read_only=True) as con:
+        rows = con.execute("SELECT table_name, column_name FROM information_schema.columns").fetchall()
+    out: dict[str, set[str]] = {}
+    for table, column in rows:
+        out.setdefault(table, set()).add(column)
+    return out
+
+
+@pytest.fixture
+def releases(tmp_path):
+    """(this vprdb's migrations, the next release's: the same plus one more revision)."""
+    shipped = migrate.SCRIPT_LOCATION
+    newer = tmp_path / "migrations"
+    shutil.copytree(shipped, newer, ignore=shutil.ignore_patterns("__pycache__"))
+    (newer / "versions" / "0002_traverse_note.py").write_text(NEXT_REVISION.format(head=migrate.head()))
+    return shipped, newer
+
+
+def run_as(monkeypatch, location) -> None:
+    """From here on, vprdb behaves as the release whose migrations lie at `location`."""
+    monkeypatch.setattr(migrate, "SCRIPT_LOCATION", location)
+
+
+def test_base_head_base_head_round_trip(tmp_path):
+    path = tmp_path / "city.vprdb"
+    MapStore.create(path, SETTINGS).close()
+    want = {name: {c.name for c in table.c} for name, table in metadata.tables.items()}
+    assert {t: c for t, c in columns(path).items() if t != "alembic_version"} == want
+
+    downgrade_map(path, "base")
+    assert set(columns(path)) == {"alembic_version"}
+    assert upgrade_map(path) == ("base", migrate.head())
+    assert {t: c for t, c in columns(path).items() if t != "alembic_version"} == want
+    downgrade_map(path, "base")
+    assert set(columns(path)) == {"alembic_version"}
+    upgrade_map(path)
+    # the sequences came back too: ids restart and inserts work
+    with duckdb.connect(str(path)) as con:
+        con.execute("INSERT INTO traverses (name, conditions, created_at) VALUES ('a', '', now())")
+        assert con.execute("SELECT id FROM traverses").fetchall() == [(1,)]
+
+
+def test_a_map_at_an_older_revision_is_refused_until_upgraded(tmp_path, releases, monkeypatch):
+    shipped, newer = releases
+    path = tmp_path / "city.vprdb"
+    store = MapStore.create(path, SETTINGS)
+    with store.writer() as w:
+        w.ensure_traverse("day")
+    store.close()
+    run_as(monkeypatch, newer)
+    for readonly in (True, False):
+        with pytest.raises(VprdbError) as err:
+            MapStore.open(path, readonly=readonly)
+        assert str(err.value) == (f"{path} is at schema revision 0001, older than this vprdb (0002): "
+                                  f"run `vprdb db upgrade {path}`")
+    assert upgrade_map(path) == ("0001", "0002")
+    with MapStore.open(path, readonly=True) as store:
+        assert [t.name for t in store.traverses()] == ["day"]
+    assert "note" in columns(path)["traverses"]
+    assert upgrade_map(path) == ("0002", "0002")  # upgrading a current map changes nothing
+
+
+def test_a_map_from_a_newer_vprdb_is_refused(tmp_path, releases, monkeypatch):
+    shipped, newer = releases
+    path = tmp_path / "city.vprdb"
+    run_as(monkeypatch, newer)
+    MapStore.create(path, SETTINGS).close()
+    run_as(monkeypatch, shipped)
+    for opener in (lambda: MapStore.open(path), lambda: MapStore.open(path, readonly=True),
+                   lambda: upgrade_map(path)):
+        with pytest.raises(VprdbError, match=r"at schema revision 0002, made by a newer vprdb"):
+            opener()
+
+
+def test_a_map_stamped_with_an_unknown_revision_is_refused(tmp_path):
+    path = tmp_path / "city.vprdb"
+    MapStore.create(path, SETTINGS).close()
+    with duckdb.connect(str(path)) as con:
+        con.execute("UPDATE alembic_version SET version_num = 'f00dcafe'")
+    with pytest.raises(VprdbError, match=r"city.vprdb is at schema revision f00dcafe, made by a newer vprdb"):
+        MapStore.open(path, readonly=True)
+
+
+@pytest.mark.parametrize("kind", ["text", "empty", "other-database"])
+def test_a_file_that_is_not_a_map_is_refused_and_left_alone(tmp_path, kind):
+    path = tmp_path / "notes.vprdb"
+    if kind == "text":
+        path.write_text("shopping list\n" * 500)
+    elif kind == "empty":
+        path.write_bytes(b"")
+    else:
+        with duckdb.connect(str(path)) as con:
+            con.execute("CREATE TABLE sales (id INTEGER)")
+    before = path.read_bytes()
+    for opener in (lambda: MapStore.open(path), lambda: MapStore.open(path, readonly=True),
+                   lambda: upgrade_map(path)):
+        with pytest.raises(VprdbError) as err:
+            opener()
+        assert str(err.value) == f"{path} is not a vprdb map"
+    assert path.read_bytes() == before
+
+
+def test_a_database_url_that_holds_no_map_is_refused(tmp_path):
+    engine = sa.create_engine(f"duckdb:///{tmp_path / 'plain.duckdb'}")
+    with engine.begin() as conn:
+        conn.execute(sa.text("CREATE TABLE sales (id INTEGER)"))
+    engine.dispose()
+    url = f"duckdb:///{tmp_path / 'plain.duckdb'}"
+    with pytest.raises(VprdbError, match="is not a vprdb map"):
+        MapStore.open(url)
