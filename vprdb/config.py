@@ -116,4 +116,3 @@ def map_settings(preset: str = "default", **overrides: Any) -> MapSettings:
     values = dict(PRESETS[preset])
     values.update({k: v for k, v in overrides.items() if v is not None})
     return from_dict(MapSettings, values)
-

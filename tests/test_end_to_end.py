@@ -1,0 +1,90 @@
+"""The user's story on a synthetic street: ingest a traverse, stream queries, evaluate, inspect utility."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+from conftest import run_cli
+
+STAGES = {"decode", "global", "local", "retrieve", "load", "match", "score", "total"}
+
+
+def test_info_shows_the_ingested_traverse(street_map):
+    data = json.loads(run_cli("info", str(street_map), "--json").stdout)
+    assert data["places"] == 24
+    assert data["traverses"] == [
+        {
+            "name": "reference",
+            "places": 24,
+            "conditions": "",
+            "created_at": data["traverses"][0]["created_at"],
+        }
+    ]
+    assert data["settings"]["encoder"] == "effnet-lite0-vlad"
+    assert data["settings"]["num_clusters"] == 16
+    assert data["clusters_per_place"] > 8
+
+
+def test_query_from_a_pipe_gives_one_json_line_per_frame_and_survives_a_bad_one(street_map, street, tmp_path):
+    frames = sorted(street.query.glob("*.jpg"))[:4]
+    bad = tmp_path / "broken.jpg"
+    bad.write_text("not an image")
+    paths = [str(frames[0]), str(bad), *map(str, frames[1:])]
+    proc = run_cli("query", str(street_map), "-", "--top", input="\n".join(paths) + "\n")
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert len(lines) == 5
+    assert lines[1]["frame"].endswith("broken.jpg") and "not an image" in lines[1]["error"]
+    for line in (lines[0], *lines[2:]):
+        assert set(line["timings_ms"]) == STAGES
+        assert set(line["place"]) == {"id", "traverse", "seq_index", "x", "y"}
+        assert line["place"]["traverse"] == "reference"
+        assert 0 <= line["score"] <= 1 and line["inliers"] >= 0
+        assert len(line["top"]) == 20
+        assert [c["score"] for c in line["top"]] == sorted((c["score"] for c in line["top"]), reverse=True)
+
+
+def test_query_of_a_folder_localizes_most_frames_near_their_place(street_map, street):
+    proc = run_cli("query", str(street_map), str(street.query), "--mode", "es+ps")
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert len(lines) == 24
+    correct = sum(abs(line["place"]["seq_index"] - i) <= 2 for i, line in enumerate(lines))
+    assert correct >= 18, f"only {correct}/24 query frames within 2 frames of their place"
+
+
+def test_eval_beats_chance_and_es_ps_keeps_fewer_descriptors(street_map, street):
+    proc = run_cli(
+        "eval",
+        str(street_map),
+        str(street.query),
+        "--gt",
+        str(street.ground_truth),
+        "--tolerance",
+        "2",
+        "--json",
+    )
+    rows = {(r["mode"], r["matcher"]): r for r in json.loads(proc.stdout)["rows"]}
+    assert set(m for m, _ in rows) == {"global", "vanilla", "clusters", "es", "ps", "es+ps"}
+    vanilla, esps = rows[("vanilla", "mnn-ransac")], rows[("es+ps", "mnn-ransac")]
+    chance = 5 / 24
+    assert vanilla["recall@1"] > 3 * chance
+    assert esps["recall@1"] > 3 * chance
+    assert vanilla["storage"] == 1.0 and esps["storage"] < 0.95
+    for r in rows.values():
+        assert 0 <= r["recall@1"] <= r["recall@5"] <= r["recall@10"] <= r["recall@20"] <= 1
+
+
+def test_stored_utility_equals_a_batch_recompute(street_map):
+    proc = run_cli("utility", str(street_map), "--json", "--recompute", "--check")
+    data = json.loads(proc.stdout)
+    assert data["max_relative_difference"] < 1e-6
+    assert len(data["clusters"]) == 16 and {c["bin"] for c in data["clusters"]} == {"high", "low"}
+    assert len(data["rankings"]) == 24
+
+
+def test_reingesting_the_same_traverse_changes_nothing(street_map, street, tmp_path):
+    copy = tmp_path / "copy.vprdb"
+    shutil.copy(street_map, copy)
+    proc = run_cli("ingest", str(copy), str(street.reference), "--traverse", "reference", "--frame-positions")
+    assert "ingested 0, duplicates 24" in proc.stderr
+    assert json.loads(run_cli("info", str(copy), "--json").stdout)["places"] == 24

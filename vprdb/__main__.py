@@ -1,0 +1,5 @@
+"""`python -m vprdb` is the `vprdb` command."""
+
+from .cli import app
+
+app()

@@ -1,0 +1,562 @@
+"""The `vprdb` command line: each command parses, calls one function, prints.
+
+Human output (rich) goes to stderr; machine output (JSON lines) to stdout, so `vprdb query ... | jq` works.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from .config import SELECTION_MODES, QuerySettings, map_settings
+from .errors import VprdbError
+
+app = typer.Typer(
+    name="vprdb",
+    help="A streaming map database for visual place recognition (HEAPUtil: utility-filtered matching).\n\n"
+    "Typical use: `vprdb ingest city.vprdb day/ --traverse day --frame-positions`, then "
+    "`vprdb query city.vprdb night/` (one JSON line per frame), `vprdb eval ...` for recall, "
+    "`vprdb serve city.vprdb` to look inside. `vprdb demo` runs all of it on a synthetic street.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+db_app = typer.Typer(help="Schema maintenance: upgrade a map made by an older vprdb.", no_args_is_help=True)
+app.add_typer(db_app, name="db")
+
+err = Console(stderr=True)
+
+MapArg = Annotated[
+    str,
+    typer.Argument(
+        help="Map: a DuckDB file path (e.g. maps/city.vprdb) or an SQLAlchemy URL "
+        "(postgresql+psycopg://user@host/db)."
+    ),
+]
+SourceArg = Annotated[
+    str,
+    typer.Argument(
+        help="Frames: a folder, a glob ('imgs/*.jpg'), a video, a CSV manifest "
+        "(path[,x,y|lat,lon][,timestamp]), a HEAPUtil .mat, or '-' for "
+        "image paths on stdin."
+    ),
+]
+
+
+def _fail(message: str, code: int = 1) -> None:
+    err.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+@contextmanager
+def _user_errors() -> Iterator[None]:
+    """Turn a VprdbError into one line on stderr and a non-zero exit; never a traceback."""
+    try:
+        yield
+    except VprdbError as exc:
+        _fail(str(exc))
+    except KeyboardInterrupt:
+        err.print("interrupted")
+        raise typer.Exit(130) from None
+
+
+def _progress() -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(),
+        console=err,
+        transient=False,
+    )
+
+
+def _emit(obj: dict) -> None:
+    sys.stdout.write(json.dumps(obj) + "\n")
+    sys.stdout.flush()
+
+
+# ------------------------------------------------------------------------------------------------ init
+
+
+@app.command()
+def init(
+    map: MapArg,
+    preset: Annotated[str, typer.Option(help="Named settings: default, fast, accurate, paper.")] = "default",
+    encoder: Annotated[str | None, typer.Option(help="Global encoder (see `vprdb models`).")] = None,
+    encoder_weights: Annotated[str | None, typer.Option(help="Checkpoint for netvlad-vgg16.")] = None,
+    clusters: Annotated[int | None, typer.Option(help="VLAD clusters K: 8, 16, 32, 64 or 128.")] = None,
+    extractor: Annotated[str | None, typer.Option(help="Local feature extractor.")] = None,
+    extractor_weights: Annotated[str | None, typer.Option(help="Weights file for superpoint.")] = None,
+    max_keypoints: Annotated[int | None, typer.Option(help="Keypoints kept per image.")] = None,
+    matcher: Annotated[str | None, typer.Option(help="Default matcher of the map.")] = None,
+    position_kind: Annotated[
+        str | None, typer.Option(help="'frames' (sequence index) or 'metres' (GPS/UTM).")
+    ] = None,
+    radius: Annotated[
+        float | None, typer.Option(help="Positive radius P (frames or metres); negatives lie beyond 2P.")
+    ] = None,
+    utility_distance: Annotated[
+        str | None, typer.Option(help="'official' (final VLAD slices) or 'raw' (residual sums).")
+    ] = None,
+) -> None:
+    """Create an empty map with its settings fixed (they are stored in the map)."""
+    from .store import MapStore
+
+    with _user_errors():
+        settings = map_settings(
+            preset,
+            encoder=encoder,
+            encoder_weights=encoder_weights,
+            num_clusters=clusters,
+            extractor=extractor,
+            extractor_weights=extractor_weights,
+            max_keypoints=max_keypoints,
+            matcher=matcher,
+            position_kind=position_kind,
+            positive_radius=radius,
+            utility_distance=utility_distance,
+        )
+        MapStore.create(map, settings).close()
+    err.print(
+        f"created map [bold]{map}[/] ({settings.encoder} K={settings.num_clusters}, {settings.extractor}, "
+        f"P={settings.positive_radius:g} {settings.position_kind})"
+    )
+
+
+# ---------------------------------------------------------------------------------------------- ingest
+
+
+@app.command()
+def ingest(
+    map: MapArg,
+    source: SourceArg,
+    traverse: Annotated[str, typer.Option(help="Name of this traverse in the map (e.g. 'day-2024-05').")],
+    conditions: Annotated[str, typer.Option(help="Free note: weather, time of day, camera.")] = "",
+    positions: Annotated[
+        Path | None, typer.Option(help="CSV joining positions (x,y or lat,lon) to file names.")
+    ] = None,
+    frame_positions: Annotated[
+        bool,
+        typer.Option("--frame-positions", help="Use the frame index as position (datasets without GPS)."),
+    ] = False,
+    every: Annotated[int, typer.Option(help="Keep every N-th frame.")] = 1,
+    strict: Annotated[bool, typer.Option(help="Stop at the first bad frame instead of skipping it.")] = False,
+    allow_outside: Annotated[
+        bool, typer.Option(help="Let manifest paths leave the manifest's folder.")
+    ] = False,
+    mat_part: Annotated[str, typer.Option(help="For a .mat source: 'db' or 'query' images.")] = "db",
+    batch_size: Annotated[int, typer.Option(help="Places per transaction.")] = 8,
+) -> None:
+    """Add a traverse to a map; creates the map with default settings if it does not exist.
+
+    Re-running the same ingest is idempotent (frames are identified by sha256) and resumes a killed run.
+    """
+    from .pipeline import Ingestor
+    from .sources import open_source
+
+    with _user_errors():
+        store = _open_or_create(map, "frames" if frame_positions else ("metres" if positions else None))
+        if frame_positions and store.settings.position_kind != "frames":
+            raise VprdbError(f"{map}: this map uses metric positions; drop --frame-positions")
+        frames = open_source(
+            source, every=every, positions=positions, allow_outside=allow_outside, mat_part=mat_part
+        )
+        with _progress() as bar:
+            task = bar.add_task(f"ingest {traverse}", total=None, rate="")
+            state = {"bad": 0}
+
+            def on_event(kind: str, payload: dict) -> None:
+                if kind == "bad":
+                    state["bad"] += 1
+                    bar.console.print(f"[yellow]skipped[/] {payload['error']}", highlight=False)
+                elif kind == "vocabulary":
+                    bar.console.print(
+                        f"fitted the map's vocabulary: K={payload['clusters']} on {payload['frames']} frames"
+                    )
+                elif kind == "batch":
+                    elapsed = bar.tasks[task].elapsed or 1e-9
+                    bar.update(
+                        task, completed=payload["ingested"], rate=f"{payload['ingested'] / elapsed:.2f} img/s"
+                    )
+
+            report = Ingestor(store, batch_size=batch_size, strict=strict, events=on_event).run(
+                frames, traverse, conditions
+            )
+        store.close()
+    err.print(
+        f"ingested {report.ingested}, duplicates {report.duplicates}, bad {report.bad} "
+        f"in {report.seconds:.1f} s ({report.rate:.2f} img/s)"
+    )
+
+
+def _open_or_create(map: str, position_kind: str | None):
+    from .store import MapStore
+
+    if "://" not in map and not Path(map).exists():
+        settings = map_settings(position_kind=position_kind or "frames")
+        err.print(
+            f"creating map [bold]{map}[/] with default settings ({settings.position_kind} positions; "
+            "see `vprdb init --help` to choose)"
+        )
+        return MapStore.create(map, settings)
+    return MapStore.open(map)
+
+
+# ------------------------------------------------------------------------------------------------ info
+
+
+@app.command()
+def info(
+    map: MapArg, as_json: Annotated[bool, typer.Option("--json", help="One JSON object on stdout.")] = False
+) -> None:
+    """Traverses, places, bytes per table, settings and ES bins of a map."""
+    from .reports import map_info
+
+    with _user_errors():
+        data = map_info(map)
+    if as_json:
+        _emit(data)
+        return
+    table = Table(title=f"{map}: {data['places']} places")
+    for col in ("traverse", "places", "conditions", "created"):
+        table.add_column(col)
+    for t in data["traverses"]:
+        table.add_row(t["name"], str(t["places"]), t["conditions"], t["created_at"])
+    err.print(table)
+    err.print("settings: " + ", ".join(f"{k}={v}" for k, v in data["settings"].items()))
+    err.print("bytes: " + ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in data["bytes"].items()))
+    if data["es"]["values"]:
+        err.print("ES bins (low-utility clusters): " + str(data["es"]["low_clusters"]))
+        err.print(
+            f"clusters present per place: {data['clusters_per_place']:.2f} "
+            f"of {data['settings']['num_clusters']}"
+        )
+
+
+# --------------------------------------------------------------------------------------------- utility
+
+
+@app.command("utility")
+def utility_cmd(
+    map: MapArg,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object on stdout.")] = False,
+    recompute: Annotated[
+        bool, typer.Option(help="Recompute ES/PS in batch from the stored residuals.")
+    ] = False,
+    check: Annotated[
+        bool,
+        typer.Option(
+            help="With --recompute: compare with the stored incremental state; exit 1 above 1e-6 relative."
+        ),
+    ] = False,
+    places: Annotated[int, typer.Option(help="How many places' rankings to show (all with --json).")] = 10,
+) -> None:
+    """ES utility and bin per cluster, and per place its PS-ranked clusters."""
+    from .reports import utility_report
+
+    with _user_errors():
+        data = utility_report(map, recompute=recompute)
+    if as_json:
+        _emit(data)
+    else:
+        table = Table(title=f"ES utility of {map} ({data['places']} places)")
+        table.add_column("cluster")
+        table.add_column("ES")
+        table.add_column("bin")
+        table.add_column("places present")
+        for c in data["clusters"]:
+            table.add_row(str(c["cluster"]), f"{c['es']:.5f}", c["bin"], str(c["places_present"]))
+        err.print(table)
+        for p in data["rankings"][:places]:
+            err.print(f"place {p['place_id']} ({p['traverse']} #{p['seq_index']}): {p['ranking']}")
+    if recompute:
+        diff = data["max_relative_difference"]
+        err.print(f"batch recompute vs stored incremental state: max relative difference {diff:.2e}")
+        if check and diff > 1e-6:
+            raise typer.Exit(1)
+
+
+# ----------------------------------------------------------------------------------------------- query
+
+
+@app.command()
+def query(
+    map: MapArg,
+    source: SourceArg,
+    mode: Annotated[str, typer.Option(help=f"Keypoint selection: {', '.join(SELECTION_MODES)}.")] = "es+ps",
+    matcher: Annotated[str | None, typer.Option(help="Matcher (default: the map's).")] = None,
+    top_c: Annotated[int, typer.Option(help="Candidates retrieved by the global descriptor.")] = 20,
+    top_x: Annotated[
+        int | None, typer.Option(help="Clusters kept by ps / es+ps (default 10 / X'-1).")
+    ] = None,
+    clusters: Annotated[str, typer.Option(help="Cluster list for --mode clusters, e.g. 0,3,5.")] = "",
+    follow: Annotated[
+        bool, typer.Option(help="Watch the folder and localize new files until Ctrl-C.")
+    ] = False,
+    top: Annotated[bool, typer.Option("--top", help="Include the top-C list with scores.")] = False,
+    every: Annotated[int, typer.Option(help="Keep every N-th frame.")] = 1,
+    threads: Annotated[int, typer.Option(help="Candidates verified in parallel.")] = 2,
+    view: Annotated[
+        bool, typer.Option(help="Push each result to a live web view (see `vprdb serve`).")
+    ] = False,
+    view_port: Annotated[int, typer.Option(help="Port of the live view.")] = 8080,
+) -> None:
+    """Localize a stream of frames: one JSON line per frame on stdout (a bad frame gives an error line)."""
+    from .pipeline import Localizer, localize_frames
+    from .reports import result_json
+    from .sources import open_source
+    from .store import MapStore
+
+    stop = threading.Event()
+    with _user_errors():
+        settings = QuerySettings(
+            mode=mode,
+            matcher=matcher,
+            top_c=top_c,
+            top_x=top_x,
+            clusters=_parse_clusters(clusters),
+            threads=threads,
+        )
+        store = MapStore.open(map, readonly=True)
+        localizer = Localizer(store, settings)
+        live = _live_view(store, view_port) if view else None
+        frames = open_source(source, every=every, follow=follow, stop=stop)
+        previous = signal.getsignal(signal.SIGINT)
+        if follow:
+            signal.signal(signal.SIGINT, lambda *_: stop.set())
+        done = 0
+        try:
+            for frame, result, error in localize_frames(localizer, frames):
+                if error:
+                    _emit({"frame": frame.name, "error": error})
+                    continue
+                _emit(result_json(localizer, frame, result, top))
+                if live is not None:
+                    live.show_query(frame, result, localizer)
+                done += 1
+                total = result.timings_ms["total"]
+                err.print(f"\r{done} frames, last {total:.0f} ms ({1e3 / max(total, 1e-9):.1f} fps)", end="")
+        finally:
+            signal.signal(signal.SIGINT, previous)
+            localizer.close()
+            store.close()
+        err.print()
+
+
+def _live_view(store, port: int):
+    from .viewer import LiveView
+
+    return LiveView(store, port=port)
+
+
+def _parse_clusters(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(c) for c in text.split(",") if c.strip())
+    except ValueError:
+        raise VprdbError(f"--clusters must be integers separated by commas (got {text!r})") from None
+
+
+# ------------------------------------------------------------------------------------------------ eval
+
+
+@app.command("eval")
+def eval_cmd(
+    map: MapArg,
+    query_source: SourceArg,
+    gt: Annotated[
+        Path,
+        typer.Option(
+            help="Ground truth: CSV (query_image + reference_index | x,y | lat,lon) or a HEAPUtil .mat."
+        ),
+    ],
+    tolerance: Annotated[
+        float | None, typer.Option(help="Frames (reference_index GT) or metres (default P).")
+    ] = None,
+    matchers: Annotated[str, typer.Option(help="Comma-separated matchers, or 'all' compatible ones.")] = "",
+    modes: Annotated[
+        str, typer.Option(help="Comma-separated selection modes.")
+    ] = "vanilla,clusters,es,ps,es+ps",
+    clusters: Annotated[
+        str,
+        typer.Option(
+            help="Cluster set for the Cluster Consistency row (default: top 10 by map-mean PS utility)."
+        ),
+    ] = "",
+    top_c: Annotated[int, typer.Option(help="Candidates per query.")] = 20,
+    traverse: Annotated[
+        str | None, typer.Option(help="Reference traverse for reference_index GT (default: the first).")
+    ] = None,
+    sweep_csv: Annotated[Path | None, typer.Option(help="Write the top-X sweep (PS, ES+PS) as CSV.")] = None,
+    sweep_png: Annotated[Path | None, typer.Option(help="Plot the top-X sweep as PNG.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the table as JSON on stdout.")] = False,
+    csv_out: Annotated[Path | None, typer.Option("--csv", help="Write the table as CSV.")] = None,
+    every: Annotated[int, typer.Option(help="Keep every N-th query frame.")] = 1,
+) -> None:
+    """The paper's Table I on your data: Recall@1/5/10/20, storage and time per mode and matcher."""
+    from .evaluate import evaluate, load_ground_truth, plot_sweep, write_csv
+    from .models import REGISTRY
+    from .sources import open_source
+    from .store import MapStore
+
+    with _user_errors():
+        store = MapStore.open(map, readonly=True)
+        truth = load_ground_truth(gt)
+        tol = (
+            tolerance
+            if tolerance is not None
+            else (2.0 if truth.kind == "index" else store.settings.positive_radius)
+        )
+        names = [m for m in matchers.split(",") if m]
+        if names == ["all"]:
+            names = [
+                n
+                for n, s in REGISTRY.items()
+                if s.kind == "matcher"
+                and s.shipped
+                and (not s.extractors or store.settings.extractor in s.extractors)
+            ]
+        frames = list(open_source(query_source, every=every))
+        with _progress() as bar:
+            task = bar.add_task("eval", total=len(frames), rate="")
+            report = evaluate(
+                store,
+                frames,
+                truth,
+                tolerance=tol,
+                matchers=names or None,
+                modes=[m for m in modes.split(",") if m],
+                top_c=top_c,
+                clusters=_parse_clusters(clusters),
+                reference_traverse=traverse,
+                sweep=bool(sweep_csv or sweep_png),
+                progress=lambda n: bar.update(task, completed=n, rate=""),
+            )
+        store.close()
+        for line in report.skipped:
+            err.print(f"[yellow]skipped[/] {line}", highlight=False)
+        if csv_out:
+            write_csv(report.rows, csv_out)
+        if sweep_csv:
+            write_csv(report.sweep, sweep_csv)
+        if sweep_png:
+            plot_sweep(report.sweep, sweep_png)
+    if as_json:
+        _emit(
+            {
+                "rows": [r.as_dict() for r in report.rows],
+                "queries": report.queries,
+                "tolerance": tol,
+                "top_c": top_c,
+                "sweep": [r.as_dict() for r in report.sweep],
+            }
+        )
+    err.print(eval_table(report.rows, f"{report.queries} queries, tolerance {tol:g}, C={top_c}"))
+
+
+def eval_table(rows, title: str) -> Table:
+    table = Table(title=title)
+    for col in ("mode", "matcher", "R@1", "R@5", "R@10", "R@20", "storage", "time"):
+        table.add_column(col, justify="right" if col not in ("mode", "matcher") else "left")
+    for r in rows:
+        table.add_row(
+            r.mode + (" +seq" if r.sequence else ""),
+            r.matcher,
+            *(f"{100 * r.recall[n]:.1f}" for n in (1, 5, 10, 20)),
+            f"{r.storage:.2f}",
+            "-" if r.mode == "global" else f"{r.time:.2f}",
+        )
+    return table
+
+
+# ---------------------------------------------------------------------------------------------- models
+
+
+@app.command()
+def models(
+    check: Annotated[
+        bool, typer.Option(help="Load every shipped model and run it once; exit 1 on any failure.")
+    ] = False,
+    image: Annotated[
+        Path | None, typer.Option(help="Image to run the check on (default: a synthetic one).")
+    ] = None,
+) -> None:
+    """List the model registry (name, kind, weights, licence); --check loads and times each one."""
+    from .models import list_models
+
+    table = Table(title="vprdb models")
+    for col in ("name", "kind", "weights", "licence"):
+        table.add_column(col)
+    for spec in list_models():
+        table.add_row(spec.name, spec.kind, spec.weights, spec.licence)
+    err.print(table)
+    if not check:
+        return
+    from .models.check import check_models
+
+    with _user_errors():
+        img = None
+        if image is not None:
+            from .images import decode_image, to_working
+
+            img = to_working(decode_image(image.read_bytes(), str(image)))
+        results = check_models(img)
+    failed = 0
+    for name, ok, ms, message in results:
+        failed += not ok
+        status = "[green]ok[/]" if ok else "[red]FAILED[/]"
+        err.print(f"{name:20s} {status} {ms:8.1f} ms  {message}", highlight=False)
+    if failed:
+        raise typer.Exit(1)
+
+
+# -------------------------------------------------------------------------------------------------- db
+
+
+@db_app.command("upgrade")
+def db_upgrade(map: MapArg) -> None:
+    """Migrate a map's schema to this vprdb's revision."""
+    from .store import upgrade_map
+
+    with _user_errors():
+        before, after = upgrade_map(map)
+    err.print(f"{map}: schema {before} -> {after}")
+
+
+# ------------------------------------------------------------------------------------------------ demo
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="Folder for the synthetic traverses and the demo map.")] = Path(
+        "demo"
+    ),
+    frames: Annotated[int, typer.Option(help="Frames per traverse.")] = 80,
+    seed: Annotated[int, typer.Option(help="Seed of the synthetic street.")] = 0,
+) -> None:
+    """The whole job on an embedded synthetic street: build a map, query the second traverse, evaluate."""
+    from .demo import run_demo
+
+    with _user_errors():
+        result = run_demo(out, frames=frames, seed=seed, log=err.print)
+    err.print(
+        eval_table(
+            result.report.rows, f"synthetic street: {result.report.queries} queries, tolerance 2 frames, C=20"
+        )
+    )
+    err.print(
+        f"\nmap: {result.map_path}\nopen the web view:  vprdb serve {result.map_path}   "
+        "(then browse http://127.0.0.1:8080)"
+    )

@@ -1,0 +1,41 @@
+"""The embedded demo: a synthetic street mapped, queried from a second traverse, and evaluated."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from .config import map_settings
+from .evaluate import EvalReport, evaluate, load_ground_truth
+from .pipeline import Ingestor
+from .sources import open_source
+from .store import MapStore
+from .synthetic import StreetConfig, write_demo
+
+
+@dataclass
+class DemoResult:
+    map_path: Path
+    report: EvalReport
+    ingest_rate: float
+
+
+def run_demo(
+    out: Path, frames: int = 80, seed: int = 0, log: Callable[[str], None] = lambda _: None
+) -> DemoResult:
+    """Write both traverses, build a fresh map from the first, evaluate the second against it."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = write_demo(out, StreetConfig(seed=seed, num_frames=frames))
+    log(f"wrote {frames} reference and {frames} query frames under {out}")
+    map_path = out / "demo.vprdb"
+    for stale in (map_path, Path(f"{map_path}.wal")):
+        stale.unlink(missing_ok=True)
+    with MapStore.create(map_path, map_settings(position_kind="frames")) as store:
+        report = Ingestor(store).run(open_source(str(paths.reference)), "reference", "synthetic, daylight")
+        log(f"ingested {report.ingested} places at {report.rate:.2f} img/s")
+    with MapStore.open(map_path, readonly=True) as store:
+        evaluation = evaluate(
+            store, open_source(str(paths.query)), load_ground_truth(paths.ground_truth), tolerance=2
+        )
+    return DemoResult(map_path, evaluation, report.rate)
