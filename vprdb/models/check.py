@@ -61,7 +61,8 @@ def check_models(image: np.ndarray | None = None) -> list[tuple[str, bool, float
     """One (name, ok, ms, message) per shipped model, in registry order; never raises for a model.
 
     ms is one warm run on `image` (default: a synthetic 640x480 one), after loading and one untimed run;
-    matchers are timed on the image against its warp, with features from the first extractor they accept (xfeat for any).
+    matchers are timed on the image against its warp, with features from the first extractor they
+    accept (xfeat for any).
     """
     image = synthetic_image() if image is None else image
     warped = cv2.warpPerspective(image, CHECK_HOMOGRAPHY, (image.shape[1], image.shape[0]))
