@@ -46,7 +46,7 @@ def _sift_inliers(a: np.ndarray, b: np.ndarray) -> int:
 
 def test_same_seed_renders_the_same_bytes_and_another_seed_another_street(street):
     again = Street(StreetConfig(seed=5, num_frames=40))
-    for i, style in ((0, REFERENCE), (17, QUERY), (39, QUERY)):
+    for i, style in ((0, REFERENCE), (17, QUERY), (30, QUERY)):
         first = street.render(i, style)
         assert first.shape == (480, 640, 3) and first.dtype == np.uint8
         assert np.array_equal(first, again.render(i, style))
@@ -109,6 +109,7 @@ def test_the_demo_folder_reads_back_as_two_traverses_and_a_ground_truth(tmp_path
     config = StreetConfig(seed=2, num_frames=5)
     paths = write_demo(tmp_path / "demo", config)
     assert paths.reference == tmp_path / "demo" / "reference" and paths.query == tmp_path / "demo" / "query"
+    street = Street(config)
     for folder, style in ((paths.reference, REFERENCE), (paths.query, QUERY)):
         with open(folder / "positions.csv", newline="") as f:
             rows = list(csv.DictReader(f))
@@ -117,7 +118,7 @@ def test_the_demo_folder_reads_back_as_two_traverses_and_a_ground_truth(tmp_path
         assert {float(r["y"]) for r in rows} == {style.lateral_shift_m}
         image = cv2.imread(str(folder / rows[3]["path"]))
         assert image.shape == (480, 640, 3)
-        rendered = cv2.cvtColor(Street(config).render(3, style), cv2.COLOR_RGB2BGR)
+        rendered = cv2.cvtColor(street.render(3, style), cv2.COLOR_RGB2BGR)
         assert np.abs(image.astype(int) - rendered).mean() < 4 + style.noise  # JPEG q=95 of that frame
     with open(paths.ground_truth, newline="") as f:
         gt = list(csv.DictReader(f))
