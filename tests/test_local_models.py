@@ -203,6 +203,14 @@ def test_mutual_nearest_neighbours_equal_opencv_cross_check() -> None:
     np.testing.assert_array_equal(ours, theirs)
 
 
+def test_duplicate_descriptors_match_once() -> None:
+    from vprdb.models.matchers import mutual_nearest_neighbours
+
+    a = random_features(5, seed=6).descriptors
+    a[3] = a[1]  # two query keypoints tie for the same reference keypoint
+    np.testing.assert_array_equal(mutual_nearest_neighbours(a, a[[1, 0]]), [[0, 1], [1, 0]])
+
+
 def test_fewer_than_four_matches_give_no_inliers() -> None:
     q, r = random_features(3), random_features(3)
     r.descriptors[:] = q.descriptors
