@@ -129,6 +129,13 @@ def test_extractors_report_working_resolution_pixels_best_first(image, warped) -
         assert (np.diff(f.scores) <= 0).all(), name
 
 
+def test_a_featureless_image_gives_no_keypoints_and_no_matches(image: np.ndarray) -> None:
+    ext = get_extractor("xfeat")
+    blank = ext.extract(np.full((480, 640, 3), 128, np.uint8))
+    assert blank.keypoints.shape == (0, 2) and blank.descriptors.shape == (0, 64)
+    assert get_matcher("mnn-ransac").match(ext.extract(image), blank).num_inliers == 0
+
+
 def test_max_keypoints_caps_the_keypoints(image: np.ndarray) -> None:
     assert len(get_extractor("xfeat", max_keypoints=100).extract(image)) == 100
 

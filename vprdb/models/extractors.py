@@ -78,10 +78,11 @@ def image_to_tensor(image: np.ndarray) -> torch.Tensor:
 def to_features(keypoints: torch.Tensor, descriptors: torch.Tensor, scores: torch.Tensor) -> LocalFeatures:
     """Torch outputs -> LocalFeatures (float32 numpy), strongest keypoints first."""
     order = torch.argsort(scores.float(), descending=True, stable=True)
+    dim = descriptors.shape[-1]
     return LocalFeatures(
-        keypoints[order].float().numpy().astype(np.float32, copy=False).reshape(-1, 2),
-        descriptors[order].float().numpy().astype(np.float32, copy=False).reshape(len(order), -1),
-        scores[order].float().numpy().astype(np.float32, copy=False).reshape(-1),
+        keypoints[order].float().numpy().reshape(-1, 2),
+        descriptors[order].float().numpy().reshape(len(order), dim),
+        scores[order].float().numpy().reshape(-1),
     )
 
 
