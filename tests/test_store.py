@@ -203,7 +203,7 @@ def test_a_failing_writer_leaves_nothing_half_written(target):
     np.testing.assert_array_equal(after.neg_count, before.neg_count)
     assert store.es_state()[1] == 0
     # a duplicate place (same traverse, same sha256) fails its whole batch, not just itself
-    with pytest.raises(sa.exc.IntegrityError), store.writer() as w:
+    with pytest.raises(VprdbError, match="stored once"), store.writer() as w:
         w.add_places([make_record(rng, records[0].traverse_id, 50), records[0]])
     assert store.place_count() == 3
     store.close()

@@ -5,7 +5,7 @@ Revises:
 Create Date: 2026-12-12
 
 Written by hand (autogenerate does not work on DuckDB). Integer ids come from sequences because
-DuckDB has no SERIAL.
+DuckDB has no SERIAL. Blobs read row by row are stored uncompressed on DuckDB (see vprdb/store/schema.py).
 """
 
 import sqlalchemy as sa
@@ -15,6 +15,8 @@ revision = "0001"
 down_revision = None
 branch_labels = None
 depends_on = None
+
+UNCOMPRESSED = {"duckdb_compression": "uncompressed"}  # compiled by vprdb.store.schema on DuckDB only
 
 
 def upgrade() -> None:
@@ -47,7 +49,7 @@ def upgrade() -> None:
         sa.Column("id", sa.BigInteger, primary_key=True, server_default=place_seq.next_value()),
         sa.Column("traverse_id", sa.BigInteger, sa.ForeignKey("traverses.id"), nullable=False),
         sa.Column("seq_index", sa.BigInteger, nullable=False),
-        sa.Column("image", sa.LargeBinary, nullable=False),
+        sa.Column("image", sa.LargeBinary, nullable=False, info=UNCOMPRESSED),
         sa.Column("original_path", sa.Text, nullable=False),
         sa.Column("sha256", sa.String(64), nullable=False),
         sa.Column("x", sa.Double),
@@ -74,13 +76,14 @@ def upgrade() -> None:
     )
     op.create_table(
         "keypoints",
-        sa.Column("place_id", sa.BigInteger, sa.ForeignKey("places.id"), primary_key=True),
-        sa.Column("cluster", sa.SmallInteger, primary_key=True, autoincrement=False),
+        sa.Column("key", sa.BigInteger, primary_key=True, autoincrement=False),
+        sa.Column("place_id", sa.BigInteger, sa.ForeignKey("places.id"), nullable=False),
+        sa.Column("cluster", sa.SmallInteger, nullable=False),
         sa.Column("count", sa.Integer, nullable=False),
         sa.Column("dim", sa.Integer, nullable=False),
-        sa.Column("xy", sa.LargeBinary, nullable=False),
-        sa.Column("descriptors", sa.LargeBinary, nullable=False),
-        sa.Column("scores", sa.LargeBinary, nullable=False),
+        sa.Column("xy", sa.LargeBinary, nullable=False, info=UNCOMPRESSED),
+        sa.Column("descriptors", sa.LargeBinary, nullable=False, info=UNCOMPRESSED),
+        sa.Column("scores", sa.LargeBinary, nullable=False, info=UNCOMPRESSED),
     )
 
 

@@ -40,6 +40,7 @@ class MapStore:
         self._settings = settings
         self._readonly = readonly
         self._engine = eng.make_engine(url, readonly)
+        self._held: Connection | None = None
 
     # ------------------------------------------------------------------------------ lifecycle
     @classmethod
@@ -113,7 +114,25 @@ class MapStore:
         return self._readonly
 
     @contextmanager
+    def hold(self) -> Iterator[MapStore]:
+        """Reads inside this block share one open connection: no re-open per read (~15-30 ms on DuckDB),
+        at the price of holding the DuckDB file (other processes wait) until the block ends."""
+        if self._held is not None:
+            yield self
+            return
+        with eng.connect(self._engine, self._name, self._readonly) as conn:
+            self._held = conn
+            try:
+                yield self
+            finally:
+                self._held = None
+
+    @contextmanager
     def _read(self) -> Iterator[Connection]:
+        if self._held is not None:
+            with self._held.begin():
+                yield self._held
+            return
         with eng.connect(self._engine, self._name, self._readonly) as conn, conn.begin():
             yield conn
 
@@ -192,7 +211,7 @@ class MapStore:
         order within a cluster; descriptors and scores went through float16.
         """
         with self._read() as conn:
-            return keypoints_of(conn, place_ids, kept)
+            return keypoints_of(conn, self._settings.num_clusters, place_ids, kept)
 
     def keypoint_counts(self) -> tuple[np.ndarray, np.ndarray]:
         """(place_ids (N,), keypoints per cluster (N, K)), without reading any keypoint."""

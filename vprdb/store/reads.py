@@ -10,9 +10,9 @@ from sqlalchemy.engine import Connection
 
 from ..errors import VprdbError
 from ..models.base import LocalFeatures
-from .blobs import from_blob, stack_blobs
+from .blobs import stack_blobs
 from .records import UtilityRows
-from .schema import keypoints, place_clusters, places
+from .schema import KEY_STRIDE, keypoints, place_clusters, places
 
 
 def utility_rows(conn: Connection, num_clusters: int, after_id: int = 0) -> UtilityRows:
@@ -52,7 +52,7 @@ def _columns(rows: Sequence[Sequence], width: int) -> list[tuple]:
 
 
 def keypoints_of(
-    conn: Connection, place_ids: Sequence[int], kept: Mapping[int, np.ndarray] | None
+    conn: Connection, num_clusters: int, place_ids: Sequence[int], kept: Mapping[int, np.ndarray] | None
 ) -> dict[int, tuple[LocalFeatures, np.ndarray]]:
     """Keypoints of the places, only of their kept clusters, in one query; grouped by cluster."""
     ids = [int(i) for i in place_ids]
@@ -60,13 +60,12 @@ def keypoints_of(
         return {}
     cols = (keypoints.c.place_id, keypoints.c.cluster, keypoints.c.count, keypoints.c.dim,
             keypoints.c.xy, keypoints.c.descriptors, keypoints.c.scores)
-    if kept is None:
-        where = keypoints.c.place_id.in_(ids)
-    else:
-        pairs = [(i, int(c)) for i in ids for c in np.flatnonzero(np.asarray(kept[i], bool))]
-        where = sa.tuple_(keypoints.c.place_id, keypoints.c.cluster).in_(pairs) if pairs else sa.false()
-    stmt = sa.select(*cols).where(where).order_by(keypoints.c.place_id, keypoints.c.cluster)
-    rows = conn.execute(stmt).all()
+    every = np.arange(num_clusters)
+    keys = [i * KEY_STRIDE + int(c) for i in ids
+            for c in (every if kept is None else np.flatnonzero(np.asarray(kept[i], bool)))]
+    rows = []
+    if keys:
+        rows = conn.execute(sa.select(*cols).where(keypoints.c.key.in_(keys)).order_by(keypoints.c.key)).all()
     grouped: dict[int, list] = {i: [] for i in ids}
     for row in rows:
         grouped[int(row[0])].append(row)
@@ -80,8 +79,8 @@ def _features(rows: list, dim: int) -> tuple[LocalFeatures, np.ndarray]:
     if not rows:
         none = np.zeros(0, np.float32)
         return LocalFeatures(none.reshape(0, 2), none.reshape(0, dim), none), np.zeros(0, np.int16)
-    xy = np.concatenate([from_blob(r[4], "f4", (r[2], 2)) for r in rows])
-    desc = np.concatenate([from_blob(r[5], "f2", (r[2], r[3])) for r in rows]).astype(np.float32)
-    scores = np.concatenate([from_blob(r[6], "f2") for r in rows]).astype(np.float32)
-    clusters = np.concatenate([np.full(r[2], r[1], np.int16) for r in rows])
+    xy = stack_blobs([r[4] for r in rows], "f4", (-1, 2))
+    desc = stack_blobs([r[5] for r in rows], "f2", (-1, dim)).astype(np.float32)
+    scores = stack_blobs([r[6] for r in rows], "f2", (-1,)).astype(np.float32)
+    clusters = np.repeat(np.array([r[1] for r in rows], np.int16), [r[2] for r in rows])
     return LocalFeatures(xy, desc, scores), clusters

@@ -1,8 +1,12 @@
 """The map's tables (SQLAlchemy Core), shared by every backend.
 
 Arrays are stored as raw little-endian numpy bytes (see `blobs.py`); ids come from sequences because
-DuckDB has no SERIAL. The Alembic migrations in `migrations/versions/` create exactly these tables
-(a test compares them), so this module is what queries are written against, never what builds a map.
+DuckDB has no SERIAL. Blobs that are read a few rows at a time carry `UNCOMPRESSED`: DuckDB would
+otherwise pick ZSTD for them, and reading one row of a ZSTD segment decompresses the whole segment
+(100+ ms for one keypoint row of a 200-place map, against 0.5 ms uncompressed).
+
+The Alembic migrations in `migrations/versions/` create exactly these tables (a test compares them);
+this module is what queries are written against, never what builds a map.
 """
 
 from __future__ import annotations
@@ -10,8 +14,20 @@ from __future__ import annotations
 from datetime import UTC, datetime
 
 import sqlalchemy as sa
+from sqlalchemy.ext.compiler import compiles
+from sqlalchemy.schema import CreateColumn
 
 metadata = sa.MetaData()
+
+UNCOMPRESSED = {"duckdb_compression": "uncompressed"}  # Column(info=...) for blobs read row by row
+KEY_STRIDE = 256  # keypoints.key = place_id * KEY_STRIDE + cluster (K <= 128)
+
+
+@compiles(CreateColumn, "duckdb")
+def _duckdb_column(element: CreateColumn, compiler, **kw) -> str:
+    text = compiler.visit_create_column(element, **kw)
+    method = element.element.info.get("duckdb_compression")
+    return f"{text} USING COMPRESSION {method}" if text and method else text
 
 traverse_id_seq = sa.Sequence("traverse_id_seq", metadata=metadata)
 place_id_seq = sa.Sequence("place_id_seq", metadata=metadata)
@@ -48,7 +64,7 @@ places = sa.Table(
     sa.Column("id", sa.BigInteger, place_id_seq, primary_key=True, server_default=place_id_seq.next_value()),
     sa.Column("traverse_id", sa.BigInteger, sa.ForeignKey("traverses.id"), nullable=False),
     sa.Column("seq_index", sa.BigInteger, nullable=False),
-    sa.Column("image", sa.LargeBinary, nullable=False),  # JPEG at working resolution
+    sa.Column("image", sa.LargeBinary, nullable=False, info=UNCOMPRESSED),  # JPEG at working resolution
     sa.Column("original_path", sa.Text, nullable=False),
     sa.Column("sha256", sa.String(64), nullable=False),
     sa.Column("x", sa.Double),
@@ -76,17 +92,20 @@ place_clusters = sa.Table(
     sa.Column("num_keypoints", sa.Integer, nullable=False),
 )
 
-# Only clusters that own keypoints get a row; a query reads the rows of the clusters it keeps.
+# Only clusters that own keypoints get a row; a query reads the rows of the clusters it keeps, by
+# `key`: a single-column key, because DuckDB answers `key IN (...)` from its index but scans the whole
+# table (blobs included) for a composite `(place_id, cluster) IN (...)`.
 keypoints = sa.Table(
     "keypoints",
     metadata,
-    sa.Column("place_id", sa.BigInteger, sa.ForeignKey("places.id"), primary_key=True),
-    sa.Column("cluster", sa.SmallInteger, primary_key=True, autoincrement=False),
+    sa.Column("key", sa.BigInteger, primary_key=True, autoincrement=False),  # place_id * KEY_STRIDE + cluster
+    sa.Column("place_id", sa.BigInteger, sa.ForeignKey("places.id"), nullable=False),
+    sa.Column("cluster", sa.SmallInteger, nullable=False),
     sa.Column("count", sa.Integer, nullable=False),
     sa.Column("dim", sa.Integer, nullable=False),
-    sa.Column("xy", sa.LargeBinary, nullable=False),  # (n, 2) float32 pixels
-    sa.Column("descriptors", sa.LargeBinary, nullable=False),  # (n, dim) float16
-    sa.Column("scores", sa.LargeBinary, nullable=False),  # (n,) float16
+    sa.Column("xy", sa.LargeBinary, nullable=False, info=UNCOMPRESSED),  # (n, 2) float32 pixels
+    sa.Column("descriptors", sa.LargeBinary, nullable=False, info=UNCOMPRESSED),  # (n, dim) float16
+    sa.Column("scores", sa.LargeBinary, nullable=False, info=UNCOMPRESSED),  # (n,) float16
 )
 
 MAP_TABLES: tuple[str, ...] = tuple(metadata.tables)
