@@ -1,0 +1,544 @@
+"""The web view (viser): why a place matched and what the map keeps, in the browser.
+
+- Place browser: a traverse and a place, the stored image with one overlay (ES mask, PS ranking,
+  kept/discarded keypoints, cluster map) under a selection mode.
+- Map: ES utility per cluster as a bar chart (two bins), every traverse's trajectory in the 3D scene,
+  coloured by the fraction of keypoints kept, the selected place marked.
+- Query: the latest query (pushed by `show_query`, or uploaded in the page and answered here), its top-C
+  candidates, the best match with its inlier lines, and the candidate's kept keypoints.
+
+The server binds 127.0.0.1 unless told otherwise and only ever sends images decoded from the map or
+uploaded by the page; it never reads a file named by a client. It reads one snapshot of the map's
+utility when it starts: places ingested later appear after a restart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import atexit
+import dataclasses
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager, redirect_stdout
+from pathlib import Path
+
+import cv2
+import numpy as np
+import viser
+
+from . import overlays, utility
+from .config import QuerySettings
+from .errors import BadFrameError, VprdbError
+from .images import decode_image, decode_jpeg, to_working
+from .models.base import LocalFeatures
+from .pipeline import Localizer, QueryResult, UtilityView, prepare_frame
+from .sources import Frame
+from .store import MapStore
+
+OVERLAYS = ("image", "es", "ps", "keypoints", "clusters")
+VIEW_MODES = ("vanilla", "es", "ps", "es+ps")
+SELECTED_COLOUR = (255, 40, 40)
+QUERY_COLOUR = (255, 150, 0)
+SCENE_EXTENT = 10.0  # the trajectories are scaled to fit this many scene units
+
+
+# ------------------------------------------------------------------------------------------ rendering
+
+
+class PlaceRenderer:
+    """The overlays of a map's places, from one snapshot of its utility (`UtilityView`)."""
+
+    def __init__(self, store: MapStore, view: UtilityView | None = None) -> None:
+        self.store = store
+        self.view = UtilityView.from_store(store) if view is None else view
+
+    def image(self, place_id: int) -> np.ndarray:
+        return decode_jpeg(self.store.place_image(place_id))
+
+    def _row(self, place_id: int) -> int:
+        if place_id not in self.view.row:
+            raise VprdbError(f"{self.store.target}: no place with id {place_id}")
+        return self.view.row[place_id]
+
+    def kept_clusters(self, place_id: int, mode: str = "es+ps", top_x: int | None = None,
+                      clusters: tuple[int, ...] = ()) -> np.ndarray:
+        """(K,) bool: the clusters whose keypoints the place keeps under a selection mode."""
+        i = self._row(place_id)
+        return utility.select_clusters(mode, self.view.ranking(i), self.view.presence[i], self.view.es_high,
+                                       top_x=top_x, clusters=clusters)
+
+    def keypoints(self, place_id: int) -> tuple[LocalFeatures, np.ndarray]:
+        """All the place's keypoints and their clusters."""
+        return self.store.keypoints([place_id])[place_id]
+
+    def render(self, place_id: int, overlay: str, mode: str = "es+ps", top_x: int | None = None,
+               kept: np.ndarray | None = None) -> np.ndarray:
+        """The place's image with one overlay; `kept` (K,) overrides the clusters `mode` keeps."""
+        if overlay not in OVERLAYS:
+            raise VprdbError(f"unknown overlay {overlay!r}; choose one of {', '.join(OVERLAYS)}")
+        image = self.image(place_id)
+        i = self._row(place_id)
+        if overlay == "image":
+            return image
+        if overlay == "keypoints":
+            kept = self.kept_clusters(place_id, mode, top_x) if kept is None else np.asarray(kept, bool)
+            features, clusters = self.keypoints(place_id)
+            return overlays.draw_keypoints(image, features.keypoints, utility.keypoint_mask(kept, clusters))
+        assignment = self.store.place_assignment(place_id)
+        if overlay == "es":
+            return overlays.es_mask(image, assignment, self.view.es_high)
+        if overlay == "ps":
+            return overlays.ps_map(image, assignment, self.view.ranking(i))
+        return overlays.cluster_map(image, assignment, self.store.settings.num_clusters)
+
+
+def render_place(store: MapStore, place_id: int, overlay: str, mode: str = "es+ps",
+                 top_x: int | None = None) -> np.ndarray:
+    """One place's image with an overlay (es, ps, keypoints, clusters, image), RGB uint8: `vprdb render`."""
+    return PlaceRenderer(store).render(place_id, overlay, mode, top_x)
+
+
+def write_png(path: str | Path, image: np.ndarray) -> Path:
+    """Write an RGB image as PNG (whatever the file's suffix says)."""
+    path = Path(path)
+    ok, buffer = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise VprdbError(f"{path}: cannot encode a {image.shape} image as PNG")
+    try:
+        path.write_bytes(buffer.tobytes())
+    except OSError as e:
+        raise VprdbError(f"{path}: cannot write the PNG ({e.strerror})") from None
+    return path
+
+
+def kept_fractions(counts: np.ndarray, kept: np.ndarray) -> np.ndarray:
+    """(N,) fraction of each place's keypoints that lie in its kept clusters (1 for a place without any)."""
+    total = counts.sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(total > 0, (counts * kept).sum(1) / np.maximum(total, 1), 1.0)
+
+
+def trajectory_points(view: UtilityView, position_kind: str) -> np.ndarray:
+    """(N, 3) scene points of every place, scaled to fit `SCENE_EXTENT` and centred on the origin.
+
+    Metric maps use the positions; frame maps (and places without a position) put the frame index on x
+    and give each traverse its own lane on y, so traverses of one route do not hide each other.
+    """
+    n = len(view.place_ids)
+    if n == 0:
+        return np.zeros((0, 3), np.float32)
+    lanes = np.unique(view.traverse_ids, return_inverse=True)[1].astype(np.float64)
+    xy = np.asarray(view.positions, np.float64).copy()
+    fallback = np.stack([view.seq_index.astype(np.float64), np.zeros(n)], 1)
+    missing = ~np.isfinite(xy).all(1)
+    xy[missing] = fallback[missing]
+    if position_kind == "frames" or missing.all():
+        lane_width = max(1.0, 0.08 * float(np.ptp(xy[:, 0])))
+        xy[:, 1] = lanes * lane_width
+    lo, hi = xy.min(0), xy.max(0)
+    scale = SCENE_EXTENT / max(float((hi - lo).max()), 1e-9)
+    return np.concatenate([(xy - (lo + hi) / 2) * scale, np.zeros((n, 1))], 1).astype(np.float32)
+
+
+def _md(text: str) -> str:
+    """Text shown verbatim in viser's markdown (file names may hold markdown or HTML characters)."""
+    return "".join("\\" + c if c in "\\`*_{}[]()<>#+-.!|~" else c for c in str(text))
+
+
+def _ascii(text: str) -> str:
+    """OpenCV draws ASCII only."""
+    return str(text).encode("ascii", "replace").decode("ascii")
+
+
+# --------------------------------------------------------------------------------------------- viewer
+
+
+class MapViewer:
+    """A viser server showing one map opened read-only; `show_query` pushes a query result to every page."""
+
+    def __init__(self, store: MapStore, host: str = "127.0.0.1", port: int = 8080,
+                 query: QuerySettings = QuerySettings(), owns_store: bool = False) -> None:
+        self.store = store
+        self.query = query
+        self._owns_store = owns_store
+        self._lock = threading.RLock()
+        self._quiet = False
+        self._localizer: Localizer | None = None
+        self.renderer = PlaceRenderer(store)
+        self.view = self.renderer.view
+        counts_ids, self.counts = store.keypoint_counts()
+        if not np.array_equal(counts_ids, self.view.place_ids):
+            raise VprdbError(f"{store.target}: keypoint counts and utility rows disagree on the places")
+        self.traverse_names = {t.id: t.name for t in store.traverses()}
+        self.places: dict[str, list[int]] = {}
+        for tid, name in self.traverse_names.items():
+            rows = np.flatnonzero(self.view.traverse_ids == tid)
+            if rows.size:
+                rows = rows[np.argsort(self.view.seq_index[rows], kind="stable")]
+                self.places[name] = [int(p) for p in self.view.place_ids[rows]]
+        self.current: int | None = None
+        self.last_query: QueryResult | None = None
+
+        with redirect_stdout(sys.stderr):  # viser prints its address; stdout carries JSON lines
+            self.server = viser.ViserServer(host=host, port=port, label="vprdb", verbose=False)
+        self._stopped = False
+        atexit.unregister(self.server.stop)  # our stop keeps viser's farewell off stdout
+        atexit.register(self.stop)
+        self.server.gui.configure_theme(control_width="large", show_share_button=False)
+        self.server.gui.set_panel_label(f"vprdb · {Path(store.target).name}")
+        self.server.gui.main_panel.dock_right()
+        self.server.gui.main_panel.set_width(440)
+        self._build_place_gui()
+        self._build_map_gui()
+        self._build_query_gui()
+        self._build_scene()
+        first = next(iter(self.places.values()), None)
+        if first:
+            self.select_place(first[0])
+
+    # -- lifecycle ----------------------------------------------------------------------------------
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.server.get_host()}:{self.server.get_port()}"
+
+    def stop(self) -> None:
+        """Stop the server (idempotent; also run at exit). viser prints "Server stopped" from its event
+        loop thread as it ends, so the thread is awaited while stdout points at stderr."""
+        if self._stopped:
+            return
+        self._stopped = True
+        atexit.unregister(self.stop)
+        with redirect_stdout(sys.stderr):
+            self.server.stop()
+            loop_thread = getattr(getattr(self.server, "_websock_server", None), "_server_thread", None)
+            if loop_thread is not None:
+                loop_thread.join(timeout=10.0)
+        if self._localizer is not None:
+            self._localizer.close()
+        if self._owns_store:
+            self.store.close()
+
+    # -- GUI ----------------------------------------------------------------------------------------
+
+    def _build_place_gui(self) -> None:
+        gui = self.server.gui
+        with gui.add_folder("Place browser"):
+            if not self.places:
+                self.place_info = gui.add_markdown("The map has no places yet: ingest a traverse first.")
+                return
+            names = list(self.places)
+            self.traverse = gui.add_dropdown("Traverse", names, initial_value=names[0])
+            self.place = gui.add_slider("Place", min=0, max=len(self.places[names[0]]) - 1, step=1,
+                                        initial_value=0)
+            self.overlay = gui.add_dropdown("Overlay", OVERLAYS, initial_value="es")
+            self.mode = gui.add_dropdown("Selection mode", VIEW_MODES, initial_value="es+ps")
+            self.place_info = gui.add_markdown("")
+            self.place_image = gui.add_image(np.zeros((48, 64, 3), np.uint8), label="Place image",
+                                             format="jpeg", jpeg_quality=85)
+        self.traverse.on_update(lambda _: self._on_traverse())
+        self.place.on_update(lambda _: self._on_place())
+        self.overlay.on_update(lambda _: self._refresh_place())
+        self.mode.on_update(lambda _: self._on_mode())
+
+    def _build_map_gui(self) -> None:
+        gui = self.server.gui
+        es, high = self.view.es, self.view.es_high
+        with gui.add_folder("Map"):
+            self.es_chart = gui.add_image(overlays.es_chart(es, high), label="ES utility per cluster",
+                                          format="png")
+            low = ", ".join(str(k) for k in np.flatnonzero(~high)) or "none"
+            ratio = f"{es.max() / es.min():.3f}" if es.size and es.min() > 0 else "n/a"
+            traverses = ", ".join(f"{_md(n)} ({len(p)})" for n, p in self.places.items()) or "none"
+            gui.add_markdown(f"**{len(self.view.place_ids)} places** · traverses: {traverses}  \n"
+                             f"low-ES (dustbin) clusters: {low} · ES max/min {ratio}")
+            self.trajectory_info = gui.add_markdown("")
+
+    def _build_query_gui(self) -> None:
+        gui = self.server.gui
+        panel = gui.add_panel()
+        with panel.add_tab("Query"):
+            self.upload = gui.add_upload_button("Upload a query image", mime_type="image/*")
+            self.query_status = gui.add_markdown(
+                "No query yet: run `vprdb query MAP FRAMES --view`, or upload an image.")
+            self.query_image = gui.add_image(np.zeros((48, 64, 3), np.uint8), label="Query image",
+                                             format="jpeg", visible=False)
+            self.candidates = gui.add_markdown("")
+            self.match_image = gui.add_image(np.zeros((48, 64, 3), np.uint8), label="Best match (inliers)",
+                                             format="jpeg", visible=False)
+            self.kept_image = gui.add_image(np.zeros((48, 64, 3), np.uint8),
+                                            label="Candidate kept keypoints", format="jpeg", visible=False)
+        panel.dock_left()
+        panel.set_width(460)
+        self.upload.on_upload(lambda event: self.query_upload(event.target.value.name,
+                                                              event.target.value.content))
+
+    def _build_scene(self) -> None:
+        scene = self.server.scene
+        self.points = trajectory_points(self.view, self.store.settings.position_kind)
+        longest = max((len(p) for p in self.places.values()), default=1)
+        self.point_size = float(np.clip(0.6 * SCENE_EXTENT / longest, 0.03, 0.3))
+        scene.set_up_direction("+z")
+        scene.add_grid("/grid", SCENE_EXTENT * 1.2, SCENE_EXTENT * 1.2, cell_size=SCENE_EXTENT / 10)
+        self.clouds: dict[str, viser.PointCloudHandle] = {}
+        for name, ids in self.places.items():
+            rows = [self.view.row[p] for p in ids]
+            self.clouds[name] = scene.add_point_cloud(
+                f"/traverses/{name}", self.points[rows], np.zeros((len(rows), 3), np.uint8),
+                point_size=self.point_size, point_shape="circle", point_shading="flat")
+            start = self.points[rows[0]] + np.array([0.0, -3 * self.point_size, 0.0], np.float32)
+            scene.add_label(f"/labels/{name}", name, position=tuple(float(v) for v in start))
+        self.selected = scene.add_icosphere("/selected", radius=self.point_size, color=SELECTED_COLOUR,
+                                            visible=False)
+        self.query_marker = scene.add_icosphere("/query_best", radius=self.point_size,
+                                                color=QUERY_COLOUR, visible=False)
+        self.server.initial_camera.position = (0.0, -0.8 * SCENE_EXTENT, 0.8 * SCENE_EXTENT)
+        self.server.initial_camera.look_at = (0.0, 0.0, 0.0)
+        self._colour_trajectories()
+
+    # -- place browser ------------------------------------------------------------------------------
+
+    def _on_traverse(self) -> None:
+        if self._quiet:
+            return
+        ids = self.places[self.traverse.value]
+        with self._silenced():
+            self.place.max = len(ids) - 1
+            self.place.value = min(int(self.place.value), len(ids) - 1)
+        self.current = ids[int(self.place.value)]
+        self._refresh_place()
+
+    def _on_place(self) -> None:
+        if self._quiet:
+            return
+        self.current = self.places[self.traverse.value][int(self.place.value)]
+        self._refresh_place()
+
+    def _on_mode(self) -> None:
+        self._colour_trajectories()
+        self._refresh_place()
+
+    @contextmanager
+    def _silenced(self) -> Iterator[None]:
+        """Set widgets from code without their callbacks redrawing the place once per widget."""
+        self._quiet = True
+        try:
+            yield
+        finally:
+            self._quiet = False
+
+    def select_place(self, place_id: int) -> None:
+        """Show a place in the browser (as choosing its traverse and index in the page does)."""
+        info = self.store.place(place_id)
+        ids = self.places[info.traverse]
+        with self._silenced():
+            self.traverse.value = info.traverse
+            self.place.max = len(ids) - 1
+            self.place.value = ids.index(place_id)
+        self.current = place_id
+        self._refresh_place()
+
+    def _refresh_place(self) -> None:
+        if self.current is None:
+            return
+        with self._lock:
+            pid, mode, overlay = self.current, self.mode.value, self.overlay.value
+            i = self.view.row[pid]
+            info = self.store.place(pid)
+            kept = self.renderer.kept_clusters(pid, mode)
+            total = int(self.counts[i].sum())
+            kept_n = int((self.counts[i] * kept).sum())
+            self.place_image.image = self.renderer.render(pid, overlay, mode)
+            where = "" if info.x is None else f" · x {info.x:.1f}, y {info.y:.1f}"
+            share = f" ({100 * kept_n / total:.0f}%)" if total else ""
+            self.place_info.content = (
+                f"**Place {pid}** · traverse {_md(info.traverse)} · frame {info.seq_index}{where}  \n"
+                f"{kept_n} of {total} keypoints kept under {_md(mode)}{share} · "
+                f"clusters kept: {' '.join(str(k) for k in np.flatnonzero(kept)) or 'none'}  \n"
+                f"overlay: {_md(overlay)} · {_md(_OVERLAY_HELP[overlay])}")
+            self.selected.position = tuple(float(v) for v in self.points[i])
+            self.selected.visible = True
+
+    def _colour_trajectories(self) -> None:
+        mode = self.mode.value if self.places else "es+ps"
+        fractions = kept_fractions(self.counts, self.view.kept_masks(mode))
+        for name, ids in self.places.items():
+            rows = [self.view.row[p] for p in ids]
+            self.clouds[name].colors = overlays.colour_scale(fractions[rows], cv2.COLORMAP_VIRIDIS)
+        span = f"{100 * fractions.min():.0f}-{100 * fractions.max():.0f}%" if fractions.size else "n/a"
+        self.trajectory_info.content = (
+            f"3D scene: each traverse's places, coloured by the fraction of keypoints kept under "
+            f"{_md(mode)} (purple 0%, yellow 100%; this map {span}); red marks the selected place, "
+            "orange the last query's best match.")
+
+    # -- query --------------------------------------------------------------------------------------
+
+    def show_query(self, frame_name: str, image: np.ndarray, result: QueryResult,
+                   kept: np.ndarray | None = None) -> None:
+        """Show a query result: the image, the top-C candidates, the best match and its kept keypoints.
+
+        kept: the (N, K) kept-cluster masks the query was matched with (a `Localizer`'s `.kept`); None
+        means this viewer's query settings. The match lines need `result.features` and `result.matches`
+        (`localize(..., keep_matches=True)`).
+        """
+        with self._lock:
+            self.last_query = result
+            self.query_image.image = image
+            self.query_image.visible = True
+            total = result.timings_ms.get("total", 0.0)
+            if not result.candidates:
+                self.query_status.content = f"**Query** {_md(frame_name)}: no candidates ({total:.0f} ms)"
+                return
+            best = result.best
+            row = self.view.row[best.place_id]
+            kept_row = self._kept_for_query(kept)[row]
+            info = self.store.place(best.place_id)
+            self.query_status.content = (
+                f"**Query** {_md(frame_name)} → **place {best.place_id}** ({_md(info.traverse)} "
+                f"frame {info.seq_index}) · score {best.score:.4f} · {best.inliers} inliers · "
+                f"{result.query_keypoints} query keypoints · {total:.0f} ms")
+            self.candidates.content = self._candidate_table(result)
+            self.match_image.image = self._match_image(frame_name, image, result, kept_row)
+            self.match_image.visible = True
+            self.kept_image.image = self.renderer.render(best.place_id, "keypoints", kept=kept_row)
+            self.kept_image.visible = True
+            self.query_marker.position = tuple(float(v) for v in self.points[row])
+            self.query_marker.visible = True
+
+    def _kept_for_query(self, kept: np.ndarray | None) -> np.ndarray:
+        if kept is not None:
+            return np.asarray(kept, bool)
+        q = self.query
+        return self.view.kept_masks(q.mode, q.top_x, q.clusters)
+
+    def _candidate_table(self, result: QueryResult) -> str:
+        lines = ["| rank | place | traverse | frame | score | inliers | kept kpts | global dist |",
+                 "|---:|---:|---|---:|---:|---:|---:|---:|"]
+        for rank, c in enumerate(result.candidates, 1):
+            i = self.view.row[c.place_id]
+            name = self.traverse_names.get(int(self.view.traverse_ids[i]), "?")
+            lines.append(f"| {rank} | {c.place_id} | {_md(name)} | {int(self.view.seq_index[i])} | "
+                         f"{c.score:.4f} | {c.inliers} | {c.kept_keypoints} | {c.global_distance:.3f} |")
+        return f"**Top {len(result.candidates)} candidates** (best first)\n\n" + "\n".join(lines)
+
+    def _match_image(self, frame_name: str, image: np.ndarray, result: QueryResult, kept_row: np.ndarray
+                     ) -> np.ndarray:
+        best = result.best
+        reference = self.renderer.image(best.place_id)
+        match = (result.matches or {}).get(best.place_id)
+        if match is None or result.features is None:
+            pair, note = overlays.side_by_side(image, reference), "matches not kept"
+        else:
+            ref = self.store.keypoints([best.place_id], {best.place_id: kept_row})[best.place_id][0]
+            pair = overlays.match_lines(image, reference, result.features.keypoints, ref.keypoints,
+                                        match.matches, match.inliers)
+            note = f"{match.num_inliers} inliers"
+        return overlays.caption(pair, _ascii(f"query {frame_name}  |  place {best.place_id}: {note}"))
+
+    def query_upload(self, name: str, data: bytes) -> QueryResult | None:
+        """Answer an uploaded image against the map (the Localizer is built on the first upload)."""
+        settings = self.store.settings
+        try:
+            image = to_working(decode_image(data, name), (settings.width, settings.height))
+        except BadFrameError as exc:
+            self.query_status.content = f"Cannot use the upload: {_md(exc)}"
+            return None
+        try:
+            with self._lock:
+                if self._localizer is None:
+                    self.query_status.content = f"Loading the models to answer {_md(name)}…"
+                    self._localizer = Localizer(self.store, self.query)
+                localizer = self._localizer
+            result = localizer.localize(image, keep_matches=True)
+        except VprdbError as exc:
+            self.query_status.content = f"Cannot answer the upload: {_md(exc)}"
+            return None
+        self.show_query(name, image, result, kept=localizer.kept)
+        return result
+
+
+_OVERLAY_HELP = {
+    "image": "the stored image",
+    "es": "low-ES (dustbin) clusters red, kept clusters grey",
+    "ps": "PS ranking: blue most useful cluster, red least",
+    "keypoints": "green kept keypoints, red discarded",
+    "clusters": "one colour per cluster of the assignment map",
+}
+
+
+class LiveView:
+    """The live view of `vprdb query --view`: a `MapViewer` inside the query process, fed every result.
+
+    The query process already holds the map open read-only, so the view reads the same map with no
+    second channel to a separate server; it lives as long as the query runs (`--follow` keeps it up).
+    If the port is taken (say by a `vprdb serve`), viser takes the next free one: see `url`.
+    """
+
+    def __init__(self, store: MapStore, port: int = 8080, host: str = "127.0.0.1") -> None:
+        self.viewer = MapViewer(store, host=host, port=port)
+
+    @property
+    def url(self) -> str:
+        return self.viewer.url
+
+    def show_query(self, frame: Frame, result: QueryResult, localizer: Localizer) -> None:
+        image, _ = prepare_frame(frame, localizer.settings)
+        if result.matches is None:
+            result = best_match(localizer, image, result)
+        self.viewer.show_query(frame.name, image, result, kept=localizer.kept)
+
+    def close(self) -> None:
+        self.viewer.stop()
+
+
+def best_match(localizer: Localizer, image: np.ndarray, result: QueryResult) -> QueryResult:
+    """The result with the best candidate's matches, for a result localized without keep_matches."""
+    if not result.candidates:
+        return result
+    pid = result.best.place_id
+    features = localizer.extractor.extract(image)
+    kept = {pid: localizer.kept[localizer.view.row[pid]]}
+    reference = localizer.store.keypoints([pid], kept)[pid][0]
+    match = localizer.matcher.match(features, reference, localizer.size)
+    return dataclasses.replace(result, features=features, matches={pid: match})
+
+
+def serve(target: str, host: str = "127.0.0.1", port: int = 8080, block: bool = True) -> MapViewer:
+    """`vprdb serve`: open the map read-only and serve the view; blocks until Ctrl-C unless told not to."""
+    store = MapStore.open(target, readonly=True)
+    try:
+        viewer = MapViewer(store, host=host, port=port, owns_store=True)
+    except BaseException:
+        store.close()
+        raise
+    if block:
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            viewer.stop()
+    return viewer
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m vprdb.viewer", description="Serve a map's web view.")
+    parser.add_argument("map")
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=8080)
+    args = parser.parse_args(argv)
+    try:
+        viewer = serve(args.map, args.host, args.port, block=False)
+    except VprdbError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    print(viewer.url, flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        viewer.stop()
+
+
+if __name__ == "__main__":
+    main()
