@@ -19,7 +19,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from .config import SELECTION_MODES, QuerySettings, map_settings
+from .config import SELECTION_MODES, QuerySettings, SequenceSettings, map_settings
 from .errors import VprdbError
 
 app = typer.Typer(
@@ -313,9 +313,17 @@ def query(
         bool, typer.Option(help="Push each result to a live web view (see `vprdb serve`).")
     ] = False,
     view_port: Annotated[int, typer.Option(help="Port of the live view.")] = 8080,
+    sequence: Annotated[
+        bool, typer.Option(help="Also filter over the trajectory (a causal Bayes filter over places).")
+    ] = False,
+    reset_every: Annotated[int, typer.Option(help="With --sequence: restart the filter every N frames.")] = 0,
 ) -> None:
-    """Localize a stream of frames: one JSON line per frame on stdout (a bad frame gives an error line)."""
-    from .pipeline import Localizer, localize_frames
+    """Localize a stream of frames: one JSON line per frame on stdout (a bad frame gives an error line).
+
+    With --sequence each line gains "sequence": the filtered place, its belief mass, and whether the
+    filter trusts the sequence or the single-frame answer ("answer" is the one to use).
+    """
+    from .pipeline import Localizer, TrajectoryTracker, localize_frames
     from .reports import result_json
     from .sources import open_source
     from .store import MapStore
@@ -333,6 +341,7 @@ def query(
         store = MapStore.open(map, readonly=True)
         localizer = Localizer(store, settings)
         live = _live_view(store, view_port) if view else None
+        tracker = TrajectoryTracker(localizer, reset_every=reset_every) if sequence else None
         frames = open_source(source, every=every, follow=follow, stop=stop)
         previous = signal.getsignal(signal.SIGINT)
         if follow:
@@ -343,7 +352,10 @@ def query(
                 if error:
                     _emit({"frame": frame.name, "error": error})
                     continue
-                _emit(result_json(localizer, frame, result, top))
+                line = result_json(localizer, frame, result, top)
+                if tracker is not None:
+                    line["sequence"] = tracker.step(result)
+                _emit(line)
                 if live is not None:
                     live.show_query(frame, result, localizer)
                 done += 1
@@ -404,6 +416,10 @@ def eval_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="Print the table as JSON on stdout.")] = False,
     csv_out: Annotated[Path | None, typer.Option("--csv", help="Write the table as CSV.")] = None,
     every: Annotated[int, typer.Option(help="Keep every N-th query frame.")] = 1,
+    reverse: Annotated[bool, typer.Option(help="Feed the query stream in reverse order.")] = False,
+    sequence: Annotated[
+        bool, typer.Option(help="Add sequence-filtered rows (vanilla, es, ps, es+ps) to the table.")
+    ] = False,
 ) -> None:
     """The paper's Table I on your data: Recall@1/5/10/20, storage and time per mode and matcher."""
     from .evaluate import evaluate, load_ground_truth, plot_sweep, write_csv
@@ -429,6 +445,8 @@ def eval_cmd(
                 and (not s.extractors or store.settings.extractor in s.extractors)
             ]
         frames = list(open_source(query_source, every=every))
+        if reverse:
+            frames.reverse()
         with _progress() as bar:
             task = bar.add_task("eval", total=len(frames), rate="")
             report = evaluate(
@@ -442,6 +460,7 @@ def eval_cmd(
                 clusters=_parse_clusters(clusters),
                 reference_traverse=traverse,
                 sweep=bool(sweep_csv or sweep_png),
+                sequence=SequenceSettings() if sequence else None,
                 progress=lambda n: bar.update(task, completed=n, rate=""),
             )
         store.close()

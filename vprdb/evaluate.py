@@ -15,15 +15,17 @@ from pathlib import Path
 import numpy as np
 
 from . import utility
-from .config import QuerySettings
+from .config import QuerySettings, SequenceSettings
 from .errors import VprdbError
 from .models import LocalFeatures
-from .pipeline import Localizer, build_matcher, prepare_frame, rerank
+from .pipeline import Localizer, UtilityView, build_matcher, prepare_frame, rerank
+from .sequence import PlaceFilter
 from .sources import Frame
 from .store import MapStore
 
 RECALL_AT = (1, 5, 10, 20)
 MODES = ("vanilla", "clusters", "es", "ps", "es+ps")
+SEQUENCE_MODES = ("vanilla", "es", "ps", "es+ps")
 
 
 @dataclass(frozen=True)
@@ -109,7 +111,7 @@ class QueryTrace:
 class EvalReport:
     rows: list[EvalRow]
     sweep: list[EvalRow] = field(default_factory=list)
-    traces: dict[tuple[str, str], list[QueryTrace]] = field(default_factory=dict)
+    traces: dict[tuple[str, str, int | None], list[QueryTrace]] = field(default_factory=dict)
     queries: int = 0
     skipped: list[str] = field(default_factory=list)
     seconds: float = 0.0
@@ -186,6 +188,7 @@ def evaluate(
     clusters: tuple[int, ...] = (),
     reference_traverse: str | None = None,
     sweep: bool = False,
+    sequence: SequenceSettings | None = None,
     threads: int = 2,
     progress: Callable[[int], None] | None = None,
 ) -> EvalReport:
@@ -263,10 +266,43 @@ def evaluate(
             top_x=cfg.top_x,
         )
         (report.sweep if cfg.top_x is not None else report.rows).append(row)
-        if cfg.top_x is None:
-            report.traces[(cfg.matcher, cfg.mode)] = cfg.traces
+        report.traces[(cfg.matcher, cfg.mode, cfg.top_x)] = cfg.traces
+        if sequence is not None and cfg.mode in SEQUENCE_MODES:
+            seq_correct = [
+                judge.flags(gt.target(t.name), ids)
+                for t, ids in zip(cfg.traces, filter_traces(view, cfg.traces, sequence), strict=True)
+            ]
+            seq_row = EvalRow(
+                cfg.mode,
+                cfg.matcher,
+                recall_at(seq_correct),
+                row.storage,
+                row.time,
+                row.match_ms,
+                sequence=True,
+                top_x=cfg.top_x,
+            )
+            (report.sweep if cfg.top_x is not None else report.rows).append(seq_row)
     report.seconds = time.perf_counter() - start
     return report
+
+
+def filter_traces(
+    view: UtilityView, traces: Sequence[QueryTrace], settings: SequenceSettings
+) -> list[np.ndarray]:
+    """Run the causal place filter over a query stream's shortlists, in stream order.
+
+    Each frame's ranked answer: the filter's answer first, then the places of highest belief.
+    """
+    place_filter = PlaceFilter(view.traverse_ids, view.seq_index, settings)
+    out = []
+    for trace in traces:
+        rows = np.array([view.row[int(p)] for p in trace.place_ids], int)
+        step = place_filter.update(rows, trace.scores)
+        top = np.argsort(-place_filter.belief, kind="stable")[: max(RECALL_AT)]
+        ranked = [step.answer, *[int(i) for i in top if i != step.answer]][: max(RECALL_AT)]
+        out.append(view.place_ids[ranked])
+    return out
 
 
 def _kept(

@@ -33,7 +33,7 @@ Why these defaults (chosen from the method's definitions, before any evaluation)
   side, a wrong pair keeps ~10-20 chance RANSAC inliers (score ~0.004, spread ~0.002) and a right
   night-vs-day pair 40-150 (0.01-0.04). The temperature is the score step worth one e-fold of
   evidence; 0.01 (~40 inliers) makes a right night match worth ~10x a chance one and a right day match
-  decisive, where 0.05 (what `SequenceSettings` ships today) leaves every night score within e^1 of
+  decisive, where 0.05 would leave every night score within e^1 of
   noise, so the filter would lean on shortlist membership alone.
 - trust_mass = 0.3: the belief within +-k of its peak; uniform belief gives (2k + 1) / N (0.035 at
   N = 200), a settled track gives most of 1 - j. Below 0.3 the belief is split between hypotheses and
