@@ -187,6 +187,19 @@ def test_keypoints_of_kept_clusters_only(target):
     store.close()
 
 
+def test_reads_inside_hold_share_one_connection_and_still_see_new_writes(target):
+    store, ids, records = build_map(target, n=3)
+    with store.hold(), store.hold():
+        first = store.keypoints(ids[:2])
+        with store.writer() as w:  # a writer of the same process still gets in
+            w.add_places([make_record(np.random.default_rng(7), records[0].traverse_id, 9)])
+        assert store.place_count() == 4
+        again = store.keypoints(ids[:2])
+    for pid in ids[:2]:
+        np.testing.assert_array_equal(first[pid][0].descriptors, again[pid][0].descriptors)
+    store.close()
+
+
 def test_a_failing_writer_leaves_nothing_half_written(target):
     store, ids, records = build_map(target, n=3)
     before = store.utility_rows()

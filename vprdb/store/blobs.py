@@ -18,7 +18,8 @@ def from_blob(blob: bytes, dtype: str, shape: tuple[int, ...] = (-1,)) -> np.nda
 
 
 def stack_blobs(blobs: Sequence[bytes], dtype: str, shape: tuple[int, ...]) -> np.ndarray:
-    """Many equal-sized blobs as one array of `shape` (rows first), with a single copy."""
-    if not blobs:
-        return np.zeros(shape, dtype)
-    return from_blob(b"".join(blobs), dtype, shape)
+    """Many equal-sized blobs as one writable array of `shape` (rows first), with a single copy."""
+    if len(blobs) == 0:
+        return np.zeros(tuple(0 if s == -1 else s for s in shape), dtype)
+    joined = bytearray().join(blobs)  # writable, so no second copy is needed on little-endian machines
+    return np.frombuffer(joined, np.dtype(dtype).newbyteorder("<")).astype(dtype, copy=False).reshape(shape)

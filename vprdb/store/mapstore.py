@@ -24,7 +24,7 @@ from . import engine as eng
 from . import migrate
 from .blobs import from_blob, stack_blobs, to_blob
 from .index import GlobalIndex
-from .reads import keypoints_of, utility_rows
+from .reads import columns, keypoints_of, utility_rows
 from .records import PlaceInfo, TraverseInfo, UtilityRows
 from .schema import MAP_TABLES, keypoints, map_meta, place_clusters, places, traverses, utc_now
 from .writer import MapWriter
@@ -196,11 +196,9 @@ class MapStore:
     def global_index(self) -> GlobalIndex:
         """Every place's VLAD vector, read in one query into one contiguous matrix."""
         with self._read() as conn:
-            rows = conn.execute(sa.select(places.c.id, places.c.vlad).order_by(places.c.id)).all()
-        if not rows:
-            return GlobalIndex(np.zeros(0, np.int64), np.zeros((0, 0), np.float32))
-        ids, vlads = zip(*rows, strict=True)
-        return GlobalIndex(np.array(ids, np.int64), stack_blobs(vlads, "f4", (len(ids), len(vlads[0]) // 4)))
+            ids, vlads = columns(conn, sa.select(places.c.id, places.c.vlad).order_by(places.c.id))
+        dim = len(vlads[0]) // 4 if len(ids) else 0
+        return GlobalIndex(np.asarray(ids, np.int64), stack_blobs(vlads, "f4", (len(ids), dim)))
 
     def keypoints(
         self, place_ids: Sequence[int], kept: Mapping[int, np.ndarray] | None = None
@@ -219,9 +217,8 @@ class MapStore:
         stmt = (sa.select(place_clusters.c.place_id, place_clusters.c.num_keypoints)
                 .order_by(place_clusters.c.place_id, place_clusters.c.cluster))
         with self._read() as conn:
-            rows = conn.execute(stmt).all()
-        ids = np.array([r[0] for r in rows[::k]], np.int64)
-        return ids, np.array([r[1] for r in rows], np.int64).reshape(len(ids), k)
+            ids, counts = columns(conn, stmt)
+        return np.asarray(ids, np.int64)[::k].copy(), np.asarray(counts, np.int64).reshape(-1, k)
 
     def place(self, place_id: int) -> PlaceInfo:
         cols = [places.c[n] for n in ("id", "traverse_id")] + [traverses.c.name] + [

@@ -15,40 +15,49 @@ from .records import UtilityRows
 from .schema import KEY_STRIDE, keypoints, place_clusters, places
 
 
+def columns(conn: Connection, stmt: sa.Select) -> list[Sequence]:
+    """The result of `stmt` column by column, for big reads.
+
+    DuckDB: straight from the raw connection into numpy (no per-row Python objects; NULLs become NaN in
+    float columns); `stmt` must only bind plain numbers, rendered literally. Elsewhere: rows, transposed.
+    """
+    width = len(stmt.selected_columns)
+    if conn.dialect.name != "duckdb":
+        rows = conn.execute(stmt).all()
+        return list(zip(*rows, strict=True)) if rows else [()] * width
+    sql = str(stmt.compile(dialect=conn.dialect, compile_kwargs={"literal_binds": True}))
+    out = list(conn.connection.dbapi_connection.execute(sql).fetchnumpy().values())
+    return [c.filled(np.nan) if isinstance(c, np.ma.MaskedArray) else c for c in out]
+
+
 def utility_rows(conn: Connection, num_clusters: int, after_id: int = 0) -> UtilityRows:
     """Every place with id > after_id: two queries, one over places and one over their cluster rows."""
     k = num_clusters
-    prow = conn.execute(
+    ids, tids, seqs, xs, ys, vlads, negs = columns(conn, (
         sa.select(places.c.id, places.c.traverse_id, places.c.seq_index, places.c.x, places.c.y,
                   places.c.vlad, places.c.neg_count)
-        .where(places.c.id > after_id).order_by(places.c.id)
-    ).all()
-    crow = conn.execute(
+        .where(places.c.id > int(after_id)).order_by(places.c.id)
+    ))
+    present, residuals, ps = columns(conn, (
         sa.select(place_clusters.c.present, place_clusters.c.residual, place_clusters.c.ps_sum)
-        .where(place_clusters.c.place_id > after_id)
+        .where(place_clusters.c.place_id > int(after_id))
         .order_by(place_clusters.c.place_id, place_clusters.c.cluster)
-    ).all()
-    n = len(prow)
-    if len(crow) != n * k:
-        raise VprdbError(f"the map holds {len(crow)} cluster rows for {n} places of {k} clusters")
-    ids, tids, seqs, xs, ys, vlads, negs = _columns(prow, 7)
-    present, residuals, ps = _columns(crow, 3)
+    ))
+    n = len(ids)
+    if len(present) != n * k:
+        raise VprdbError(f"the map holds {len(present)} cluster rows for {n} places of {k} clusters")
     dim = len(residuals[0]) // 4 if n else 0
     return UtilityRows(
-        place_ids=np.array(ids, np.int64),
-        traverse_ids=np.array(tids, np.int64),
-        seq_index=np.array(seqs, np.int64),
+        place_ids=np.asarray(ids, np.int64),
+        traverse_ids=np.asarray(tids, np.int64),
+        seq_index=np.asarray(seqs, np.int64),
         positions=np.array([xs, ys], np.float64).T.reshape(n, 2),  # None becomes NaN
-        presence=np.array(present, bool).reshape(n, k),
+        presence=np.asarray(present, bool).reshape(n, k),
         vlad=stack_blobs(vlads, "f4", (n, k * dim)),
         residuals=stack_blobs(residuals, "f4", (n, k, dim)),
-        ps_sum=np.array(ps, np.float64).reshape(n, k),
-        neg_count=np.array(negs, np.int64),
+        ps_sum=np.asarray(ps, np.float64).reshape(n, k),
+        neg_count=np.asarray(negs, np.int64),
     )
-
-
-def _columns(rows: Sequence[Sequence], width: int) -> list[tuple]:
-    return list(zip(*rows, strict=True)) if rows else [()] * width
 
 
 def keypoints_of(
