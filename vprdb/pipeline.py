@@ -282,9 +282,23 @@ class MapUtilityState:
             d.vlad.reshape(1, -1), d.residuals.reshape(1, k, -1), self.settings.utility_distance
         )[0]
 
+    def _catch_up(self, rows) -> None:
+        """Replay places other writers committed since we last looked, in commit (id) order.
+
+        Writers are serialised by the map's write lock, so replaying them reproduces exactly the sums
+        the database already holds; their updates are not written again.
+        """
+        slices = utility.distance_slices(rows.vlad, rows.residuals, self.settings.utility_distance)
+        for i, place_id in enumerate(rows.place_ids):
+            self.engine.add(slices[i], rows.presence[i], rows.positions[i])
+            self.place_ids.append(int(place_id))
+
     def commit(self, store: MapStore, records: list[PlaceRecord]) -> None:
         """Store a batch of places and their utility updates in one transaction."""
         with store.writer() as w:
+            foreign = w.rows_after(self.place_ids[-1] if self.place_ids else 0)
+            if len(foreign.place_ids):
+                self._catch_up(foreign)
             n_old = self.n
             ps_delta = np.zeros((n_old, self.settings.num_clusters))
             neg_delta = np.zeros(n_old, np.int64)
