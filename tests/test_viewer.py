@@ -108,7 +108,7 @@ def test_the_selection_mode_recolours_the_trajectory_and_recounts_kept_keypoints
 def test_show_query_fills_the_query_panel(viewer, store, small_map, localizer):
     image = query_image(small_map, 4)
     result = localizer.localize(image, keep_matches=True)
-    viewer.show_query("frame_0004.jpg", image, result, kept=localizer.kept)
+    viewer.show_query("frame_0004.jpg", image, result, localizer)
     best = result.best
     assert f"**place {best.place_id}**" in viewer.query_status.content
     assert "frame\\_0004\\.jpg" in viewer.query_status.content  # markdown-escaped name
@@ -123,6 +123,15 @@ def test_show_query_fills_the_query_panel(viewer, store, small_map, localizer):
     green = (lines[..., 1] > lines[..., 0] + 100) & (lines[..., 1] > lines[..., 2] + 100)
     assert green[:, 640:648].any(), "no inlier line crosses from the query to the reference"
     assert np.allclose(viewer.query_marker.position, viewer.points[viewer.view.row[best.place_id]])
+
+
+def test_a_result_shown_under_other_kept_clusters_draws_no_misleading_lines(viewer, small_map, localizer):
+    image = query_image(small_map, 4)
+    result = localizer.localize(image, keep_matches=True)  # matched with vanilla: every keypoint
+    viewer.show_query("frame_0004.jpg", image, result)  # shown under the viewer's own es+ps
+    gap = viewer.match_image.image[24:, 640:648].astype(int)
+    assert not ((gap[..., 1] > gap[..., 0] + 100) & (gap[..., 1] > gap[..., 2] + 100)).any()
+    assert viewer.kept_image.visible
 
 
 def test_an_uploaded_image_is_answered_against_the_map(viewer, small_map):

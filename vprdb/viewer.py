@@ -116,8 +116,7 @@ def write_png(path: str | Path, image: np.ndarray) -> Path:
 def kept_fractions(counts: np.ndarray, kept: np.ndarray) -> np.ndarray:
     """(N,) fraction of each place's keypoints that lie in its kept clusters (1 for a place without any)."""
     total = counts.sum(1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(total > 0, (counts * kept).sum(1) / np.maximum(total, 1), 1.0)
+    return np.where(total > 0, (counts * kept).sum(1) / np.maximum(total, 1), 1.0)
 
 
 def trajectory_points(view: UtilityView, position_kind: str) -> np.ndarray:
@@ -163,7 +162,8 @@ class MapViewer:
         self.store = store
         self.query = query
         self._owns_store = owns_store
-        self._lock = threading.RLock()
+        self._lock = threading.RLock()  # rendering and GUI updates
+        self._upload_lock = threading.Lock()  # one uploaded query at a time
         self._quiet = False
         self._localizer: Localizer | None = None
         self.renderer = PlaceRenderer(store)
@@ -376,12 +376,12 @@ class MapViewer:
     # -- query --------------------------------------------------------------------------------------
 
     def show_query(self, frame_name: str, image: np.ndarray, result: QueryResult,
-                   kept: np.ndarray | None = None) -> None:
+                   localizer: Localizer | None = None) -> None:
         """Show a query result: the image, the top-C candidates, the best match and its kept keypoints.
 
-        kept: the (N, K) kept-cluster masks the query was matched with (a `Localizer`'s `.kept`); None
-        means this viewer's query settings. The match lines need `result.features` and `result.matches`
-        (`localize(..., keep_matches=True)`).
+        localizer: the one that answered the query, whose kept clusters the candidates were matched with;
+        None means this viewer's query settings. The match lines need `result.features` and
+        `result.matches` (`localize(..., keep_matches=True)`).
         """
         with self._lock:
             self.last_query = result
@@ -392,35 +392,43 @@ class MapViewer:
                 self.query_status.content = f"**Query** {_md(frame_name)}: no candidates ({total:.0f} ms)"
                 return
             best = result.best
-            row = self.view.row[best.place_id]
-            kept_row = self._kept_for_query(kept)[row]
-            info = self.store.place(best.place_id)
+            kept_row = self._kept_row(best.place_id, localizer)
+            traverse, seq = self._where(best.place_id)
             self.query_status.content = (
-                f"**Query** {_md(frame_name)} → **place {best.place_id}** ({_md(info.traverse)} "
-                f"frame {info.seq_index}) · score {best.score:.4f} · {best.inliers} inliers · "
+                f"**Query** {_md(frame_name)} → **place {best.place_id}** ({_md(traverse)} "
+                f"frame {seq}) · score {best.score:.4f} · {best.inliers} inliers · "
                 f"{result.query_keypoints} query keypoints · {total:.0f} ms")
             self.candidates.content = self._candidate_table(result)
             self.match_image.image = self._match_image(frame_name, image, result, kept_row)
             self.match_image.visible = True
             self.kept_image.image = self.renderer.render(best.place_id, "keypoints", kept=kept_row)
             self.kept_image.visible = True
-            self.query_marker.position = tuple(float(v) for v in self.points[row])
-            self.query_marker.visible = True
+            row = self.view.row.get(best.place_id)
+            if row is not None:  # a place ingested after the viewer started has no point in the scene
+                self.query_marker.position = tuple(float(v) for v in self.points[row])
+            self.query_marker.visible = row is not None
 
-    def _kept_for_query(self, kept: np.ndarray | None) -> np.ndarray:
-        if kept is not None:
-            return np.asarray(kept, bool)
+    def _kept_row(self, place_id: int, localizer: Localizer | None) -> np.ndarray:
+        if localizer is not None:
+            return localizer.kept[localizer.view.row[place_id]]
         q = self.query
-        return self.view.kept_masks(q.mode, q.top_x, q.clusters)
+        return self.renderer.kept_clusters(place_id, q.mode, q.top_x, q.clusters)
+
+    def _where(self, place_id: int) -> tuple[str, int]:
+        """(traverse name, frame index) of a place, from the snapshot when it holds the place."""
+        i = self.view.row.get(place_id)
+        if i is None:
+            info = self.store.place(place_id)
+            return info.traverse, info.seq_index
+        return self.traverse_names.get(int(self.view.traverse_ids[i]), "?"), int(self.view.seq_index[i])
 
     def _candidate_table(self, result: QueryResult) -> str:
         lines = ["| rank | place | traverse | frame | score | inliers | kept kpts | global dist |",
                  "|---:|---:|---|---:|---:|---:|---:|---:|"]
         for rank, c in enumerate(result.candidates, 1):
-            i = self.view.row[c.place_id]
-            name = self.traverse_names.get(int(self.view.traverse_ids[i]), "?")
-            lines.append(f"| {rank} | {c.place_id} | {_md(name)} | {int(self.view.seq_index[i])} | "
-                         f"{c.score:.4f} | {c.inliers} | {c.kept_keypoints} | {c.global_distance:.3f} |")
+            traverse, seq = self._where(c.place_id)
+            lines.append(f"| {rank} | {c.place_id} | {_md(traverse)} | {seq} | {c.score:.4f} | {c.inliers} | "
+                         f"{c.kept_keypoints} | {c.global_distance:.3f} |")
         return f"**Top {len(result.candidates)} candidates** (best first)\n\n" + "\n".join(lines)
 
     def _match_image(self, frame_name: str, image: np.ndarray, result: QueryResult, kept_row: np.ndarray
@@ -428,34 +436,36 @@ class MapViewer:
         best = result.best
         reference = self.renderer.image(best.place_id)
         match = (result.matches or {}).get(best.place_id)
+        ref = self.store.keypoints([best.place_id], {best.place_id: kept_row})[best.place_id][0]
         if match is None or result.features is None:
             pair, note = overlays.side_by_side(image, reference), "matches not kept"
+        elif len(ref) != best.kept_keypoints:  # matched under other kept clusters: indices would lie
+            pair, note = overlays.side_by_side(image, reference), "kept keypoints differ from the query's"
         else:
-            ref = self.store.keypoints([best.place_id], {best.place_id: kept_row})[best.place_id][0]
             pair = overlays.match_lines(image, reference, result.features.keypoints, ref.keypoints,
                                         match.matches, match.inliers)
             note = f"{match.num_inliers} inliers"
         return overlays.caption(pair, _ascii(f"query {frame_name}  |  place {best.place_id}: {note}"))
 
     def query_upload(self, name: str, data: bytes) -> QueryResult | None:
-        """Answer an uploaded image against the map (the Localizer is built on the first upload)."""
+        """Answer an uploaded image against the map; the Localizer is built on the first upload, and
+        uploads are answered one at a time."""
         settings = self.store.settings
         try:
             image = to_working(decode_image(data, name), (settings.width, settings.height))
         except BadFrameError as exc:
             self.query_status.content = f"Cannot use the upload: {_md(exc)}"
             return None
-        try:
-            with self._lock:
+        with self._upload_lock:
+            try:
                 if self._localizer is None:
                     self.query_status.content = f"Loading the models to answer {_md(name)}…"
                     self._localizer = Localizer(self.store, self.query)
-                localizer = self._localizer
-            result = localizer.localize(image, keep_matches=True)
-        except VprdbError as exc:
-            self.query_status.content = f"Cannot answer the upload: {_md(exc)}"
-            return None
-        self.show_query(name, image, result, kept=localizer.kept)
+                result = self._localizer.localize(image, keep_matches=True)
+            except VprdbError as exc:
+                self.query_status.content = f"Cannot answer the upload: {_md(exc)}"
+                return None
+            self.show_query(name, image, result, self._localizer)
         return result
 
 
@@ -487,7 +497,7 @@ class LiveView:
         image, _ = prepare_frame(frame, localizer.settings)
         if result.matches is None:
             result = best_match(localizer, image, result)
-        self.viewer.show_query(frame.name, image, result, kept=localizer.kept)
+        self.viewer.show_query(frame.name, image, result, localizer)
 
     def close(self) -> None:
         self.viewer.stop()
@@ -505,11 +515,15 @@ def best_match(localizer: Localizer, image: np.ndarray, result: QueryResult) -> 
     return dataclasses.replace(result, features=features, matches={pid: match})
 
 
-def serve(target: str, host: str = "127.0.0.1", port: int = 8080, block: bool = True) -> MapViewer:
-    """`vprdb serve`: open the map read-only and serve the view; blocks until Ctrl-C unless told not to."""
+def serve(target: str, host: str = "127.0.0.1", port: int = 8080, block: bool = True,
+          query: QuerySettings | None = None) -> MapViewer:
+    """`vprdb serve`: open the map read-only and serve the view; blocks until Ctrl-C unless told not to.
+
+    `query` sets how uploaded images are answered (default: the paper's ES+PS, C=20).
+    """
     store = MapStore.open(target, readonly=True)
     try:
-        viewer = MapViewer(store, host=host, port=port, owns_store=True)
+        viewer = MapViewer(store, host=host, port=port, query=query or QuerySettings(), owns_store=True)
     except BaseException:
         store.close()
         raise

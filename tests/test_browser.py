@@ -1,0 +1,128 @@
+"""The web view in a real browser: headless Chromium against a served synthetic map, kept off the network."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import urllib.request
+from pathlib import Path
+
+import cv2
+import pytest
+
+from vprdb.config import QuerySettings, map_settings
+from vprdb.pipeline import Ingestor
+from vprdb.sources import open_source
+from vprdb.store import MapStore
+from vprdb.synthetic import StreetConfig, write_demo
+from vprdb.viewer import serve
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts" / "browser"
+CHROMIUM_FLAGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--no-first-run", "--enable-unsafe-swiftshader",
+    "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
+    # viser's client builds the page from websocket messages after load; this budget of virtual time
+    # lets it connect and render before the DOM is dumped (10 s was too short on a loaded 2-core box).
+    "--virtual-time-budget=25000",
+]
+PANEL_LABELS = ("Place browser", "Traverse", "Overlay", "Selection mode", "Place image", "Map",
+                "ES utility per cluster", "Query", "Upload a query image")
+
+needs_chromium = pytest.mark.skipif(
+    not Path(CHROMIUM).exists(), reason="Chromium is not installed (apt-get install -y chromium)")
+
+
+@pytest.fixture(scope="session")
+def small_map(tmp_path_factory) -> Path:
+    """The 12-place synthetic street map of tests/test_viewer.py (same path: built once per session)."""
+    root = tmp_path_factory.getbasetemp() / "viewer-map"
+    path = root / "street.vprdb"
+    if not path.exists():
+        paths = write_demo(root, StreetConfig(num_frames=12))
+        with MapStore.create(path, map_settings(position_kind="frames", max_keypoints=512)) as store:
+            Ingestor(store).run(open_source(str(paths.reference)), "reference", "synthetic daylight")
+    return path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def page_text(dom: str) -> str:
+    """The visible text of a dumped DOM (viser inlines megabytes of script and style)."""
+    for tag in ("script", "style", "svg"):
+        dom = re.sub(rf"<{tag}\b.*?</{tag}>", " ", dom, flags=re.S)
+    return re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", dom))
+
+
+def open_in_chromium(url: str, profile: Path, screenshot: Path) -> str:
+    """Load the page once: its DOM text, and a 1600x1000 screenshot."""
+    run = subprocess.run(
+        [CHROMIUM, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "--window-size=1600,1000",
+         f"--screenshot={screenshot}", "--dump-dom", url],
+        capture_output=True, text=True, timeout=90)
+    assert run.returncode == 0, run.stderr[-2000:]
+    return page_text(run.stdout)
+
+
+@needs_chromium
+def test_the_page_shows_the_panels_and_a_query_pushed_to_the_server(small_map, tmp_path):
+    viewer = serve(str(small_map), port=free_port(), block=False, query=QuerySettings(mode="ps", top_c=5))
+    try:
+        query = small_map.parent / "query" / "frame_0005.jpg"
+        result = viewer.query_upload(query.name, query.read_bytes())  # what the page's upload runs
+        assert result is not None and result.best.inliers > 0
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        shot = ARTIFACTS / "viewer.png"
+        shot.unlink(missing_ok=True)
+        text = open_in_chromium(viewer.url, tmp_path / "profile", shot)
+    finally:
+        viewer.stop()
+    missing = [label for label in PANEL_LABELS if label not in text]
+    assert not missing, f"panel labels missing from the page: {missing}\n{text[:1500]}"
+    assert "No query yet" not in text
+    for shown in ("frame_0005.jpg", f"place {result.best.place_id}", "Top 5 candidates",
+                  "Best match (inliers)", "Candidate kept keypoints"):
+        assert shown in text, f"the pushed query is not on the page: {shown!r} missing"
+    image = cv2.imread(str(shot))
+    assert image is not None and image.shape[:2] == (1000, 1600)
+    assert float(image.std()) > 20, "the screenshot is blank"
+    query_panel = image[:, :400]
+    assert float(query_panel.std()) > 20, "the query panel is empty in the screenshot"
+
+
+def test_the_serve_entry_point_binds_loopback_and_stops_on_ctrl_c(small_map):
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "vprdb.viewer", str(small_map), "--port", str(port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        url = proc.stdout.readline().strip()
+        assert url == f"http://127.0.0.1:{port}", url or proc.stderr.read()
+        with urllib.request.urlopen(url + "/", timeout=10) as response:
+            assert b"<html" in response.read().lower()
+        listening = subprocess.run(["ss", "-ltnH", f"sport = :{port}"], capture_output=True, text=True)
+        if listening.returncode == 0:
+            addresses = {line.split()[3] for line in listening.stdout.splitlines()}
+            assert addresses == {f"127.0.0.1:{port}"}, addresses
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+        assert proc.stdout.read() == "", "the server wrote more than its address on stdout"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_the_serve_entry_point_names_a_missing_map(tmp_path):
+    run = subprocess.run([sys.executable, "-m", "vprdb.viewer", str(tmp_path / "nope.vprdb")],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode != 0
+    assert "nope.vprdb does not exist" in run.stderr.strip().splitlines()[-1]
