@@ -1,6 +1,7 @@
 """Milliseconds per image for every shipped encoder and extractor, per pair for every shipped matcher.
 
-    python -m benchmarks.bench_models [--out FILE.json] [--image FILE] [--repeats 5] [--models a,b]
+    python -m benchmarks.bench_models [--out FILE.json] [--image FILE] [--repeats 5] [--threads N]
+                                      [--models a,b]
 
 Each figure is the median of `--repeats` runs after one warm-up, at 640x480. The image is GardensPoint
 reference Image050 when ../shared/data is present, else a synthetic one. Matchers run on the image
@@ -47,17 +48,27 @@ def bench_images(image: Path | None) -> tuple[np.ndarray, np.ndarray, str]:
     return synthetic_image(WORK_SIZE, seed=0), synthetic_image(WORK_SIZE, seed=1), "synthetic"
 
 
-def median_ms(fn: Callable[[], object], repeats: int) -> tuple[float, list[float]]:
+def median_ms(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """Median wall and process-CPU milliseconds after one warm-up.
+
+    On a shared machine wall time swings with the neighbours' load; CPU time much less so (torch's
+    spinning worker threads still inflate it), so both are reported.
+    """
     fn()  # warm-up
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         fn()
-        times.append(1e3 * (time.perf_counter() - start))
-    return statistics.median(times), times
+        wall.append(1e3 * (time.perf_counter() - start))
+        cpu.append(1e3 * (time.process_time() - start_cpu))
+    return statistics.median(wall), statistics.median(cpu)
 
 
-def main(image: Path | None = None, repeats: int = 5, names: list[str] | None = None) -> dict:
+def main(
+    image: Path | None = None, repeats: int = 5, names: list[str] | None = None, threads: int | None = None
+) -> dict:
+    if threads:
+        torch.set_num_threads(threads)
     img, other, label = bench_images(image)
     warped = cv2.warpPerspective(img, CHECK_HOMOGRAPHY, WORK_SIZE)
     specs = [s for s in REGISTRY.values() if s.shipped and (not names or s.name in names)]
@@ -79,19 +90,21 @@ def main(image: Path | None = None, repeats: int = 5, names: list[str] | None = 
             if enc.needs_vocabulary:
                 cells = enc.features(batch)
                 enc.fit_vocabulary(cells.transpose(0, 2, 3, 1).reshape(-1, cells.shape[1]), 0)
-            row["ms"], row["runs"] = median_ms(lambda enc=enc, batch=batch: enc.encode(batch), repeats)
+            row["ms"], row["cpu_ms"] = median_ms(lambda enc=enc, batch=batch: enc.encode(batch), repeats)
             row["detail"] = "features + VLAD, per image"
         elif spec.kind == "local":
             ext = get_extractor(spec.name)
-            row["ms"], row["runs"] = median_ms(lambda ext=ext: ext.extract(img), repeats)
+            row["ms"], row["cpu_ms"] = median_ms(lambda ext=ext: ext.extract(img), repeats)
             row["detail"] = f"{len(ext.extract(img))} keypoints, {ext.descriptor_dim}-D"
         else:
             extractor = (spec.extractors or ("xfeat",))[0]
             f = features_of(extractor)
             matcher = get_matcher(spec.name, extractor=extractor)
             q, r, o = f["image"], f["warped"], f["other"]
-            row["ms"], row["runs"] = median_ms(lambda m=matcher, q=q, r=r: m.match(q, r), repeats)
-            row["wrong_pair_ms"], _ = median_ms(lambda m=matcher, q=q, o=o: m.match(q, o), repeats)
+            row["ms"], row["cpu_ms"] = median_ms(lambda m=matcher, q=q, r=r: m.match(q, r), repeats)
+            row["wrong_pair_ms"], row["wrong_pair_cpu_ms"] = median_ms(
+                lambda m=matcher, q=q, o=o: m.match(q, o), repeats
+            )
             true_inl, wrong_inl = matcher.match(q, r).num_inliers, matcher.match(q, o).num_inliers
             row["detail"] = f"{extractor} {len(q)}x{len(r)} kpts; inliers true {true_inl}, wrong {wrong_inl}"
         rows.append(row)
@@ -110,10 +123,11 @@ def print_table(result: dict) -> None:
         f"models at {result['size'][0]}x{result['size'][1]}, median of {result['repeats']} after warm-up, "
         f"{result['machine']}, torch threads {result['torch_threads']}, image: {result['image']}"
     )
-    print(f"{'model':20s} {'kind':8s} {'ms':>9s} {'wrong ms':>9s}  detail")
+    print(f"{'model':20s} {'kind':8s} {'ms':>9s} {'cpu ms':>9s} {'wrong ms':>9s}  detail")
     for row in result["models"]:
         wrong = f"{row['wrong_pair_ms']:9.1f}" if "wrong_pair_ms" in row else " " * 9
-        print(f"{row['name']:20s} {row['kind']:8s} {row['ms']:9.1f} {wrong}  {row['detail']}")
+        times = f"{row['ms']:9.1f} {row['cpu_ms']:9.1f} {wrong}"
+        print(f"{row['name']:20s} {row['kind']:8s} {times}  {row['detail']}")
 
 
 def cli() -> None:
@@ -121,13 +135,14 @@ def cli() -> None:
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
     parser.add_argument("--image", type=Path, help="benchmark image (resized to 640x480)")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
     parser.add_argument("--models", help="comma-separated registry names (default: every shipped model)")
     args = parser.parse_args()
     names = [n.strip() for n in args.models.split(",")] if args.models else None
     unknown = sorted(set(names or []) - set(REGISTRY))
     if unknown:
         parser.error(f"unknown models: {', '.join(unknown)}")
-    result = main(args.image, args.repeats, names)
+    result = main(args.image, args.repeats, names, args.threads)
     print_table(result)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
