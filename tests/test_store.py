@@ -1,4 +1,4 @@
-"""The map store on real databases: DuckDB files, and PostgreSQL when VPRDB_TEST_PG_URL names a server."""
+"""The map store on real databases: DuckDB files, and PostgreSQL (VPRDB_TEST_PG_URL or a throwaway server)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ import hashlib
 import os
 import subprocess
 import sys
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -20,25 +19,15 @@ from vprdb.store import MapStore, PlaceRecord
 
 K, D, DL = 16, 8, 64
 SETTINGS = MapSettings(num_clusters=K)
-PG_URL = os.environ.get("VPRDB_TEST_PG_URL")
+pytest_plugins = ["pgserver"]
 
 
 @pytest.fixture(params=["duckdb", "postgresql"])
 def target(request, tmp_path):
-    """A place for a new map: a DuckDB file path, or a fresh PostgreSQL database dropped afterwards."""
+    """A place for a new map: a DuckDB file path, or a fresh PostgreSQL database (see pgserver.py)."""
     if request.param == "duckdb":
-        yield str(tmp_path / "city.vprdb")
-        return
-    if not PG_URL:
-        pytest.skip("PostgreSQL half: set VPRDB_TEST_PG_URL=postgresql+psycopg://USER@HOST:PORT/DB to run it")
-    admin = sa.create_engine(PG_URL, isolation_level="AUTOCOMMIT")
-    name = f"vprdb_test_{uuid.uuid4().hex[:12]}"
-    with admin.connect() as conn:
-        conn.execute(sa.text(f'CREATE DATABASE "{name}"'))
-    yield sa.make_url(PG_URL).set(database=name).render_as_string(hide_password=False)
-    with admin.connect() as conn:
-        conn.execute(sa.text(f'DROP DATABASE "{name}" WITH (FORCE)'))
-    admin.dispose()
+        return str(tmp_path / "city.vprdb")
+    return request.getfixturevalue("pg_database")
 
 
 def make_record(rng: np.random.Generator, traverse_id: int, index: int, n_kpts: int = 60) -> PlaceRecord:
