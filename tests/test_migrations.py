@@ -1,4 +1,5 @@
-"""Schema revisions on real DuckDB files: the round trip, and maps this vprdb must refuse."""
+"""Schema revisions on real databases (DuckDB files, and PostgreSQL when a server is available): the
+round trip, and maps this vprdb must refuse."""
 
 from __future__ import annotations
 
@@ -7,12 +8,15 @@ import shutil
 import duckdb
 import pytest
 import sqlalchemy as sa
+from sqlalchemy.pool import NullPool
 
 from vprdb.config import MapSettings
 from vprdb.errors import VprdbError
 from vprdb.store import MapStore, downgrade_map, migrate, upgrade_map
+from vprdb.store.engine import resolve
 from vprdb.store.schema import metadata
 
+pytest_plugins = ["pgserver"]
 SETTINGS = MapSettings()
 
 NEXT_REVISION = '''
@@ -35,9 +39,28 @@ def downgrade() -> None:
 '''
 
 
-def columns(path) -> dict[str, set[str]]:
-    with duckdb.connect(str(path), read_only=True) as con:
-        rows = con.execute("SELECT table_name, column_name FROM information_schema.columns").fetchall()
+@pytest.fixture(params=["duckdb", "postgresql"])
+def target(request, tmp_path):
+    """Where a new map goes: a DuckDB file path, or a fresh PostgreSQL database (see pgserver.py)."""
+    if request.param == "duckdb":
+        return str(tmp_path / "city.vprdb")
+    return request.getfixturevalue("pg_database")
+
+
+def sql(target: str, statement: str) -> list[tuple]:
+    """Run one statement on the map's database behind vprdb's back (committed)."""
+    engine = sa.create_engine(resolve(target)[1], poolclass=NullPool)
+    try:
+        with engine.begin() as conn:
+            result = conn.execute(sa.text(statement))
+            return [tuple(r) for r in result] if result.returns_rows else []
+    finally:
+        engine.dispose()
+
+
+def columns(target: str) -> dict[str, set[str]]:
+    rows = sql(target, "SELECT table_name, column_name FROM information_schema.columns "
+                       "WHERE table_schema IN ('main', 'public')")
     out: dict[str, set[str]] = {}
     for table, column in rows:
         out.setdefault(table, set()).add(column)
@@ -59,8 +82,8 @@ def run_as(monkeypatch, location) -> None:
     monkeypatch.setattr(migrate, "SCRIPT_LOCATION", location)
 
 
-def test_base_head_base_head_round_trip(tmp_path):
-    path = tmp_path / "city.vprdb"
+def test_base_head_base_head_round_trip(target):
+    path = target
     MapStore.create(path, SETTINGS).close()
     want = {name: {c.name for c in table.c} for name, table in metadata.tables.items()}
     assert {t: c for t, c in columns(path).items() if t != "alembic_version"} == want
@@ -73,14 +96,13 @@ def test_base_head_base_head_round_trip(tmp_path):
     assert set(columns(path)) == {"alembic_version"}
     upgrade_map(path)
     # the sequences came back too: ids restart and inserts work
-    with duckdb.connect(str(path)) as con:
-        con.execute("INSERT INTO traverses (name, conditions, created_at) VALUES ('a', '', now())")
-        assert con.execute("SELECT id FROM traverses").fetchall() == [(1,)]
+    sql(path, "INSERT INTO traverses (name, conditions, created_at) VALUES ('a', '', now())")
+    assert sql(path, "SELECT id FROM traverses") == [(1,)]
 
 
-def test_a_map_at_an_older_revision_is_refused_until_upgraded(tmp_path, releases, monkeypatch):
+def test_a_map_at_an_older_revision_is_refused_until_upgraded(target, releases, monkeypatch):
     shipped, newer = releases
-    path = tmp_path / "city.vprdb"
+    path = target
     store = MapStore.create(path, SETTINGS)
     with store.writer() as w:
         w.ensure_traverse("day")
@@ -98,9 +120,9 @@ def test_a_map_at_an_older_revision_is_refused_until_upgraded(tmp_path, releases
     assert upgrade_map(path) == ("0002", "0002")  # upgrading a current map changes nothing
 
 
-def test_a_map_from_a_newer_vprdb_is_refused(tmp_path, releases, monkeypatch):
+def test_a_map_from_a_newer_vprdb_is_refused(target, releases, monkeypatch):
     shipped, newer = releases
-    path = tmp_path / "city.vprdb"
+    path = target
     run_as(monkeypatch, newer)
     MapStore.create(path, SETTINGS).close()
     run_as(monkeypatch, shipped)
@@ -110,13 +132,12 @@ def test_a_map_from_a_newer_vprdb_is_refused(tmp_path, releases, monkeypatch):
             opener()
 
 
-def test_a_map_stamped_with_an_unknown_revision_is_refused(tmp_path):
-    path = tmp_path / "city.vprdb"
-    MapStore.create(path, SETTINGS).close()
-    with duckdb.connect(str(path)) as con:
-        con.execute("UPDATE alembic_version SET version_num = 'f00dcafe'")
-    with pytest.raises(VprdbError, match=r"city.vprdb is at schema revision f00dcafe, made by a newer vprdb"):
-        MapStore.open(path, readonly=True)
+def test_a_map_stamped_with_an_unknown_revision_is_refused(target):
+    MapStore.create(target, SETTINGS).close()
+    sql(target, "UPDATE alembic_version SET version_num = 'f00dcafe'")
+    with pytest.raises(VprdbError) as err:
+        MapStore.open(target, readonly=True)
+    assert str(err.value) == f"{target} is at schema revision f00dcafe, made by a newer vprdb: upgrade vprdb"
 
 
 @pytest.mark.parametrize("kind", ["text", "empty", "other-database"])
@@ -146,3 +167,13 @@ def test_a_database_url_that_holds_no_map_is_refused(tmp_path):
     url = f"duckdb:///{tmp_path / 'plain.duckdb'}"
     with pytest.raises(VprdbError, match="is not a vprdb map"):
         MapStore.open(url)
+
+
+def test_an_empty_postgresql_database_is_not_a_map(pg_database):
+    for opener in (lambda: MapStore.open(pg_database), lambda: MapStore.open(pg_database, readonly=True),
+                   lambda: upgrade_map(pg_database)):
+        with pytest.raises(VprdbError) as err:
+            opener()
+        assert str(err.value) == f"{pg_database} is not a vprdb map"
+    assert sql(pg_database, "SELECT count(*) FROM information_schema.tables WHERE table_schema = 'public'") \
+        == [(0,)]
