@@ -285,11 +285,12 @@ class MapViewer:
         self.clouds: dict[str, viser.PointCloudHandle] = {}
         for name, ids in self.places.items():
             rows = [self.view.row[p] for p in ids]
+            node = name.replace("/", "_")  # a slash would nest scene nodes
             self.clouds[name] = scene.add_point_cloud(
-                f"/traverses/{name}", self.points[rows], np.zeros((len(rows), 3), np.uint8),
+                f"/traverses/{node}", self.points[rows], np.zeros((len(rows), 3), np.uint8),
                 point_size=self.point_size, point_shape="circle", point_shading="flat")
             start = self.points[rows[0]] + np.array([0.0, -3 * self.point_size, 0.0], np.float32)
-            scene.add_label(f"/labels/{name}", name, position=tuple(float(v) for v in start))
+            scene.add_label(f"/labels/{node}", name, position=tuple(float(v) for v in start))
         self.selected = scene.add_icosphere("/selected", radius=self.point_size, color=SELECTED_COLOUR,
                                             visible=False)
         self.query_marker = scene.add_icosphere("/query_best", radius=self.point_size,
