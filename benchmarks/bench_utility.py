@@ -2,6 +2,7 @@
 
     python -m benchmarks.bench_utility [--out FILE.json] [--sizes 1000,10000,100000] [--batch 1000,10000]
 
+Wall and process CPU time are both given: on a shared machine the CPU time is the steadier figure.
 Per-insert time is the median of several insertions into a map that already holds N places (the sums of a
 resumed map are given, so building a 100k map needs no O(N^2) recompute); the batch time is one
 `batch_utility` call over N places. Targets (issue 8): <= 100 ms per insert at 100k, >= 1000x faster than
@@ -43,20 +44,21 @@ def time_inserts(n: int, repeats: int, conf: dict) -> dict:
         k, conf["radius"], slices[:n], presence[:n], positions[:n],
         ps_sum=np.zeros((n, k)), neg_count=np.zeros(n, np.int64), es_sum=np.zeros(k),
     )
-    times = []
+    wall, cpu = [], []
     for i in range(n, n + repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         inc.add(slices[i], presence[i], positions[i])
-        times.append(time.perf_counter() - start)
-    return {"n": n, "median_ms": 1e3 * float(np.median(times)), "max_ms": 1e3 * float(np.max(times)),
-            "repeats": repeats}
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
+    return {"n": n, "median_ms": 1e3 * float(np.median(wall)), "max_ms": 1e3 * float(np.max(wall)),
+            "median_cpu_ms": 1e3 * float(np.median(cpu)), "repeats": repeats}
 
 
 def time_batch(n: int, conf: dict) -> dict:
     slices, presence, positions = synthetic_map(n, conf, np.random.default_rng(conf["seed"]))
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     batch_utility(slices, presence, positions, conf["radius"])
-    return {"n": n, "seconds": time.perf_counter() - start}
+    return {"n": n, "seconds": time.perf_counter() - start, "cpu_seconds": time.process_time() - start_cpu}
 
 
 def main(sizes: list[int], batch_sizes: list[int], conf: dict | None = None) -> dict:
@@ -78,14 +80,15 @@ def main(sizes: list[int], batch_sizes: list[int], conf: dict | None = None) -> 
 def print_table(result: dict) -> None:
     conf = result["conf"]
     print(f"utility update, K={conf['num_clusters']} D={conf['dim']}, {result['machine']}")
-    print(f"{'N':>8} {'insert median ms':>17} {'insert max ms':>14} {'batch s':>9} {'batch/insert':>13}")
+    print(f"{'N':>8} {'insert median ms':>17} {'(cpu ms)':>9} {'insert max ms':>14} {'batch s':>9} "
+          f"{'batch/insert':>13}")
     batch = {b["n"]: b["seconds"] for b in result["batch"]}
     for r in result["insert"]:
         n = r["n"]
         b = f"{batch[n]:9.2f}" if n in batch else f"{'-':>9}"
         ratio = result["batch_over_insert"].get(n)
         ratio_text = f"{ratio:13.0f}" if ratio is not None else f"{'-':>13}"
-        print(f"{n:>8} {r['median_ms']:17.2f} {r['max_ms']:14.2f} {b} {ratio_text}")
+        print(f"{n:>8} {r['median_ms']:17.2f} {r['median_cpu_ms']:9.2f} {r['max_ms']:14.2f} {b} {ratio_text}")
 
 
 if __name__ == "__main__":
