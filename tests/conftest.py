@@ -49,6 +49,23 @@ def street_map(street, tmp_path_factory) -> Path:
     return path
 
 
+@pytest.fixture(scope="session")
+def small_map(tmp_path_factory) -> Path:
+    """A 12-place synthetic street map with 512 keypoints a place, for the viewer and browser tests."""
+    from vprdb.config import map_settings
+    from vprdb.pipeline import Ingestor
+    from vprdb.sources import open_source
+    from vprdb.store import MapStore
+    from vprdb.synthetic import StreetConfig, write_demo
+
+    root = tmp_path_factory.mktemp("viewer-map")
+    path = root / "street.vprdb"
+    paths = write_demo(root, StreetConfig(num_frames=12))
+    with MapStore.create(path, map_settings(position_kind="frames", max_keypoints=512)) as store:
+        Ingestor(store).run(open_source(str(paths.reference)), "reference", "synthetic daylight")
+    return path
+
+
 def need_gardens() -> Path:
     if not GARDENS.is_dir():
         pytest.skip(f"real data not present at {GARDENS}")

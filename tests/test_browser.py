@@ -14,11 +14,7 @@ from pathlib import Path
 import cv2
 import pytest
 
-from vprdb.config import QuerySettings, map_settings
-from vprdb.pipeline import Ingestor
-from vprdb.sources import open_source
-from vprdb.store import MapStore
-from vprdb.synthetic import StreetConfig, write_demo
+from vprdb.config import QuerySettings
 from vprdb.viewer import serve
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -36,18 +32,6 @@ PANEL_LABELS = ("Place browser", "Traverse", "Overlay", "Selection mode", "Place
 
 needs_chromium = pytest.mark.skipif(
     not Path(CHROMIUM).exists(), reason="Chromium is not installed (apt-get install -y chromium)")
-
-
-@pytest.fixture(scope="session")
-def small_map(tmp_path_factory) -> Path:
-    """The 12-place synthetic street map of tests/test_viewer.py (same path: built once per session)."""
-    root = tmp_path_factory.getbasetemp() / "viewer-map"
-    path = root / "street.vprdb"
-    if not path.exists():
-        paths = write_demo(root, StreetConfig(num_frames=12))
-        with MapStore.create(path, map_settings(position_kind="frames", max_keypoints=512)) as store:
-            Ingestor(store).run(open_source(str(paths.reference)), "reference", "synthetic daylight")
-    return path
 
 
 def free_port() -> int:

@@ -13,25 +13,12 @@ import pytest
 from vprdb import overlays
 from vprdb.config import QuerySettings, map_settings
 from vprdb.errors import VprdbError
-from vprdb.pipeline import Ingestor, Localizer
+from vprdb.pipeline import Localizer
 from vprdb.sources import open_source
 from vprdb.store import MapStore
-from vprdb.synthetic import StreetConfig, write_demo
 from vprdb.viewer import LiveView, MapViewer, render_place, write_png
 
 FRAMES = 12
-
-
-@pytest.fixture(scope="session")
-def small_map(tmp_path_factory) -> Path:
-    """A 12-place synthetic street map, built once per session (tests/test_browser.py reuses it)."""
-    root = tmp_path_factory.getbasetemp() / "viewer-map"
-    path = root / "street.vprdb"
-    if not path.exists():
-        paths = write_demo(root, StreetConfig(num_frames=FRAMES))
-        with MapStore.create(path, map_settings(position_kind="frames", max_keypoints=512)) as store:
-            Ingestor(store).run(open_source(str(paths.reference)), "reference", "synthetic daylight")
-    return path
 
 
 @pytest.fixture(scope="module")

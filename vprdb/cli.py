@@ -341,6 +341,8 @@ def query(
         store = MapStore.open(map, readonly=True)
         localizer = Localizer(store, settings)
         live = _live_view(store, view_port) if view else None
+        if live is not None:
+            err.print(f"live view: {live.url}")
         tracker = TrajectoryTracker(localizer, reset_every=reset_every) if sequence else None
         frames = open_source(source, every=every, follow=follow, stop=stop)
         previous = signal.getsignal(signal.SIGINT)
@@ -348,7 +350,7 @@ def query(
             signal.signal(signal.SIGINT, lambda *_: stop.set())
         done = 0
         try:
-            for frame, result, error in localize_frames(localizer, frames):
+            for frame, result, error in localize_frames(localizer, frames, keep_matches=view):
                 if error:
                     _emit({"frame": frame.name, "error": error})
                     continue
@@ -363,6 +365,8 @@ def query(
                 err.print(f"\r{done} frames, last {total:.0f} ms ({1e3 / max(total, 1e-9):.1f} fps)", end="")
         finally:
             signal.signal(signal.SIGINT, previous)
+            if live is not None:
+                live.close()
             localizer.close()
             store.close()
         err.print()
@@ -498,6 +502,46 @@ def eval_table(rows, title: str) -> Table:
             "-" if r.mode == "global" else f"{r.time:.2f}",
         )
     return table
+
+
+# ------------------------------------------------------------------------------------------------ view
+
+
+@app.command()
+def serve(
+    map: MapArg,
+    host: Annotated[
+        str, typer.Option(help="Address to bind; the default keeps the view on this machine.")
+    ] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port of the web view.")] = 8080,
+    mode: Annotated[str, typer.Option(help="Selection mode used to answer uploaded query images.")] = "es+ps",
+) -> None:
+    """Browse a map in the web browser: utility masks, kept keypoints, and matches of queries.
+
+    Shows only images stored in the map. Upload a query image in the page to see why it matched.
+    """
+    from .viewer import serve as serve_map
+
+    with _user_errors():
+        err.print(f"serving {map} on http://{host}:{port} (Ctrl-C stops)")
+        serve_map(map, host=host, port=port, block=True, query=QuerySettings(mode=mode))
+
+
+@app.command()
+def render(
+    map: MapArg,
+    place: Annotated[int, typer.Option(help="Place id (see `vprdb utility` or the web view).")],
+    overlay: Annotated[str, typer.Option(help="es, ps, keypoints, clusters or image.")] = "es",
+    out: Annotated[Path, typer.Option(help="PNG file to write.")] = Path("place.png"),
+    mode: Annotated[str, typer.Option(help="Selection mode for the keypoints overlay.")] = "es+ps",
+) -> None:
+    """Write a place's overlay (the same as the web view's) to a PNG, for reports."""
+    from .store import MapStore
+    from .viewer import render_place, write_png
+
+    with _user_errors(), MapStore.open(map, readonly=True) as store:
+        written = write_png(out, render_place(store, place, overlay, mode))
+    err.print(f"wrote {written}")
 
 
 # ---------------------------------------------------------------------------------------------- models

@@ -495,7 +495,7 @@ class UtilityView:
 
 
 def localize_frames(
-    localizer: Localizer, frames: Iterable[Frame]
+    localizer: Localizer, frames: Iterable[Frame], keep_matches: bool = False
 ) -> Iterator[tuple[Frame, QueryResult | None, str | None]]:
     """Stream frames through a localizer; a bad frame yields its error and the stream goes on."""
     for frame in frames:
@@ -506,7 +506,7 @@ def localize_frames(
             yield frame, None, str(exc)
             continue
         decode_ms = (time.perf_counter() - t0) * 1e3
-        yield frame, localizer.localize(image, decode_ms=decode_ms), None
+        yield frame, localizer.localize(image, decode_ms=decode_ms, keep_matches=keep_matches), None
 
 
 class TrajectoryTracker:
