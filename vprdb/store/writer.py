@@ -81,12 +81,11 @@ class MapWriter:
             place_rows.append(place_row)
             cluster_rows += clusters
             keypoint_rows += kps
-        insert = _insert_duckdb if self._conn.dialect.name == "duckdb" else _insert_generic
         try:
-            insert(self._conn, places, place_rows)
-            insert(self._conn, place_clusters, cluster_rows)
+            insert_rows(self._conn, places, place_rows)
+            insert_rows(self._conn, place_clusters, cluster_rows)
             if keypoint_rows:
-                insert(self._conn, keypoints, keypoint_rows)
+                insert_rows(self._conn, keypoints, keypoint_rows)
         except (sa.exc.IntegrityError, duckdb.ConstraintException) as e:
             reason = str(getattr(e, "orig", None) or e).splitlines()[0]
             raise VprdbError(f"cannot store this batch of places (a place of a traverse is stored once, "
@@ -169,6 +168,12 @@ def _rows(pid: int, rec: PlaceRecord, k: int) -> tuple[dict, list[dict], list[di
 
 def _opt(value: float | None) -> float | None:
     return None if value is None else float(value)
+
+
+def insert_rows(conn: Connection, table: sa.Table, rows: list[dict]) -> None:
+    """Rows (dicts with the same keys) into `table` in one statement, the fastest way the backend has."""
+    if rows:
+        (_insert_duckdb if conn.dialect.name == "duckdb" else _insert_generic)(conn, table, rows)
 
 
 def _insert_generic(conn: Connection, table: sa.Table, rows: list[dict]) -> None:
