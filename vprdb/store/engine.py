@@ -8,6 +8,8 @@ writer transaction), and other processes get in between. PostgreSQL keeps an ord
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import sqlalchemy as sa
@@ -79,3 +81,26 @@ def connect(engine: Engine, name: str, readonly: bool, wait_s: float = BUSY_WAIT
     if readonly and engine.dialect.name == "postgresql":
         conn = conn.execution_options(postgresql_readonly=True)
     return conn
+
+
+@contextmanager
+def database_errors(name: str) -> Iterator[None]:
+    """A connection that breaks mid-work (server stopped, network gone, disk error) as one line.
+
+    The open transaction is rolled back by the database, so what was committed before is whole and
+    a re-run picks up from there.
+    """
+    try:
+        yield
+    except (sa.exc.OperationalError, sa.exc.InterfaceError) as e:
+        reason = str(e.orig if e.orig is not None else e).strip().splitlines()[0]
+        raise VprdbError(f"map {name}: the database connection failed ({reason}); "
+                         "the open transaction was rolled back, committed places are kept") from None
+
+
+def utf8(text: str) -> str:
+    """Text any backend stores: bytes of a non-UTF-8 file name (surrogate escapes) become \\xNN."""
+    try:
+        return text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+    except UnicodeEncodeError:  # a lone surrogate that is no escaped byte
+        return text.encode("utf-8", "backslashreplace").decode("utf-8")

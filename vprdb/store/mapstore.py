@@ -83,7 +83,7 @@ class MapStore:
             raise VprdbError(f"{name} is not a vprdb map")
         engine = eng.make_engine(url, readonly)
         try:
-            with eng.connect(engine, name, readonly) as conn, conn.begin():
+            with eng.database_errors(name), eng.connect(engine, name, readonly) as conn, conn.begin():
                 migrate.check_revision(name, migrate.current_revision(conn))
                 text = conn.execute(sa.select(map_meta.c.settings).where(map_meta.c.id == 1)).scalar()
         finally:
@@ -120,7 +120,7 @@ class MapStore:
         if self._held is not None:
             yield self
             return
-        with eng.connect(self._engine, self._name, self._readonly) as conn:
+        with eng.database_errors(self._name), eng.connect(self._engine, self._name, self._readonly) as conn:
             self._held = conn
             try:
                 yield self
@@ -129,12 +129,13 @@ class MapStore:
 
     @contextmanager
     def _read(self) -> Iterator[Connection]:
-        if self._held is not None:
-            with self._held.begin():
-                yield self._held
-            return
-        with eng.connect(self._engine, self._name, self._readonly) as conn, conn.begin():
-            yield conn
+        with eng.database_errors(self._name):
+            if self._held is not None:
+                with self._held.begin():
+                    yield self._held
+                return
+            with eng.connect(self._engine, self._name, self._readonly) as conn, conn.begin():
+                yield conn
 
     # ---------------------------------------------------------------------------------- writes
     @contextmanager
@@ -142,7 +143,8 @@ class MapStore:
         """One transaction with the map's write lock held; an exception rolls everything back."""
         if self._readonly:
             raise VprdbError(f"map {self._name} is open read-only")
-        with eng.connect(self._engine, self._name, readonly=False) as conn, conn.begin():
+        with eng.database_errors(self._name), eng.connect(self._engine, self._name, readonly=False) as conn, \
+                conn.begin():
             if conn.dialect.name == "postgresql":
                 conn.execute(sa.select(sa.func.pg_advisory_xact_lock(PG_WRITE_LOCK_KEY)))
             yield MapWriter(conn, self._settings)
@@ -177,7 +179,7 @@ class MapStore:
 
     def traverse_id(self, name: str) -> int | None:
         with self._read() as conn:
-            found = conn.execute(sa.select(traverses.c.id).where(traverses.c.name == name)).scalar()
+            found = conn.execute(sa.select(traverses.c.id).where(traverses.c.name == eng.utf8(name))).scalar()
         return None if found is None else int(found)
 
     def place_count(self) -> int:

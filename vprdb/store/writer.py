@@ -20,6 +20,7 @@ from sqlalchemy.engine import Connection
 from ..config import MapSettings
 from ..errors import VprdbError
 from .blobs import to_blob
+from .engine import utf8
 from .reads import utility_rows
 from .records import PlaceRecord, UtilityRows
 from .schema import KEY_STRIDE, keypoints, map_meta, place_clusters, place_id_seq, places, traverses, utc_now
@@ -58,6 +59,7 @@ class MapWriter:
 
     # ---------------------------------------------------------------------------------- places
     def ensure_traverse(self, name: str, conditions: str = "") -> int:
+        name, conditions = utf8(name), utf8(conditions)
         found = self._conn.execute(sa.select(traverses.c.id).where(traverses.c.name == name)).scalar()
         if found is not None:
             return int(found)
@@ -137,7 +139,7 @@ def _rows(pid: int, rec: PlaceRecord, k: int) -> tuple[dict, list[dict], list[di
     assignment = np.asarray(d.assignment, np.int16)
     place = {
         "id": pid, "traverse_id": rec.traverse_id, "seq_index": rec.seq_index, "image": rec.image_jpeg,
-        "original_path": rec.original_path, "sha256": rec.sha256,
+        "original_path": utf8(rec.original_path), "sha256": rec.sha256,
         "x": _opt(rec.x), "y": _opt(rec.y), "lat": _opt(rec.lat), "lon": _opt(rec.lon),
         "timestamp": _opt(rec.timestamp),
         "vlad": to_blob(d.vlad, "f4"), "assignment": to_blob(assignment, "i2"),
