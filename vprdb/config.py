@@ -70,6 +70,7 @@ class QuerySettings:
     top_x: int | None = None  # None: 10 for ps, X'-1 for es+ps
     clusters: tuple[int, ...] = ()  # for mode "clusters" (the Cluster Consistency baseline)
     threads: int = 2  # candidates verified in parallel (OpenCV releases the GIL)
+    cache_places: int = 256  # kept keypoints of recent candidates held in memory (a stream revisits them)
 
     def __post_init__(self) -> None:
         if self.mode not in SELECTION_MODES:

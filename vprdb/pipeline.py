@@ -7,6 +7,7 @@ query:  frame -> decode -> encode_global -> retrieve top C -> load kept keypoint
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -367,6 +368,7 @@ class Localizer:
         self.kept = self.view.kept_masks(query.mode, query.top_x, query.clusters)
         self.size = (self.settings.width, self.settings.height)
         self.traverse_names = {t.id: t.name for t in store.traverses()}
+        self.cache = KeptKeypointCache(store, self.kept, self.view.row, query.cache_places)
         self._pool = ThreadPoolExecutor(max(1, query.threads))
 
     def close(self) -> None:
@@ -423,8 +425,7 @@ class Localizer:
         t1 = time.perf_counter()
         ids, dists = self.shortlist(description)
         t2 = time.perf_counter()
-        kept = {int(i): self.kept[self.view.row[int(i)]] for i in ids}
-        refs = {pid: feats for pid, (feats, _) in self.store.keypoints([int(i) for i in ids], kept).items()}
+        refs = self.cache.get([int(i) for i in ids])
         t3 = time.perf_counter()
         candidates, results = self.verify(features, ids, dists, refs)
         t4 = time.perf_counter()
@@ -441,6 +442,38 @@ class Localizer:
         }
         matches = {int(i): r for i, r in zip(ids, results, strict=True)} if keep_matches else None
         return QueryResult(ranked, len(features), timings, features if keep_matches else None, matches)
+
+
+class KeptKeypointCache:
+    """The kept keypoints of recently retrieved places, least recently used evicted first.
+
+    Consecutive frames of a stream retrieve mostly the same places, so most candidates are served from
+    memory and the map is read (one query for all misses) only for the new ones.
+    """
+
+    def __init__(self, store: MapStore, kept: np.ndarray, row: dict[int, int], capacity: int) -> None:
+        self.store = store
+        self.kept = kept
+        self.row = row
+        self.capacity = max(0, capacity)
+        self._items: OrderedDict[int, LocalFeatures] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, place_ids: list[int]) -> dict[int, LocalFeatures]:
+        missing = [p for p in place_ids if p not in self._items]
+        loaded = {}
+        if missing:
+            rows = self.store.keypoints(missing, {p: self.kept[self.row[p]] for p in missing})
+            loaded = {p: feats for p, (feats, _) in rows.items()}
+        out = {p: loaded[p] if p in loaded else self._items[p] for p in place_ids}
+        for p in place_ids:
+            self._items[p] = out[p]
+            self._items.move_to_end(p)
+        while len(self._items) > self.capacity:
+            self._items.popitem(last=False)
+        return out
 
 
 def rerank(candidates: list[Candidate]) -> list[Candidate]:
