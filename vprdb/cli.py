@@ -585,6 +585,25 @@ def models(
         raise typer.Exit(1)
 
 
+# ------------------------------------------------------------------------------------------------ copy
+
+
+@app.command()
+def copy(
+    src: Annotated[str, typer.Argument(help="Map to copy: a DuckDB file or an SQLAlchemy URL.")],
+    dst: Annotated[
+        str, typer.Argument(help="New map: a DuckDB path that does not exist, or an empty database.")
+    ],
+) -> None:
+    """Copy a map losslessly between backends (DuckDB file <-> PostgreSQL), ids and utility sums included."""
+    from .store.transfer import copy_map
+
+    with _user_errors():
+        report = copy_map(src, dst)
+    rows = ", ".join(f"{name} {n}" for name, n in report.rows.items())
+    err.print(f"copied {src} -> {dst} at schema {report.revision} in {report.seconds:.1f} s ({rows})")
+
+
 # -------------------------------------------------------------------------------------------------- db
 
 
