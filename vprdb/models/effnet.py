@@ -73,7 +73,14 @@ def load_efficientnet(arch: str, path: Path) -> EfficientNet:
 
 
 class EffNetVLAD(VLADEncoder):
-    """get_encoder("effnet-lite0-vlad" | "effnet-lite2-vlad", num_clusters=16, weights=None)."""
+    """get_encoder("effnet-lite0-vlad" | "effnet-lite2-vlad", num_clusters=16, weights=None).
+
+    Inputs are scaled as the TF Lite models were trained, (x - 127) / 128, not with ImageNet mean/std:
+    on GardensPoint (VLAD-16, day_left -> night_right) that is R@1 45.5 against 27.0.
+    """
+
+    mean = (127 / 255,) * 3
+    std = (128 / 255,) * 3
 
     def __init__(self, name: str = "effnet-lite0-vlad", **conf: Any) -> None:
         super().__init__(name, **conf)

@@ -72,14 +72,20 @@ def aggregate(
 
 def kmeans_pp_init(cells: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
     """k-means++ seeding: each next centre drawn with probability proportional to D(x)^2."""
+    sq = np.einsum("ij,ij->i", cells, cells)
     centres = [cells[rng.integers(len(cells))]]
-    d2 = ((cells - centres[0]) ** 2).sum(1)
+    d2 = np.maximum(sq - 2 * cells @ centres[0] + centres[0] @ centres[0], 0)
     for _ in range(1, k):
         total = d2.sum()
         index = rng.choice(len(cells), p=d2 / total) if total > 0 else rng.integers(len(cells))
         centres.append(cells[index])
-        d2 = np.minimum(d2, ((cells - centres[-1]) ** 2).sum(1))
+        d2 = np.minimum(d2, np.maximum(sq - 2 * cells @ centres[-1] + centres[-1] @ centres[-1], 0))
     return np.stack(centres)
+
+
+def nearest(x: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Index of the nearest centre of each row (||x||^2 does not change the argmin)."""
+    return (2 * x @ centres.T - np.einsum("ij,ij->i", centres, centres)).argmax(1)
 
 
 def fit_kmeans(
@@ -98,19 +104,21 @@ def fit_kmeans(
     if len(cells) > max_cells:
         cells = cells[np.sort(rng.choice(len(cells), max_cells, replace=False))]
     x = cells.astype(np.float64)
+    columns = np.ascontiguousarray(x.T)
     centres = kmeans_pp_init(x, k, rng)
     labels = None
     for _ in range(iterations):
-        d2 = (x**2).sum(1)[:, None] - 2 * x @ centres.T + (centres**2).sum(1)
-        new_labels = d2.argmin(1)
+        new_labels = nearest(x, centres)
         if labels is not None and np.array_equal(new_labels, labels):
             break
         labels = new_labels
         counts = np.bincount(labels, minlength=k)
-        sums = np.zeros_like(centres)
-        np.add.at(sums, labels, x)
-        for j in np.flatnonzero(counts == 0):
-            far = d2[np.arange(len(x)), labels].argmax()
+        sums = np.stack([np.bincount(labels, weights=col, minlength=k) for col in columns], 1)
+        empty = np.flatnonzero(counts == 0)
+        if len(empty):
+            d2 = ((x - centres[labels]) ** 2).sum(1)
+        for j in empty:
+            far = d2.argmax()
             sums[labels[far]] -= x[far]
             counts[labels[far]] -= 1
             sums[j], counts[j] = x[far], 1
