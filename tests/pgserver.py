@@ -3,8 +3,8 @@
 `pg_url` names a server: VPRDB_TEST_PG_URL when set, else a throwaway PostgreSQL 15 started here from
 Debian's binaries (a temporary data directory, a free loopback port, the socket in /tmp) and stopped
 at the end of the session; without either the PostgreSQL tests skip, saying why. `pg_database` is a
-fresh, empty database per test, dropped afterwards. `PgServer` is also used directly by tests that
-stop a server on purpose (never the shared one).
+fresh, empty database per test, dropped afterwards. `private_pg` is a server of one test's own, for
+tests that stop it on purpose.
 """
 
 from __future__ import annotations
@@ -67,6 +67,9 @@ class PgServer:
         self._run(PG_BIN / "pg_ctl", "-D", self.data, "-l", self.root / "log", "-w", "start", "-o", options)
         return self
 
+    def create_database(self) -> str:
+        return create_database(self.url)
+
     def stop(self, mode: str = "fast") -> None:
         self._run(PG_BIN / "pg_ctl", "-D", self.data, "-w", "stop", "-m", mode)
 
@@ -114,3 +117,13 @@ def pg_database(pg_url) -> Iterator[str]:
     url = create_database(pg_url)
     yield url
     drop_database(pg_url, url)
+
+
+@pytest.fixture
+def private_pg() -> Iterator[PgServer]:
+    """A started server of this test's own, for tests that stop and restart it (never the shared one)."""
+    if not have_binaries():
+        pytest.skip(f"needs the PostgreSQL binaries in {PG_BIN} to run a private server")
+    server = PgServer().start()
+    yield server
+    server.remove()
