@@ -7,13 +7,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import VprdbError
+
 
 class GlobalIndex:
     def __init__(self, place_ids: np.ndarray, vectors: np.ndarray) -> None:
         self.place_ids = np.asarray(place_ids, np.int64)
         self.vectors = np.ascontiguousarray(vectors, np.float32)
         if self.vectors.ndim != 2 or self.vectors.shape[0] != self.place_ids.shape[0]:
-            raise ValueError(f"vectors must be (N, dim) for N={len(self.place_ids)}, "
+            raise VprdbError(f"vectors must be (N, dim) for N={len(self.place_ids)}, "
                              f"got {self.vectors.shape}")
         self._sq_norms = np.einsum("ij,ij->i", self.vectors, self.vectors)
 
@@ -29,7 +31,7 @@ class GlobalIndex:
         q = np.asarray(queries, np.float32)
         q = q.reshape(1, -1) if q.ndim == 1 else q
         if q.shape[1] != self.dim:
-            raise ValueError(f"query dimension {q.shape[1]} does not match the index ({self.dim})")
+            raise VprdbError(f"query dimension {q.shape[1]} does not match the index ({self.dim})")
         c = min(int(top_c), len(self))
         if c <= 0:
             return np.zeros((q.shape[0], 0), np.int64), np.zeros((q.shape[0], 0), np.float32)

@@ -23,6 +23,8 @@ from ..models.base import LocalFeatures
 from . import engine as eng
 from . import migrate
 from .blobs import from_blob, stack_blobs, to_blob
+from .compressed_index import CompressedIndex
+from .compressed_index import default_conf as compressed_default_conf
 from .index import GlobalIndex
 from .reads import columns, keypoints_of, utility_rows
 from .records import PlaceInfo, TraverseInfo, UtilityRows
@@ -31,6 +33,8 @@ from .writer import MapWriter
 
 # pg_advisory_xact_lock key of a map's writers: "vprdb" in ASCII; one map per database.
 PG_WRITE_LOCK_KEY = 0x7670726462
+# Maps this large get a compressed global index (an exact scan of 50k x 1792 float32 is ~360 MB).
+EXACT_INDEX_BELOW = 50_000
 
 
 class MapStore:
@@ -195,12 +199,37 @@ class MapStore:
         with self._read() as conn:
             return utility_rows(conn, self._settings.num_clusters, after_id)
 
-    def global_index(self) -> GlobalIndex:
-        """Every place's VLAD vector, read in one query into one contiguous matrix."""
+    def global_index(
+        self, exact_below: int = EXACT_INDEX_BELOW, conf: dict | None = None, chunk: int = 50_000
+    ) -> GlobalIndex | CompressedIndex:
+        """Every place's VLAD vector in memory: exact below `exact_below` places, else compressed.
+
+        A compressed index is fitted on an even sample of the map, then filled `chunk` places at a time,
+        so the full vectors of a large map never sit in memory together (1M x 1792 float32 = 7.2 GB).
+        """
+        n = self.place_count()
+        if n < exact_below:
+            ids, vectors = self._vlads(sa.true())
+            return GlobalIndex(ids, vectors)
+        conf = {**compressed_default_conf, **(conf or {})}
+        step = max(1, n // max(conf["train_size"], conf["pca_samples"]))
+        _, sample = self._vlads(places.c.id % step == 0)
+        index = CompressedIndex.fit(sample, n, conf)
+        del sample
+        last = 0
+        while True:
+            ids, vectors = self._vlads(places.c.id > last, limit=chunk)
+            if not len(ids):
+                return index
+            index.add(ids, vectors)
+            last = int(ids[-1])
+
+    def _vlads(self, where: sa.ColumnElement, limit: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        stmt = sa.select(places.c.id, places.c.vlad).where(where).order_by(places.c.id).limit(limit)
         with self._read() as conn:
-            ids, vlads = columns(conn, sa.select(places.c.id, places.c.vlad).order_by(places.c.id))
+            ids, vlads = columns(conn, stmt)
         dim = len(vlads[0]) // 4 if len(ids) else 0
-        return GlobalIndex(np.asarray(ids, np.int64), stack_blobs(vlads, "f4", (len(ids), dim)))
+        return np.asarray(ids, np.int64), stack_blobs(vlads, "f4", (len(ids), dim))
 
     def keypoints(
         self, place_ids: Sequence[int], kept: Mapping[int, np.ndarray] | None = None

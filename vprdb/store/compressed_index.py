@@ -1,0 +1,245 @@
+"""A compressed global index for large maps: PCA-reduced vectors in an inverted file (IVF).
+
+Why: at 1M places the full 1792-d float32 matrix is 7.2 GB, and even an exact scan of PCA-128 float32
+(512 MB) costs ~80-100 ms on these 2 cores: one query is bound by memory bandwidth, so the index must
+read less per query, not only hold less. Here every vector is projected on the map's top `dim`
+principal components and stored float16 (1M x 256 = 512 MB), grouped by its coarse k-means list
+(fitted on the first `coarse_dim` components, the ones with the most variance). A query scans only the
+`probe` lists nearest to it (~3-5% of the map at 1M), exactly in float32 on the reduced vectors, and
+re-ranks the best `rerank` with the full vectors when they are kept (small maps only).
+Distances are L2 in the PCA subspace unless full vectors are kept: a lower bound of the true distance.
+
+Build it in one go (`CompressedIndex(place_ids, vectors)`) or stream a map that does not fit in memory:
+`CompressedIndex.fit(sample)`, then `add(ids, vectors)` chunk by chunk.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+
+from ..errors import VprdbError
+
+default_conf = {
+    "dim": 128,  # PCA components kept (capped at the sample's rank)
+    "dtype": "float32",  # storage of the reduced vectors (float16 halves it, but converting costs ~5x)
+    "pca_samples": 20_000,  # vectors the projection is fitted on
+    "coarse_dim": 64,  # leading components the coarse quantizer works on
+    "lists": None,  # coarse lists; None: ~sqrt(N) of the fitting sample's map size hint
+    "probe": 48,  # lists scanned per query
+    "rerank": 100,  # short list re-ranked with the full vectors, when kept
+    "keep_full": False,  # keep the full vectors for the re-rank (memory: N x D float32)
+    "train_size": 50_000,  # vectors the coarse k-means is trained on
+    "iterations": 12,
+    "seed": 0,
+}
+
+
+def fit_pca(sample: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """(mean (D,), components (d, D)) of the top d <= rank principal directions.
+
+    The eigendecomposition runs on the smaller of the covariance and the Gram matrix, and asks LAPACK
+    for the top d pairs only (a full 1792 x 1792 `eigh` costs seconds on these cores).
+    """
+    x = np.asarray(sample, np.float32)
+    mean = x.mean(0)
+    centred = x - mean  # float32 products (the big ones), float64 eigendecomposition
+    gram = centred.shape[0] < centred.shape[1]
+    m = ((centred @ centred.T) if gram else (centred.T @ centred)).astype(np.float64)
+    d = min(dim, m.shape[0] - 1 if gram else m.shape[0])
+    w, v = scipy.linalg.eigh(m, subset_by_index=[m.shape[0] - d, m.shape[0] - 1], driver="evr")
+    w, v = w[::-1], v[:, ::-1]
+    keep = w > max(w[0], 0.0) * 1e-10  # drop directions the sample does not span
+    w, v = w[keep], v[:, keep]
+    comps = (v.T @ centred.astype(np.float64)) / np.sqrt(w)[:, None] if gram else v.T
+    return mean, np.ascontiguousarray(comps, np.float32)
+
+
+def kmeans(x: np.ndarray, k: int, iterations: int, seed: int) -> np.ndarray:
+    """Lloyd's k-means (k, d) float32; an emptied centroid is re-seeded on a random point."""
+    rng = np.random.default_rng(seed)
+    x = np.asarray(x, np.float32)
+    centroids = x[rng.choice(len(x), k, replace=False)].copy()
+    x_sq = np.einsum("ij,ij->i", x, x)
+    for _ in range(iterations):
+        labels = nearest(x, centroids, x_sq)
+        counts = np.bincount(labels, minlength=k)
+        sums = np.zeros_like(centroids)
+        np.add.at(sums, labels, x)
+        empty = counts == 0
+        centroids[~empty] = sums[~empty] / counts[~empty, None]
+        centroids[empty] = x[rng.choice(len(x), int(empty.sum()), replace=False)]
+    return centroids
+
+
+def nearest(x: np.ndarray, centroids: np.ndarray, x_sq: np.ndarray | None = None, chunk: int = 65536):
+    """Index of the nearest centroid of each row, chunked so the distance matrix stays small."""
+    c_sq = np.einsum("ij,ij->i", centroids, centroids)
+    out = np.empty(len(x), np.int64)
+    for s in range(0, len(x), chunk):
+        block = x[s : s + chunk]
+        d = c_sq[None, :] - 2.0 * (block @ centroids.T)
+        out[s : s + chunk] = d.argmin(1)
+    return out
+
+
+class CompressedIndex:
+    def __init__(
+        self, place_ids: np.ndarray, vectors: np.ndarray, conf: dict | None = None
+    ) -> None:
+        """Fit on the map's own vectors and index all of them (the map fits in memory)."""
+        vectors = _matrix(vectors, len(place_ids))
+        self._setup(vectors, len(vectors), conf)
+        self.add(place_ids, vectors)
+
+    @classmethod
+    def fit(cls, sample: np.ndarray, size_hint: int, conf: dict | None = None) -> CompressedIndex:
+        """An empty index whose projection and coarse lists are fitted on `sample` of a map of about
+        `size_hint` places; fill it with `add`."""
+        index = cls.__new__(cls)
+        index._setup(_matrix(sample, len(sample)), size_hint, conf)
+        return index
+
+    def _setup(self, sample: np.ndarray, size_hint: int, conf: dict | None) -> None:
+        self.conf = {**default_conf, **(conf or {})}
+        if len(sample) < 2:
+            raise VprdbError("a compressed index needs at least 2 vectors to fit on")
+        self._input_dim = int(sample.shape[1])
+        self.mean, self.components = fit_pca(sample[: self.conf["pca_samples"]], int(self.conf["dim"]))
+        reduced = self._project(sample[: self.conf["train_size"]])
+        lists = self.conf["lists"] or int(round(np.sqrt(max(size_hint, 1))))
+        lists = int(np.clip(lists, 1, len(reduced)))
+        self._coarse_dim = min(int(self.conf["coarse_dim"]), reduced.shape[1])
+        self.centroids = kmeans(
+            reduced[:, : self._coarse_dim], lists, int(self.conf["iterations"]), int(self.conf["seed"])
+        )
+        empty = np.zeros(0, np.int64)
+        full = np.zeros((0, self._input_dim), np.float32) if self.conf["keep_full"] else None
+        self._chunks: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = [
+            (empty, np.zeros((0, self.components.shape[0]), self.conf["dtype"]), empty, full)
+        ]
+        self._built = False
+
+    def _project(self, x: np.ndarray) -> np.ndarray:
+        return (np.asarray(x, np.float32) - self.mean) @ self.components.T
+
+    def add(self, place_ids: np.ndarray, vectors: np.ndarray) -> None:
+        """Project and file a chunk of vectors (the full ones are dropped unless `keep_full`)."""
+        ids = np.asarray(place_ids, np.int64)
+        x = _matrix(vectors, len(ids))
+        if x.shape[1] != self._input_dim:
+            raise VprdbError(f"vectors have dimension {x.shape[1]}, the index {self._input_dim}")
+        reduced = self._project(x)
+        lists = nearest(reduced[:, : self._coarse_dim], self.centroids)
+        full = np.array(x, np.float32) if self.conf["keep_full"] else None
+        self._chunks.append((ids, reduced.astype(self.conf["dtype"]), lists, full))
+        self._built = False
+
+    def _build(self) -> None:
+        """Join the chunks, ordered by list so that each list is one contiguous block."""
+        ids, reduced, lists, full = (list(parts) for parts in zip(*self._chunks, strict=True))
+        lists = np.concatenate(lists)
+        order = np.argsort(lists, kind="stable")
+        lists = lists[order]
+        self.place_ids = np.concatenate(ids)[order]
+        self.reduced = np.concatenate(reduced)[order]
+        self.full = np.concatenate(full)[order] if self.conf["keep_full"] else None
+        self._chunks = [(self.place_ids, self.reduced, lists, self.full)]
+        self._sq_norms = _row_sq_norms(self.reduced)
+        self._offsets = np.searchsorted(lists, np.arange(len(self.centroids) + 1))
+        self._built = True
+
+    def __len__(self) -> int:
+        return int(sum(len(c[0]) for c in self._chunks))
+
+    @property
+    def dim(self) -> int:
+        """The dimension of the vectors it indexes (and of the queries it takes)."""
+        return self._input_dim
+
+    @property
+    def nbytes(self) -> int:
+        """Memory of what a search reads: reduced vectors, norms, ids, projection, lists, full vectors."""
+        if not self._built:
+            self._build()
+        parts = (self.reduced, self._sq_norms, self.place_ids, self.mean, self.components, self.centroids,
+                 self._offsets)
+        return int(sum(a.nbytes for a in parts) + (self.full.nbytes if self.full is not None else 0))
+
+    def search(self, queries: np.ndarray, top_c: int) -> tuple[np.ndarray, np.ndarray]:
+        """(place_ids (B, C), distances (B, C)), nearest first; C = min(top_c, N)."""
+        if not self._built:
+            self._build()
+        q = np.asarray(queries, np.float32)
+        q = q.reshape(1, -1) if q.ndim == 1 else q
+        if q.ndim != 2 or q.shape[1] != self.dim:
+            raise VprdbError(f"query dimension {q.shape[-1]} does not match the index ({self.dim})")
+        c = min(int(top_c), len(self))
+        ids = np.zeros((len(q), max(c, 0)), np.int64)
+        dists = np.zeros((len(q), max(c, 0)), np.float32)
+        if c <= 0:
+            return ids, dists
+        reduced = self._project(q)
+        probe = min(int(self.conf["probe"]), len(self.centroids))
+        coarse = nearest_lists(reduced[:, : self._coarse_dim], self.centroids, probe)
+        for b in range(len(q)):
+            rows, sq = self._scan(coarse[b], reduced[b], c)
+            if self.full is not None:
+                short = _smallest(sq, min(int(self.conf["rerank"]), len(rows)))
+                rows = rows[short]
+                diff = self.full[rows] - q[b]
+                sq = np.einsum("ij,ij->i", diff, diff)
+            best = _smallest(sq, c)
+            best = best[np.argsort(sq[best], kind="stable")]
+            ids[b] = self.place_ids[rows[best]]
+            dists[b] = np.sqrt(np.maximum(sq[best], 0.0))
+        return ids, dists
+
+    def _scan(self, lists: np.ndarray, q: np.ndarray, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of the probed lists and their squared reduced distances to q; every row when the lists
+        hold fewer than c. Each list is a contiguous block, scanned in place (no gather)."""
+        spans = [(int(self._offsets[j]), int(self._offsets[j + 1])) for j in lists]
+        if sum(hi - lo for lo, hi in spans) < c:
+            spans = [(0, len(self.place_ids))]
+        q_sq = float(q @ q)
+        rows = np.concatenate([np.arange(lo, hi) for lo, hi in spans])
+        sq = np.concatenate([
+            self._sq_norms[lo:hi] - 2.0 * (self.reduced[lo:hi].astype(np.float32, copy=False) @ q)
+            for lo, hi in spans
+        ]) + q_sq
+        return rows, sq
+
+
+def nearest_lists(x: np.ndarray, centroids: np.ndarray, probe: int) -> np.ndarray:
+    """(B, probe) nearest coarse lists of each row, nearest first."""
+    d = np.einsum("ij,ij->i", centroids, centroids)[None, :] - 2.0 * (x @ centroids.T)
+    part = _smallest_rows(d, probe)
+    order = np.argsort(np.take_along_axis(d, part, 1), axis=1, kind="stable")
+    return np.take_along_axis(part, order, 1)
+
+
+def _smallest(values: np.ndarray, k: int) -> np.ndarray:
+    if k >= len(values):
+        return np.arange(len(values))
+    return np.argpartition(values, k - 1)[:k]
+
+
+def _smallest_rows(values: np.ndarray, k: int) -> np.ndarray:
+    if k >= values.shape[1]:
+        return np.broadcast_to(np.arange(values.shape[1]), values.shape).copy()
+    return np.argpartition(values, k - 1, axis=1)[:, :k]
+
+
+def _matrix(vectors: np.ndarray, n: int) -> np.ndarray:
+    x = np.asarray(vectors, np.float32)
+    if x.ndim != 2 or x.shape[0] != n:
+        raise VprdbError(f"vectors must be (N, dim) for N={n}, got {x.shape}")
+    return x
+
+
+def _row_sq_norms(x: np.ndarray, chunk: int = 65536) -> np.ndarray:
+    out = np.empty(len(x), np.float32)
+    for s in range(0, len(x), chunk):
+        block = x[s : s + chunk].astype(np.float32)
+        out[s : s + chunk] = np.einsum("ij,ij->i", block, block)
+    return out
