@@ -61,15 +61,31 @@ def test_eval_beats_chance_and_es_ps_keeps_fewer_descriptors(street_map, street)
         str(street.ground_truth),
         "--tolerance",
         "2",
+        "--modes",
+        "vanilla,es,es+ps",
+        "--top-c",
+        "10",
+        "--sequence",
         "--json",
     )
-    rows = {(r["mode"], r["matcher"]): r for r in json.loads(proc.stdout)["rows"]}
-    assert set(m for m, _ in rows) == {"global", "vanilla", "clusters", "es", "ps", "es+ps"}
-    vanilla, esps = rows[("vanilla", "mnn-ransac")], rows[("es+ps", "mnn-ransac")]
+    data = json.loads(proc.stdout)
+    rows = {(r["mode"], r["sequence"]): r for r in data["rows"]}
+    assert set(rows) == {
+        ("global", False),
+        ("vanilla", False),
+        ("es", False),
+        ("es+ps", False),
+        ("vanilla", True),
+        ("es", True),
+        ("es+ps", True),
+    }
+    assert data["queries"] == 24 and data["top_c"] == 10
+    vanilla, esps = rows[("vanilla", False)], rows[("es+ps", False)]
     chance = 5 / 24
     assert vanilla["recall@1"] > 3 * chance
     assert esps["recall@1"] > 3 * chance
     assert vanilla["storage"] == 1.0 and esps["storage"] < 0.95
+    assert esps["time"] < 1.0  # fewer keypoints to match than vanilla
     for r in rows.values():
         assert 0 <= r["recall@1"] <= r["recall@5"] <= r["recall@10"] <= r["recall@20"] <= 1
 
