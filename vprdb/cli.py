@@ -625,14 +625,24 @@ def demo(
     out: Annotated[Path, typer.Option(help="Folder for the synthetic traverses and the demo map.")] = Path(
         "demo"
     ),
-    frames: Annotated[int, typer.Option(help="Frames per traverse.")] = 80,
+    frames: Annotated[int, typer.Option(help="Frames per traverse.")] = 60,
     seed: Annotated[int, typer.Option(help="Seed of the synthetic street.")] = 0,
 ) -> None:
     """The whole job on an embedded synthetic street: build a map, query the second traverse, evaluate."""
     from .demo import run_demo
 
-    with _user_errors():
-        result = run_demo(out, frames=frames, seed=seed, log=err.print)
+    with _user_errors(), _progress() as bar:
+        tasks = {
+            "ingest": bar.add_task("ingest reference", total=frames, rate=""),
+            "query": bar.add_task("query + evaluate", total=frames, rate=""),
+        }
+        result = run_demo(
+            out,
+            frames=frames,
+            seed=seed,
+            log=bar.console.print,
+            progress=lambda stage, done, total: bar.update(tasks[stage], completed=done, total=total),
+        )
     err.print(
         eval_table(
             result.report.rows, f"synthetic street: {result.report.queries} queries, tolerance 2 frames, C=20"

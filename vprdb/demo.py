@@ -6,7 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import map_settings
+from .config import SequenceSettings, map_settings
 from .evaluate import EvalReport, evaluate, load_ground_truth
 from .pipeline import Ingestor
 from .sources import open_source
@@ -22,9 +22,16 @@ class DemoResult:
 
 
 def run_demo(
-    out: Path, frames: int = 80, seed: int = 0, log: Callable[[str], None] = lambda _: None
+    out: Path,
+    frames: int = 60,
+    seed: int = 0,
+    log: Callable[[str], None] = lambda _: None,
+    progress: Callable[[str, int, int], None] = lambda stage, done, total: None,
 ) -> DemoResult:
-    """Write both traverses, build a fresh map from the first, evaluate the second against it."""
+    """Write both traverses, build a fresh map from the first, evaluate the second against it.
+
+    `progress(stage, done, total)` is called as places are ingested and queries evaluated.
+    """
     out.mkdir(parents=True, exist_ok=True)
     paths = write_demo(out, StreetConfig(seed=seed, num_frames=frames))
     log(f"wrote {frames} reference and {frames} query frames under {out}")
@@ -32,10 +39,22 @@ def run_demo(
     for stale in (map_path, Path(f"{map_path}.wal")):
         stale.unlink(missing_ok=True)
     with MapStore.create(map_path, map_settings(position_kind="frames")) as store:
-        report = Ingestor(store).run(open_source(str(paths.reference)), "reference", "synthetic, daylight")
+
+        def on_event(kind: str, payload: dict) -> None:
+            if kind == "batch":
+                progress("ingest", payload["ingested"], frames)
+
+        report = Ingestor(store, events=on_event).run(
+            open_source(str(paths.reference)), "reference", "synthetic, daylight"
+        )
         log(f"ingested {report.ingested} places at {report.rate:.2f} img/s")
     with MapStore.open(map_path, readonly=True) as store:
         evaluation = evaluate(
-            store, open_source(str(paths.query)), load_ground_truth(paths.ground_truth), tolerance=2
+            store,
+            open_source(str(paths.query)),
+            load_ground_truth(paths.ground_truth),
+            tolerance=2,
+            sequence=SequenceSettings(),
+            progress=lambda n: progress("query", n, frames),
         )
     return DemoResult(map_path, evaluation, report.rate)
