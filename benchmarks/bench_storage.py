@@ -35,6 +35,10 @@ def measure(map_path: Path, sample: int = 500) -> dict:
         view = UtilityView.from_store(store)
         order = np.array([view.row[int(p)] for p in place_ids], int)
         kept = {mode: view.kept_masks(mode)[order] for mode in ("es", "ps", "es+ps")}
+        k = store.settings.num_clusters
+        sweep = {mode: [float((view.kept_masks(mode, top_x=x)[order] * counts).sum() / counts.sum())
+                        for x in range(1, k + 1)] for mode in ("ps", "es+ps")}
+        high_es = int(view.es_high.sum())
         tables = store.table_bytes()
         settings = store.settings
     vanilla = float(counts.sum()) / n * per_keypoint
@@ -53,6 +57,7 @@ def measure(map_path: Path, sample: int = 500) -> dict:
         "descriptor_dim": int(dim), "bytes_per_keypoint": per_keypoint,
         "settings": {"extractor": settings.extractor, "max_keypoints": settings.max_keypoints},
         "per_place_bytes": per_place, "keypoint_bytes_by_mode": keypoints,
+        "high_es_clusters": high_es, "kept_fraction_by_top_x": sweep,
         "table_bytes": tables, "table_bytes_per_place": {k: v / n for k, v in tables.items()},
     }
 
@@ -78,6 +83,10 @@ def print_table(result: dict) -> None:
     kb = result["keypoint_bytes_by_mode"]
     ratios = ", ".join(f"{m} {v / kb['vanilla']:.3f}" for m, v in kb.items())
     print(f"keypoints kept by mode, / vanilla: {ratios}")
+    print(f"high-ES clusters X' = {result['high_es_clusters']} (ES+PS keeps the top X'-1 by default); "
+          "kept keypoint fraction by top X:")
+    for mode, fractions in result["kept_fraction_by_top_x"].items():
+        print(f"  {mode:6s} " + " ".join(f"{x + 1}:{f:.2f}" for x, f in enumerate(fractions)))
     print("table bytes per place (blobs + 8 B per other value): " + ", ".join(
         f"{k} {v:.0f}" for k, v in result["table_bytes_per_place"].items()))
     print_targets(result["targets"])
