@@ -32,6 +32,15 @@ NASTY = "x'); DROP TABLE places; --"
 W, H = SMALL.width, SMALL.height
 NON_UTF8 = os.fsdecode(b"caf\xe9 au lait.jpg")  # a Latin-1 name: not UTF-8
 
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """CLI children use one torch thread: two spinning threads per process on 2 shared cores ran ingest
+    ~30x slower here (benchmarks/bench_concurrency.py --threads 2)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("OMP_NUM_THREADS", "1")
+        yield
+
+
 
 def jpeg(rgb: np.ndarray, quality: int = 92) -> bytes:
     bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)

@@ -30,6 +30,15 @@ pytest_plugins = ["pgserver"]
 FRAMES = 6
 TEAMS = [f"team{i}" for i in range(1, 5)]
 
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """CLI children use one torch thread: two spinning threads per process on 2 shared cores ran ingest
+    ~30x slower here (benchmarks/bench_concurrency.py --threads 2)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("OMP_NUM_THREADS", "1")
+        yield
+
+
 
 @pytest.fixture(scope="module")
 def traverses(tmp_path_factory) -> dict[str, str]:
@@ -50,7 +59,7 @@ def ingest_process(target: str, source: str, traverse: str) -> subprocess.Popen:
         [sys.executable, "-m", "vprdb", "ingest", target, source, "--traverse", traverse, "--frame-positions",
          "--batch-size", "2"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
-        env={**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"},  # writers share 2 cores
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
 
 

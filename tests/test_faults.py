@@ -22,6 +22,15 @@ from mapcheck import create_small_map, map_problems, recompute_gap, traverse_cou
 pytest_plugins = ["pgserver"]
 FRAMES = 10
 
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """CLI children use one torch thread: two spinning threads per process on 2 shared cores ran ingest
+    ~30x slower here (benchmarks/bench_concurrency.py --threads 2)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("OMP_NUM_THREADS", "1")
+        yield
+
+
 
 @pytest.fixture(scope="module")
 def route(tmp_path_factory) -> str:
