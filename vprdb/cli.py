@@ -53,6 +53,17 @@ SourceArg = Annotated[
     ),
 ]
 
+_SEQ = SequenceSettings()
+MaxSpeedOpt = Annotated[
+    int, typer.Option(help="Sequence filter: places per frame the stream may move, either way.")
+]
+JumpOpt = Annotated[
+    float, typer.Option(help="Sequence filter: belief spread uniformly each frame (re-localization).")
+]
+TrustOpt = Annotated[
+    float, typer.Option(help="Sequence filter: belief mass above which the sequence answer is trusted.")
+]
+
 
 def _fail(message: str, code: int = 1) -> None:
     err.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
@@ -317,6 +328,9 @@ def query(
         bool, typer.Option(help="Also filter over the trajectory (a causal Bayes filter over places).")
     ] = False,
     reset_every: Annotated[int, typer.Option(help="With --sequence: restart the filter every N frames.")] = 0,
+    max_speed: MaxSpeedOpt = _SEQ.max_speed,
+    jump_probability: JumpOpt = _SEQ.jump_probability,
+    trust_mass: TrustOpt = _SEQ.trust_mass,
 ) -> None:
     """Localize a stream of frames: one JSON line per frame on stdout (a bad frame gives an error line).
 
@@ -343,7 +357,10 @@ def query(
         live = _live_view(store, view_port) if view else None
         if live is not None:
             err.print(f"live view: {live.url}")
-        tracker = TrajectoryTracker(localizer, reset_every=reset_every) if sequence else None
+        tracker = None
+        if sequence:
+            seq = SequenceSettings(max_speed, jump_probability, trust_mass=trust_mass)
+            tracker = TrajectoryTracker(localizer, seq, reset_every=reset_every)
         frames = open_source(source, every=every, follow=follow, stop=stop)
         previous = signal.getsignal(signal.SIGINT)
         if follow:
@@ -424,6 +441,9 @@ def eval_cmd(
     sequence: Annotated[
         bool, typer.Option(help="Add sequence-filtered rows (vanilla, es, ps, es+ps) to the table.")
     ] = False,
+    max_speed: MaxSpeedOpt = _SEQ.max_speed,
+    jump_probability: JumpOpt = _SEQ.jump_probability,
+    trust_mass: TrustOpt = _SEQ.trust_mass,
 ) -> None:
     """The paper's Table I on your data: Recall@1/5/10/20, storage and time per mode and matcher."""
     from .evaluate import evaluate, load_ground_truth, plot_sweep, write_csv
@@ -464,7 +484,9 @@ def eval_cmd(
                 clusters=_parse_clusters(clusters),
                 reference_traverse=traverse,
                 sweep=bool(sweep_csv or sweep_png),
-                sequence=SequenceSettings() if sequence else None,
+                sequence=SequenceSettings(max_speed, jump_probability, trust_mass=trust_mass)
+                if sequence
+                else None,
                 progress=lambda n: bar.update(task, completed=n, rate=""),
             )
         store.close()
