@@ -74,7 +74,7 @@ def test_an_ingest_killed_at_random_moments_leaves_whole_places_and_a_rerun_comp
     counts = []
     for _ in range(3):
         proc = start_ingest(str(path), route)
-        killed = kill_after_first_write(proc, duckdb_written(path), rng.uniform(0.0, 2.5))
+        killed = kill_after_first_write(proc, duckdb_written(path), rng.uniform(0.0, 1.2))
         assert killed or proc.returncode == 0, proc.stderr.read()
         assert map_problems(str(path)) == []
         assert recompute_gap(str(path)) < 1e-9
