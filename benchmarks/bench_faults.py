@@ -29,6 +29,8 @@ sys.path.insert(0, str(REPO / "tests"))
 from mapcheck import create_small_map, map_problems, recompute_gap, traverse_counts, write_traverses  # noqa: E402
 from pgserver import PgServer  # noqa: E402
 
+from vprdb.store import MapStore  # noqa: E402
+
 
 def start(target: str, source: str) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -37,10 +39,16 @@ def start(target: str, source: str) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO, env=env)
 
 
+def progress(target: str) -> tuple[bool, int]:
+    with MapStore.open(target, readonly=True) as store:
+        return store.vocabulary() is not None, store.place_count()
+
+
 def first_write(target: str):
-    """A cheap probe that turns true once the writer has touched the map."""
-    if "://" in target:  # PostgreSQL readers never block the writer
-        return lambda: bool(traverse_counts(target))
+    """A cheap probe that turns true once this run has written to the map."""
+    if "://" in target:  # PostgreSQL readers never block the writer: watch for its first commit
+        now = progress(target)
+        return lambda: progress(target) != now
     path = Path(target)
     wal, mtime = path.with_name(path.name + ".wal"), path.stat().st_mtime_ns
     return lambda: wal.exists() or path.stat().st_mtime_ns != mtime

@@ -70,7 +70,9 @@ def test_every_stored_field_reads_back(target):
     store, ids, records = build_map(target)
     vocab = np.random.default_rng(1).standard_normal((K, D)).astype(np.float32)
     with store.writer() as w:
+        assert w.vocabulary() is None
         w.set_vocabulary(vocab)
+        np.testing.assert_array_equal(w.vocabulary(), vocab)
         w.set_geo_origin(48.1, 11.5)
         w.set_es(np.arange(K, dtype=np.float64) / 3, len(ids))
         w.set_model_versions({"xfeat": "0.1.4"})

@@ -19,7 +19,7 @@ from sqlalchemy.engine import Connection
 
 from ..config import MapSettings
 from ..errors import VprdbError
-from .blobs import to_blob
+from .blobs import from_blob, to_blob
 from .engine import utf8
 from .reads import utility_rows
 from .records import PlaceRecord, UtilityRows
@@ -34,6 +34,11 @@ class MapWriter:
         self._k = settings.num_clusters
 
     # ------------------------------------------------------------------------------ map metadata
+    def vocabulary(self) -> np.ndarray | None:
+        """The stored vocabulary as this transaction sees it (another writer may have fitted it first)."""
+        blob, dim = self._conn.execute(sa.select(map_meta.c.vocabulary, map_meta.c.vocab_dim)).one()
+        return None if blob is None else from_blob(blob, "f4", (self._k, dim))
+
     def set_vocabulary(self, centroids: np.ndarray) -> None:
         centroids = np.asarray(centroids, np.float32)
         if centroids.ndim != 2 or centroids.shape[0] != self._k:
