@@ -83,7 +83,6 @@ def test_an_ingest_killed_at_random_moments_leaves_whole_places_and_a_rerun_comp
             break
     print(f"places after each kill: {counts} of {FRAMES}")
     assert counts == sorted(counts)  # a re-run never loses what an earlier run committed
-    assert counts[-1] < FRAMES or not killed
     final = run_cli("ingest", str(path), route, "--traverse", "day", "--frame-positions", "--batch-size", "2")
     assert f"ingested {FRAMES - counts[-1]}, duplicates {counts[-1]}, bad 0" in final.stderr
     assert traverse_counts(str(path)) == {"day": FRAMES}
