@@ -42,7 +42,7 @@ from vprdb.config import map_settings  # noqa: E402
 from vprdb.store import MapStore  # noqa: E402
 from vprdb.store.transfer import copy_map  # noqa: E402
 
-REPORT = re.compile(r"ingested (\d+), duplicates \d+, bad \d+ in ([\d.]+) s")
+REPORT = re.compile(r"ingested (\d+), skipped \d+, duplicates \d+ in ([\d.]+) s")
 
 
 def ingest(target: str, source: str, traverse: str, threads: int) -> subprocess.Popen:

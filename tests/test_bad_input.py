@@ -139,7 +139,7 @@ def test_one_manifest_of_bad_input_stores_the_good_frames_and_skips_the_rest_in_
 
     stored = [n for n, outcome in EXPECTED.items() if outcome == "stored"]
     bad = {n: why for n, why in EXPECTED.items() if why not in ("stored", "duplicate")}
-    assert f"ingested {len(stored)}, duplicates 1, bad {len(bad)}" in first.stderr
+    assert f"ingested {len(stored)}, skipped {len(bad)}, duplicates 1" in first.stderr
     skipped = [line for line in first.stderr.splitlines() if line.startswith("skipped ")]
     assert len(skipped) == len(bad)
     for name, why in bad.items():
@@ -160,7 +160,7 @@ def test_one_manifest_of_bad_input_stores_the_good_frames_and_skips_the_rest_in_
     assert map_problems(target) == [] and recompute_gap(target) < 1e-9
 
     again = run_cli("ingest", target, str(manifest), "--traverse", NASTY, "--allow-outside")
-    assert f"ingested 1, duplicates {len(stored) + 1}, bad {len(bad) - 1}" in again.stderr
+    assert f"ingested 1, skipped {len(bad) - 1}, duplicates {len(stored) + 1}" in again.stderr
     after = stored_paths(target)
     assert {k: after[k] for k in names} == names and "outside.jpg" in after  # nothing stored is lost
     assert map_problems(target) == [] and recompute_gap(target) < 1e-9
@@ -177,7 +177,7 @@ def test_a_video_that_ends_early_stores_the_frames_before_the_cut(tmp_path):
     target = create_small_map(str(tmp_path / "video.vprdb"))
     proc = run_cli("ingest", target, str(tmp_path / "cut.avi"), "--traverse", "dashcam", "--frame-positions")
     count = traverse_counts(target)["dashcam"]
-    assert 3 <= count < 12 and f"ingested {count}, duplicates 0, bad 0" in proc.stderr
+    assert 3 <= count < 12 and f"ingested {count}, skipped 0, duplicates 0" in proc.stderr
     assert map_problems(target) == [] and recompute_gap(target) < 1e-9
 
 

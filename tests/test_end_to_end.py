@@ -102,5 +102,5 @@ def test_reingesting_the_same_traverse_changes_nothing(street_map, street, tmp_p
     copy = tmp_path / "copy.vprdb"
     shutil.copy(street_map, copy)
     proc = run_cli("ingest", str(copy), str(street.reference), "--traverse", "reference", "--frame-positions")
-    assert "ingested 0, duplicates 24" in proc.stderr
+    assert "ingested 0, skipped 0, duplicates 24" in proc.stderr
     assert json.loads(run_cli("info", str(copy), "--json").stdout)["places"] == 24

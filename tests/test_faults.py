@@ -84,7 +84,7 @@ def test_an_ingest_killed_at_random_moments_leaves_whole_places_and_a_rerun_comp
     print(f"places after each kill: {counts} of {FRAMES}")
     assert counts == sorted(counts)  # a re-run never loses what an earlier run committed
     final = run_cli("ingest", str(path), route, "--traverse", "day", "--frame-positions", "--batch-size", "2")
-    assert f"ingested {FRAMES - counts[-1]}, duplicates {counts[-1]}, bad 0" in final.stderr
+    assert f"ingested {FRAMES - counts[-1]}, skipped 0, duplicates {counts[-1]}" in final.stderr
     assert traverse_counts(str(path)) == {"day": FRAMES}
     assert map_problems(str(path)) == []
     assert recompute_gap(str(path)) < 1e-9
@@ -116,7 +116,7 @@ def test_a_postgresql_server_stopped_mid_ingest_gives_a_one_line_error_and_a_rer
     stored = place_count(url)
     assert 0 < stored < FRAMES and map_problems(url) == [] and recompute_gap(url) < 1e-9
     final = run_cli("ingest", url, route, "--traverse", "day", "--frame-positions", "--batch-size", "2")
-    assert f"ingested {FRAMES - stored}, duplicates {stored}, bad 0" in final.stderr
+    assert f"ingested {FRAMES - stored}, skipped 0, duplicates {stored}" in final.stderr
     assert traverse_counts(url) == {"day": FRAMES}
     assert map_problems(url) == [] and recompute_gap(url) < 1e-9
 

@@ -192,7 +192,9 @@ def ingest(
             def on_event(kind: str, payload: dict) -> None:
                 if kind == "bad":
                     state["bad"] += 1
-                    bar.console.print(f"[yellow]skipped[/] {payload['error']}", highlight=False)
+                    bar.console.print(
+                        f"[yellow]skipped[/] {payload['error']}", highlight=False, soft_wrap=True
+                    )
                 elif kind == "vocabulary":
                     bar.console.print(
                         f"fitted the map's vocabulary: K={payload['clusters']} on {payload['frames']} frames"
@@ -208,7 +210,7 @@ def ingest(
             )
         store.close()
     err.print(
-        f"ingested {report.ingested}, duplicates {report.duplicates}, bad {report.bad} "
+        f"ingested {report.ingested}, skipped {report.bad}, duplicates {report.duplicates} "
         f"in {report.seconds:.1f} s ({report.rate:.2f} img/s)"
     )
 

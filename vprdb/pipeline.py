@@ -126,6 +126,8 @@ class Ingestor:
         origin = self.store.geo_origin()
         for frame in frames:
             try:
+                if frame.error:
+                    raise BadFrameError(f"{frame.name}: {frame.error}")
                 if origin is None and frame.lat is not None and frame.lon is not None:
                     origin = (float(frame.lat), float(frame.lon))
                     with self.store.writer() as w:
@@ -159,7 +161,12 @@ class Ingestor:
         cells = feats.transpose(0, 2, 3, 1).reshape(-1, feats.shape[1])
         centroids = self.encoder.fit_vocabulary(cells, seed=self.settings.seed)
         with self.store.writer() as w:
-            w.set_vocabulary(centroids)
+            existing = w.vocabulary()
+            if existing is None:
+                w.set_vocabulary(centroids)
+            else:  # another writer fitted it first: one vocabulary per map (features do not depend on it)
+                centroids = existing
+                self.encoder.set_vocabulary(centroids)
         self.events("vocabulary", {"frames": len(first), "clusters": int(centroids.shape[0])})
         return feats
 
