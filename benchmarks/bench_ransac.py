@@ -14,30 +14,20 @@ import json
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from vprdb.config import QuerySettings
 from vprdb.evaluate import Correctness, load_ground_truth
-from vprdb.models.matchers import RANSAC_CONFIDENCE, RANSAC_MAX_ITERS, mutual_nearest_neighbours
+from vprdb.models.matchers import ESTIMATORS, mutual_nearest_neighbours, ransac_inliers
 from vprdb.pipeline import Localizer, prepare_frame
 from vprdb.sources import open_source
 from vprdb.store import MapStore
 
-METHODS = {
-    "ransac": cv2.RANSAC,
-    "usac_default": cv2.USAC_DEFAULT,
-    "usac_accurate": cv2.USAC_ACCURATE,
-    "usac_magsac": cv2.USAC_MAGSAC,
-    "usac_fast": cv2.USAC_FAST,
-}
+METHODS = tuple(ESTIMATORS)
 
 
-def inliers(p0: np.ndarray, p1: np.ndarray, method: int) -> int:
-    if len(p0) < 4:
-        return 0
-    _, mask = cv2.findHomography(p0, p1, method, 3.0, maxIters=RANSAC_MAX_ITERS, confidence=RANSAC_CONFIDENCE)
-    return 0 if mask is None else int(mask.sum())
+def inliers(p0: np.ndarray, p1: np.ndarray, method: str) -> int:
+    return int(ransac_inliers(p0, p1, estimator=method).sum())
 
 
 def main() -> None:
@@ -77,11 +67,11 @@ def main() -> None:
                     len(q) + len(r),
                 )
             )
-        for m, method in METHODS.items():
+        for m in METHODS:
             scores = []
             for p0, p1, total in pairs_of_query:
                 t0 = time.perf_counter()
-                n = inliers(p0, p1, method)
+                n = inliers(p0, p1, m)
                 seconds[m] += time.perf_counter() - t0
                 scores.append(n / total)
             top = int(ids[int(np.argmax(scores))])

@@ -364,3 +364,24 @@ def test_user_weight_models_say_they_need_a_file() -> None:
         get_extractor("superpoint")
     with pytest.raises(VprdbError, match="superglue_outdoor.pth"):
         get_matcher("superglue")
+
+
+def test_every_homography_estimator_finds_the_planted_inliers_among_outliers() -> None:
+    from vprdb.models.matchers import ESTIMATORS, ransac_inliers
+
+    rng = np.random.default_rng(11)
+    p0 = rng.uniform([0, 0], [640, 480], size=(400, 2)).astype(np.float32)
+    p1 = rng.uniform([0, 0], [640, 480], size=(400, 2)).astype(np.float32)
+    h = np.array([[1.02, 0.01, 12.0], [-0.01, 0.98, -7.0], [0.0, 0.0, 1.0]], np.float32)
+    p1[:80] = cv2.perspectiveTransform(p0[None, :80], h)[0]  # 80 true matches, 320 wrong ones
+    for estimator in ESTIMATORS:
+        mask = ransac_inliers(p0, p1, estimator=estimator)
+        assert mask[:80].sum() >= 78 and mask[80:].sum() <= 4, estimator
+
+
+def test_an_unknown_estimator_is_a_clear_error() -> None:
+    from vprdb.errors import VprdbError
+
+    q = random_features(50)
+    with pytest.raises(VprdbError, match="unknown homography estimator 'lmeds'"):
+        get_matcher("mnn-ransac", estimator="lmeds").match(q, q)

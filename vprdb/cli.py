@@ -60,6 +60,13 @@ MaxSpeedOpt = Annotated[
 JumpOpt = Annotated[
     float, typer.Option(help="Sequence filter: belief spread uniformly each frame (re-localization).")
 ]
+EstimatorOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="mnn-ransac's homography estimator: ransac (the paper's, default) or usac_accurate "
+        "(~20x faster verification; -3 R@1 on GardensPoint's hardest pair)."
+    ),
+]
 TrustOpt = Annotated[
     float, typer.Option(help="Sequence filter: belief mass above which the sequence answer is trusted.")
 ]
@@ -311,6 +318,7 @@ def query(
     source: SourceArg,
     mode: Annotated[str, typer.Option(help=f"Keypoint selection: {', '.join(SELECTION_MODES)}.")] = "es+ps",
     matcher: Annotated[str | None, typer.Option(help="Matcher (default: the map's).")] = None,
+    estimator: EstimatorOpt = None,
     top_c: Annotated[int, typer.Option(help="Candidates retrieved by the global descriptor.")] = 20,
     top_x: Annotated[
         int | None, typer.Option(help="Clusters kept by ps / es+ps (default 10 / X'-1).")
@@ -349,6 +357,7 @@ def query(
         settings = QuerySettings(
             mode=mode,
             matcher=matcher,
+            estimator=estimator,
             top_c=top_c,
             top_x=top_x,
             clusters=_parse_clusters(clusters),
@@ -421,6 +430,7 @@ def eval_cmd(
         float | None, typer.Option(help="Frames (reference_index GT) or metres (default P).")
     ] = None,
     matchers: Annotated[str, typer.Option(help="Comma-separated matchers, or 'all' compatible ones.")] = "",
+    estimator: EstimatorOpt = None,
     modes: Annotated[
         str, typer.Option(help="Comma-separated selection modes.")
     ] = "vanilla,clusters,es,ps,es+ps",
@@ -486,6 +496,7 @@ def eval_cmd(
                 clusters=_parse_clusters(clusters),
                 reference_traverse=traverse,
                 sweep=bool(sweep_csv or sweep_png),
+                estimator=estimator,
                 sequence=SequenceSettings(max_speed, jump_probability, trust_mass=trust_mass)
                 if sequence
                 else None,

@@ -66,6 +66,7 @@ class QuerySettings:
 
     mode: SelectionMode = "es+ps"
     matcher: str | None = None  # None: the map's matcher
+    estimator: str | None = None  # mnn-ransac's homography estimator; None: RANSAC, the paper's
     top_c: int = 20
     top_x: int | None = None  # None: 10 for ps, X'-1 for es+ps
     clusters: tuple[int, ...] = ()  # for mode "clusters" (the Cluster Consistency baseline)

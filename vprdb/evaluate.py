@@ -189,6 +189,7 @@ def evaluate(
     reference_traverse: str | None = None,
     sweep: bool = False,
     sequence: SequenceSettings | None = None,
+    estimator: str | None = None,
     threads: int = 2,
     progress: Callable[[int], None] | None = None,
 ) -> EvalReport:
@@ -197,7 +198,7 @@ def evaluate(
     localizer = Localizer(store, QuerySettings(mode="vanilla", top_c=top_c, threads=threads))
     judge = Correctness(store, gt, tolerance, reference_traverse)
     matcher_names = list(matchers or [store.settings.matcher])
-    matcher_objs = {m: build_matcher(m, store.settings) for m in matcher_names}
+    matcher_objs = {m: build_matcher(m, store.settings, estimator) for m in matcher_names}
     view = localizer.view
     consistent = clusters or default_consistent_clusters(localizer)
     configs = [

@@ -39,8 +39,9 @@ def pixel_clusters(image: np.ndarray, assignment: np.ndarray) -> np.ndarray:
     return upsample_assignment(assignment, (w, h))
 
 
-def blend(image: np.ndarray, colours: np.ndarray, alpha: float, where: np.ndarray | None = None
-          ) -> np.ndarray:
+def blend(
+    image: np.ndarray, colours: np.ndarray, alpha: float, where: np.ndarray | None = None
+) -> np.ndarray:
     """image * (1 - alpha) + colours * alpha, only where `where` (all pixels when None)."""
     mixed = image.astype(np.float32) * (1 - alpha) + colours.astype(np.float32) * alpha
     mixed = mixed.round().astype(np.uint8)
@@ -69,8 +70,9 @@ def cluster_palette(k: int) -> np.ndarray:
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB).reshape(-1, 3)
 
 
-def es_mask(image: np.ndarray, assignment: np.ndarray, es_high: np.ndarray, alpha: float | None = None
-            ) -> np.ndarray:
+def es_mask(
+    image: np.ndarray, assignment: np.ndarray, es_high: np.ndarray, alpha: float | None = None
+) -> np.ndarray:
     """The ES mask: cells of low-ES clusters painted red over a grey image; kept (high-ES) cells stay grey."""
     alpha = default_conf["alpha"] if alpha is None else alpha
     cells = pixel_clusters(image, assignment)
@@ -87,8 +89,9 @@ def cluster_ranks(ranking: np.ndarray) -> np.ndarray:
     return ranks
 
 
-def ps_map(image: np.ndarray, assignment: np.ndarray, ranking: np.ndarray, alpha: float | None = None
-           ) -> np.ndarray:
+def ps_map(
+    image: np.ndarray, assignment: np.ndarray, ranking: np.ndarray, alpha: float | None = None
+) -> np.ndarray:
     """The PS ranking as a colour map over the image: most useful cluster blue, least useful red (jet)."""
     alpha = default_conf["alpha"] if alpha is None else alpha
     ranks = cluster_ranks(ranking)
@@ -97,15 +100,17 @@ def ps_map(image: np.ndarray, assignment: np.ndarray, ranking: np.ndarray, alpha
     return blend(image, colours[pixel_clusters(image, assignment)], alpha)
 
 
-def cluster_map(image: np.ndarray, assignment: np.ndarray, num_clusters: int, alpha: float | None = None
-                ) -> np.ndarray:
+def cluster_map(
+    image: np.ndarray, assignment: np.ndarray, num_clusters: int, alpha: float | None = None
+) -> np.ndarray:
     """The hard cluster assignment: each cluster in its own colour (`cluster_palette`) over the image."""
     alpha = default_conf["alpha"] if alpha is None else alpha
     return blend(image, cluster_palette(num_clusters)[pixel_clusters(image, assignment)], alpha)
 
 
-def draw_keypoints(image: np.ndarray, keypoints: np.ndarray, kept: np.ndarray, radius: int | None = None
-                   ) -> np.ndarray:
+def draw_keypoints(
+    image: np.ndarray, keypoints: np.ndarray, kept: np.ndarray, radius: int | None = None
+) -> np.ndarray:
     """Kept keypoints as green dots, discarded ones as red dots (kept drawn last, on top)."""
     radius = default_conf["radius"] if radius is None else radius
     out = np.ascontiguousarray(_rgb(image)).copy()
@@ -124,13 +129,20 @@ def side_by_side(left: np.ndarray, right: np.ndarray, gap: int | None = None) ->
     height = max(left.shape[0], right.shape[0])
     canvas = np.full((height, left.shape[1] + gap + right.shape[1], 3), 255, np.uint8)
     canvas[: left.shape[0], : left.shape[1]] = left
-    canvas[: right.shape[0], left.shape[1] + gap:] = right
+    canvas[: right.shape[0], left.shape[1] + gap :] = right
     return canvas
 
 
-def match_lines(query: np.ndarray, reference: np.ndarray, query_keypoints: np.ndarray,
-                reference_keypoints: np.ndarray, matches: np.ndarray, inliers: np.ndarray,
-                draw_outliers: bool = False, gap: int | None = None) -> np.ndarray:
+def match_lines(
+    query: np.ndarray,
+    reference: np.ndarray,
+    query_keypoints: np.ndarray,
+    reference_keypoints: np.ndarray,
+    matches: np.ndarray,
+    inliers: np.ndarray,
+    draw_outliers: bool = False,
+    gap: int | None = None,
+) -> np.ndarray:
     """The query (left) and the reference (right) side by side, a green line per inlier match.
 
     `matches` (M, 2) index the query's and the reference's keypoints; outliers are drawn thin red when asked.
@@ -196,8 +208,9 @@ def es_chart(es: np.ndarray, es_high: np.ndarray, size: Sequence[int] = (640, 30
     cv2.line(out, (left, bottom), (width - right, bottom), INK, 1)
     cv2.line(out, (left, top), (left, bottom), INK, 1)
     for value in (floor, ceil):
-        cv2.putText(out, f"{value:.3g}", (4, y_of(value) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.38, INK, 1,
-                    cv2.LINE_AA)
+        cv2.putText(
+            out, f"{value:.3g}", (4, y_of(value) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.38, INK, 1, cv2.LINE_AA
+        )
     if es_high.any() and (~es_high).any():
         split = y_of(0.5 * (es[~es_high].max() + es[es_high].min()))
         for x in range(left, width - right, 12):

@@ -46,8 +46,9 @@ def build_extractor(settings: MapSettings) -> object:
     )
 
 
-def build_matcher(name: str, settings: MapSettings) -> object:
-    return get_matcher(name, extractor=settings.extractor)
+def build_matcher(name: str, settings: MapSettings, estimator: str | None = None) -> object:
+    """A matcher for the map's descriptors; `estimator` applies to mnn-ransac (others refuse it)."""
+    return get_matcher(name, extractor=settings.extractor, estimator=estimator)
 
 
 # ----------------------------------------------------------------------------------------------- ingest
@@ -369,7 +370,7 @@ class Localizer:
             raise VprdbError(f"{store.target}: the map has no places yet (ingest a traverse first)")
         self.encoder = build_encoder(self.settings, store.vocabulary())
         self.extractor = build_extractor(self.settings)
-        self.matcher = build_matcher(query.matcher or self.settings.matcher, self.settings)
+        self.matcher = build_matcher(query.matcher or self.settings.matcher, self.settings, query.estimator)
         self.index = store.global_index()
         self.view = UtilityView.from_store(store)
         self.kept = self.view.kept_masks(query.mode, query.top_x, query.clusters)

@@ -29,8 +29,13 @@ import numpy as np
 from .errors import VprdbError
 
 _LEFT, _RIGHT = 0, 1
-_FONTS = (cv2.FONT_HERSHEY_SIMPLEX, cv2.FONT_HERSHEY_DUPLEX, cv2.FONT_HERSHEY_COMPLEX,
-          cv2.FONT_HERSHEY_TRIPLEX, cv2.FONT_HERSHEY_PLAIN)
+_FONTS = (
+    cv2.FONT_HERSHEY_SIMPLEX,
+    cv2.FONT_HERSHEY_DUPLEX,
+    cv2.FONT_HERSHEY_COMPLEX,
+    cv2.FONT_HERSHEY_TRIPLEX,
+    cv2.FONT_HERSHEY_PLAIN,
+)
 _LETTERS = np.array(list("ABCDEFGHKLMNPRSTUVWXYZ0123456789&"))
 _X_LEVELS = 7  # rip-map levels along the street (grazing views minify x far more than z)
 _Z_LEVELS = 4
@@ -81,8 +86,15 @@ class TraverseStyle:
 
 
 REFERENCE = TraverseStyle()
-QUERY = TraverseStyle(lateral_shift_m=1.0, brightness=0.7, gamma=1.3, colour_cast=(0.9, 0.95, 1.1),
-                      noise=3.0, yaw_jitter_deg=1.5, seed=1)
+QUERY = TraverseStyle(
+    lateral_shift_m=1.0,
+    brightness=0.7,
+    gamma=1.3,
+    colour_cast=(0.9, 0.95, 1.1),
+    noise=3.0,
+    yaw_jitter_deg=1.5,
+    seed=1,
+)
 
 
 @dataclass(frozen=True)
@@ -101,6 +113,7 @@ def _colour(rng: np.random.Generator, lo: int = 40, hi: int = 230) -> tuple[int,
 
 
 # ---------------------------------------------------------------- textures (RGBA uint8, row 0 = top)
+
 
 def _value_noise(rng: np.random.Generator, h: int, w: int, cells: tuple[int, ...]) -> np.ndarray:
     """Multi-octave value noise in about [-1, 1]: coarse blotches plus grain."""
@@ -163,8 +176,9 @@ def _poster(img: np.ndarray, rng: np.random.Generator, box: tuple[int, int, int,
     for _ in range(int(rng.integers(3, 9))):
         c = (int(rng.integers(x0, x1)), int(rng.integers(y0, y1)))
         axes = (int(rng.integers(2, max(3, w // 3))), int(rng.integers(2, max(3, h // 3))))
-        cv2.ellipse(img, c, axes, float(rng.uniform(0, 180)), 0, 360, (*_colour(rng, 0, 256), 255), -1,
-                    cv2.LINE_AA)
+        cv2.ellipse(
+            img, c, axes, float(rng.uniform(0, 180)), 0, 360, (*_colour(rng, 0, 256), 255), -1, cv2.LINE_AA
+        )
     if rng.random() < 0.5:
         for _ in range(int(rng.integers(2, 6))):
             p = [(int(rng.integers(x0, x1)), int(rng.integers(y0, y1))) for _ in range(2)]
@@ -289,8 +303,16 @@ def _car(ppm: int, h_max: int) -> np.ndarray:
         cv2.rectangle(img, (int(x0 * ppm), h_max - h + 6), (int(x1 * ppm), sill - 2), (70, 90, 110, 255), -1)
     lamp = (int(0.1 * ppm), b - int(0.55 * ppm)), (int(0.4 * ppm), b - int(0.4 * ppm))
     cv2.rectangle(img, *lamp, (250, 240, 180, 255), -1)
-    cv2.putText(img, "TAXI 42", (int(1.6 * ppm), b - int(0.25 * ppm)), cv2.FONT_HERSHEY_DUPLEX, ppm / 40,
-                (255, 255, 255, 255), max(1, ppm // 20), cv2.LINE_AA)
+    cv2.putText(
+        img,
+        "TAXI 42",
+        (int(1.6 * ppm), b - int(0.25 * ppm)),
+        cv2.FONT_HERSHEY_DUPLEX,
+        ppm / 40,
+        (255, 255, 255, 255),
+        max(1, ppm // 20),
+        cv2.LINE_AA,
+    )
     for cx in (0.8, 3.4):
         c = (int(cx * ppm), b)
         cv2.circle(img, c, int(0.35 * ppm), (20, 20, 20, 255), -1, cv2.LINE_AA)
@@ -373,11 +395,12 @@ def insert_landmark(image: np.ndarray, patch: np.ndarray, xy: tuple[int, int]) -
     h, w = patch.shape[:2]
     x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + w, image.shape[1]), min(y + h, image.shape[0])
     if x1 > x0 and y1 > y0:
-        out[y0:y1, x0:x1] = patch[y0 - y:y1 - y, x0 - x:x1 - x]
+        out[y0:y1, x0:x1] = patch[y0 - y : y1 - y, x0 - x : x1 - x]
     return out
 
 
 # ---------------------------------------------------------------- geometry and rip-maps
+
 
 def _ripmap(strips: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All (x level, z level) reductions of each side's strip in one atlas.
@@ -399,7 +422,7 @@ def _ripmap(strips: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarra
             block = rows
             for lx, w in enumerate(widths):
                 block = block if lx == 0 else cv2.resize(block, (w, h), interpolation=cv2.INTER_AREA)
-                atlas[yoff[s, lz]:yoff[s, lz] + h, xoff[lx]:xoff[lx] + w] = block
+                atlas[yoff[s, lz] : yoff[s, lz] + h, xoff[lx] : xoff[lx] + w] = block
     return atlas, xoff.astype(np.float32), yoff.astype(np.float32)
 
 
@@ -413,8 +436,17 @@ class _PlaneMaps:
     visibility: np.ndarray  # (H, W) float32 1 - haze, 0 where no plane is hit
 
 
-def _plane_maps(rays: np.ndarray, cam_y: float, cam_h: float, offsets: tuple[float, float], height_m: float,
-                ppm: int, xoff: np.ndarray, yoff: np.ndarray, far_m: float) -> _PlaneMaps:
+def _plane_maps(
+    rays: np.ndarray,
+    cam_y: float,
+    cam_h: float,
+    offsets: tuple[float, float],
+    height_m: float,
+    ppm: int,
+    xoff: np.ndarray,
+    yoff: np.ndarray,
+    far_m: float,
+) -> _PlaneMaps:
     """Intersect every pixel's ray with the left (y = +offset) and right (y = -offset) vertical planes."""
     dx, dy, dz = rays
     left = dy > 0
@@ -435,7 +467,7 @@ def _plane_maps(rays: np.ndarray, cam_y: float, cam_h: float, offsets: tuple[flo
     fx, fz = footprint(tx), footprint(tz)
     lx = np.clip(np.round(np.log2(np.maximum(fx, 1e-6))), 0, _X_LEVELS - 1).astype(np.int64)
     lz = np.clip(np.round(np.log2(np.maximum(fz, 1e-6))), 0, _Z_LEVELS - 1).astype(np.int64)
-    sx, sz = (0.5 ** lx).astype(np.float32), (0.5 ** lz).astype(np.float32)
+    sx, sz = (0.5**lx).astype(np.float32), (0.5**lz).astype(np.float32)
     side = np.where(left, _LEFT, _RIGHT)
     base_x = np.where(valid, xoff[lx] + tx * sx - 0.5, -1e4).astype(np.float32)
     map_y = np.where(valid, yoff[side, lz] + tz * sz - 0.5, -1e4).astype(np.float32)
@@ -520,8 +552,9 @@ class Street:
     def _make_segment(self, side: int, index: int) -> np.ndarray:
         a, b = self._segments[side][index]
         c = self.config
-        seg = _facade_segment(c.seed, side, index, b - a, round(c.facade_height_m * c.pixels_per_metre),
-                              c.pixels_per_metre)
+        seg = _facade_segment(
+            c.seed, side, index, b - a, round(c.facade_height_m * c.pixels_per_metre), c.pixels_per_metre
+        )
         return np.ascontiguousarray(seg[:, ::-1]) if side == _RIGHT else seg  # x runs right to left there
 
     def _facade_strip(self, side: int, x0: int, width: int) -> np.ndarray:
@@ -532,7 +565,7 @@ class Street:
                 continue
             seg = self._segment(side, i)
             lo, hi = max(a, x0), min(b, x0 + width)
-            strip[:, lo - x0:hi - x0] = seg[:, lo - a:hi - a]
+            strip[:, lo - x0 : hi - x0] = seg[:, lo - a : hi - a]
         return strip
 
     def _kerb_strip(self, side: int, x0: int, width: int) -> np.ndarray:
@@ -549,8 +582,8 @@ class Street:
             a = round(pos) - obj.shape[1] // 2
             lo, hi = max(a, x0), min(a + obj.shape[1], x0 + width)
             if hi > lo:
-                src = obj[:, lo - a:hi - a]
-                dst = strip[:, lo - x0:hi - x0]
+                src = obj[:, lo - a : hi - a]
+                dst = strip[:, lo - x0 : hi - x0]
                 np.copyto(dst, src, where=src[..., 3:] > 0)
             k += 1
         return strip
@@ -578,10 +611,26 @@ class Street:
             v, u = np.mgrid[0:h, 0:w].astype(np.float64)
             rays = (np.ones_like(u), -(u - (w - 1) / 2) / self.focal, -(v - (h - 1) / 2) / self.focal)
             ppm = c.pixels_per_metre
-            facades = _plane_maps(rays, cam_y, c.camera_height_m, (c.facade_offset_m, c.facade_offset_m),
-                                  c.facade_height_m, ppm, *tile0.facade_offsets, c.far_m)
-            kerb = _plane_maps(rays, cam_y, c.camera_height_m, (c.kerb_offset_m, c.kerb_offset_m),
-                               c.object_height_m, ppm, *tile0.kerb_offsets, c.far_m)
+            facades = _plane_maps(
+                rays,
+                cam_y,
+                c.camera_height_m,
+                (c.facade_offset_m, c.facade_offset_m),
+                c.facade_height_m,
+                ppm,
+                *tile0.facade_offsets,
+                c.far_m,
+            )
+            kerb = _plane_maps(
+                rays,
+                cam_y,
+                c.camera_height_m,
+                (c.kerb_offset_m, c.kerb_offset_m),
+                c.object_height_m,
+                ppm,
+                *tile0.kerb_offsets,
+                c.far_m,
+            )
             self._geometry[key] = _Geometry(facades, kerb, _background(h, w), (mx, my), self.focal)
         return self._geometry[key]
 
@@ -596,8 +645,9 @@ class Street:
         a = math.radians(yaw_deg)
         rot = np.array([[math.cos(a), 0, -math.sin(a)], [0, 1, 0], [math.sin(a), 0, math.cos(a)]])
         homography = k_out @ rot @ np.linalg.inv(k_in)
-        out = cv2.warpPerspective(canvas, homography, (c.width, c.height), flags=cv2.INTER_LINEAR,
-                                  borderMode=cv2.BORDER_REPLICATE)
+        out = cv2.warpPerspective(
+            canvas, homography, (c.width, c.height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
         return np.clip(out, 0, 255).astype(np.uint8)
 
 

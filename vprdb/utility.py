@@ -262,8 +262,11 @@ class IncrementalUtility:
         elif any(a is None for a in sums):
             raise VprdbError("utility state needs ps_sum, neg_count and es_sum together")
         else:
-            state = UtilityState(np.asarray(ps_sum, np.float64), np.asarray(neg_count, np.int64),
-                                 np.asarray(es_sum, np.float64))
+            state = UtilityState(
+                np.asarray(ps_sum, np.float64),
+                np.asarray(neg_count, np.int64),
+                np.asarray(es_sum, np.float64),
+            )
             n = slices.shape[0]
             shapes = (state.ps_sum.shape, state.neg_count.shape, state.es_sum.shape)
             if shapes != ((n, self.num_clusters), (n,), (self.num_clusters,)):
@@ -290,13 +293,16 @@ class IncrementalUtility:
         self._neg_count = np.zeros(capacity, np.int64)
 
     def _grow(self) -> None:
-        n, old = self._n, (self._slices, self._sq_norms, self._presence, self._positions, self._ps_sum,
-                           self._neg_count)
+        n, old = (
+            self._n,
+            (self._slices, self._sq_norms, self._presence, self._positions, self._ps_sum, self._neg_count),
+        )
         self._allocate(self._dim, 2 * self._presence.shape[0])
         self._slices[:, :n] = old[0][:, :n]
         self._sq_norms[:, :n] = old[1][:, :n]
-        for new, prev in zip((self._presence, self._positions, self._ps_sum, self._neg_count), old[2:],
-                             strict=True):
+        for new, prev in zip(
+            (self._presence, self._positions, self._ps_sum, self._neg_count), old[2:], strict=True
+        ):
             new[:n] = prev[:n]
 
     @property

@@ -62,19 +62,32 @@ class PlaceRenderer:
             raise VprdbError(f"{self.store.target}: no place with id {place_id}")
         return self.view.row[place_id]
 
-    def kept_clusters(self, place_id: int, mode: str = "es+ps", top_x: int | None = None,
-                      clusters: tuple[int, ...] = ()) -> np.ndarray:
+    def kept_clusters(
+        self, place_id: int, mode: str = "es+ps", top_x: int | None = None, clusters: tuple[int, ...] = ()
+    ) -> np.ndarray:
         """(K,) bool: the clusters whose keypoints the place keeps under a selection mode."""
         i = self._row(place_id)
-        return utility.select_clusters(mode, self.view.ranking(i), self.view.presence[i], self.view.es_high,
-                                       top_x=top_x, clusters=clusters)
+        return utility.select_clusters(
+            mode,
+            self.view.ranking(i),
+            self.view.presence[i],
+            self.view.es_high,
+            top_x=top_x,
+            clusters=clusters,
+        )
 
     def keypoints(self, place_id: int) -> tuple[LocalFeatures, np.ndarray]:
         """All the place's keypoints and their clusters."""
         return self.store.keypoints([place_id])[place_id]
 
-    def render(self, place_id: int, overlay: str, mode: str = "es+ps", top_x: int | None = None,
-               kept: np.ndarray | None = None) -> np.ndarray:
+    def render(
+        self,
+        place_id: int,
+        overlay: str,
+        mode: str = "es+ps",
+        top_x: int | None = None,
+        kept: np.ndarray | None = None,
+    ) -> np.ndarray:
         """The place's image with one overlay; `kept` (K,) overrides the clusters `mode` keeps."""
         if overlay not in OVERLAYS:
             raise VprdbError(f"unknown overlay {overlay!r}; choose one of {', '.join(OVERLAYS)}")
@@ -94,8 +107,9 @@ class PlaceRenderer:
         return overlays.cluster_map(image, assignment, self.store.settings.num_clusters)
 
 
-def render_place(store: MapStore, place_id: int, overlay: str, mode: str = "es+ps",
-                 top_x: int | None = None) -> np.ndarray:
+def render_place(
+    store: MapStore, place_id: int, overlay: str, mode: str = "es+ps", top_x: int | None = None
+) -> np.ndarray:
     """One place's image with an overlay (es, ps, keypoints, clusters, image), RGB uint8: `vprdb render`."""
     return PlaceRenderer(store).render(place_id, overlay, mode, top_x)
 
@@ -157,8 +171,14 @@ def _ascii(text: str) -> str:
 class MapViewer:
     """A viser server showing one map opened read-only; `show_query` pushes a query result to every page."""
 
-    def __init__(self, store: MapStore, host: str = "127.0.0.1", port: int = 8080,
-                 query: QuerySettings = QuerySettings(), owns_store: bool = False) -> None:
+    def __init__(
+        self,
+        store: MapStore,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        query: QuerySettings = QuerySettings(),
+        owns_store: bool = False,
+    ) -> None:
         self.store = store
         self.query = query
         self._owns_store = owns_store
@@ -231,13 +251,15 @@ class MapViewer:
                 return
             names = list(self.places)
             self.traverse = gui.add_dropdown("Traverse", names, initial_value=names[0])
-            self.place = gui.add_slider("Place", min=0, max=len(self.places[names[0]]) - 1, step=1,
-                                        initial_value=0)
+            self.place = gui.add_slider(
+                "Place", min=0, max=len(self.places[names[0]]) - 1, step=1, initial_value=0
+            )
             self.overlay = gui.add_dropdown("Overlay", OVERLAYS, initial_value="es")
             self.mode = gui.add_dropdown("Selection mode", VIEW_MODES, initial_value="es+ps")
             self.place_info = gui.add_markdown("")
-            self.place_image = gui.add_image(np.zeros((48, 64, 3), np.uint8), label="Place image",
-                                             format="jpeg", jpeg_quality=85)
+            self.place_image = gui.add_image(
+                np.zeros((48, 64, 3), np.uint8), label="Place image", format="jpeg", jpeg_quality=85
+            )
         self.traverse.on_update(lambda _: self._on_traverse())
         self.place.on_update(lambda _: self._on_place())
         self.overlay.on_update(lambda _: self._refresh_place())
@@ -247,13 +269,16 @@ class MapViewer:
         gui = self.server.gui
         es, high = self.view.es, self.view.es_high
         with gui.add_folder("Map"):
-            self.es_chart = gui.add_image(overlays.es_chart(es, high), label="ES utility per cluster",
-                                          format="png")
+            self.es_chart = gui.add_image(
+                overlays.es_chart(es, high), label="ES utility per cluster", format="png"
+            )
             low = ", ".join(str(k) for k in np.flatnonzero(~high)) or "none"
             ratio = f"{es.max() / es.min():.3f}" if es.size and es.min() > 0 else "n/a"
             traverses = ", ".join(f"{_md(n)} ({len(p)})" for n, p in self.places.items()) or "none"
-            gui.add_markdown(f"**{len(self.view.place_ids)} places** · traverses: {traverses}  \n"
-                             f"low-ES (dustbin) clusters: {low} · ES max/min {ratio}")
+            gui.add_markdown(
+                f"**{len(self.view.place_ids)} places** · traverses: {traverses}  \n"
+                f"low-ES (dustbin) clusters: {low} · ES max/min {ratio}"
+            )
             self.trajectory_info = gui.add_markdown("")
 
     def _build_query_gui(self) -> None:
@@ -262,18 +287,26 @@ class MapViewer:
         with panel.add_tab("Query"):
             self.upload = gui.add_upload_button("Upload a query image", mime_type="image/*")
             self.query_status = gui.add_markdown(
-                "No query yet: run `vprdb query MAP FRAMES --view`, or upload an image.")
-            self.query_image = gui.add_image(np.zeros((48, 64, 3), np.uint8), label="Query image",
-                                             format="jpeg", visible=False)
+                "No query yet: run `vprdb query MAP FRAMES --view`, or upload an image."
+            )
+            self.query_image = gui.add_image(
+                np.zeros((48, 64, 3), np.uint8), label="Query image", format="jpeg", visible=False
+            )
             self.candidates = gui.add_markdown("")
-            self.match_image = gui.add_image(np.zeros((48, 64, 3), np.uint8), label="Best match (inliers)",
-                                             format="jpeg", visible=False)
-            self.kept_image = gui.add_image(np.zeros((48, 64, 3), np.uint8),
-                                            label="Candidate kept keypoints", format="jpeg", visible=False)
+            self.match_image = gui.add_image(
+                np.zeros((48, 64, 3), np.uint8), label="Best match (inliers)", format="jpeg", visible=False
+            )
+            self.kept_image = gui.add_image(
+                np.zeros((48, 64, 3), np.uint8),
+                label="Candidate kept keypoints",
+                format="jpeg",
+                visible=False,
+            )
         panel.dock_left()
         panel.set_width(460)
-        self.upload.on_upload(lambda event: self.query_upload(event.target.value.name,
-                                                              event.target.value.content))
+        self.upload.on_upload(
+            lambda event: self.query_upload(event.target.value.name, event.target.value.content)
+        )
 
     def _build_scene(self) -> None:
         scene = self.server.scene
@@ -287,14 +320,21 @@ class MapViewer:
             rows = [self.view.row[p] for p in ids]
             node = name.replace("/", "_")  # a slash would nest scene nodes
             self.clouds[name] = scene.add_point_cloud(
-                f"/traverses/{node}", self.points[rows], np.zeros((len(rows), 3), np.uint8),
-                point_size=self.point_size, point_shape="circle", point_shading="flat")
+                f"/traverses/{node}",
+                self.points[rows],
+                np.zeros((len(rows), 3), np.uint8),
+                point_size=self.point_size,
+                point_shape="circle",
+                point_shading="flat",
+            )
             start = self.points[rows[0]] + np.array([0.0, -3 * self.point_size, 0.0], np.float32)
             scene.add_label(f"/labels/{node}", name, position=tuple(float(v) for v in start))
-        self.selected = scene.add_icosphere("/selected", radius=self.point_size, color=SELECTED_COLOUR,
-                                            visible=False)
-        self.query_marker = scene.add_icosphere("/query_best", radius=self.point_size,
-                                                color=QUERY_COLOUR, visible=False)
+        self.selected = scene.add_icosphere(
+            "/selected", radius=self.point_size, color=SELECTED_COLOUR, visible=False
+        )
+        self.query_marker = scene.add_icosphere(
+            "/query_best", radius=self.point_size, color=QUERY_COLOUR, visible=False
+        )
         self.server.initial_camera.position = (0.0, -0.8 * SCENE_EXTENT, 0.8 * SCENE_EXTENT)
         self.server.initial_camera.look_at = (0.0, 0.0, 0.0)
         self._colour_trajectories()
@@ -358,7 +398,8 @@ class MapViewer:
                 f"**Place {pid}** · traverse {_md(info.traverse)} · frame {info.seq_index}{where}  \n"
                 f"{kept_n} of {total} keypoints kept under {_md(mode)}{share} · "
                 f"clusters kept: {' '.join(str(k) for k in np.flatnonzero(kept)) or 'none'}  \n"
-                f"overlay: {_md(overlay)} · {_md(_OVERLAY_HELP[overlay])}")
+                f"overlay: {_md(overlay)} · {_md(_OVERLAY_HELP[overlay])}"
+            )
             self.selected.position = tuple(float(v) for v in self.points[i])
             self.selected.visible = True
 
@@ -372,12 +413,14 @@ class MapViewer:
         self.trajectory_info.content = (
             f"3D scene: each traverse's places, coloured by the fraction of keypoints kept under "
             f"{_md(mode)} (purple 0%, yellow 100%; this map {span}); red marks the selected place, "
-            "orange the last query's best match.")
+            "orange the last query's best match."
+        )
 
     # -- query --------------------------------------------------------------------------------------
 
-    def show_query(self, frame_name: str, image: np.ndarray, result: QueryResult,
-                   localizer: Localizer | None = None) -> None:
+    def show_query(
+        self, frame_name: str, image: np.ndarray, result: QueryResult, localizer: Localizer | None = None
+    ) -> None:
         """Show a query result: the image, the top-C candidates, the best match and its kept keypoints.
 
         localizer: the one that answered the query, whose kept clusters the candidates were matched with;
@@ -398,7 +441,8 @@ class MapViewer:
             self.query_status.content = (
                 f"**Query** {_md(frame_name)} → **place {best.place_id}** ({_md(traverse)} "
                 f"frame {seq}) · score {best.score:.4f} · {best.inliers} inliers · "
-                f"{result.query_keypoints} query keypoints · {total:.0f} ms")
+                f"{result.query_keypoints} query keypoints · {total:.0f} ms"
+            )
             self.candidates.content = self._candidate_table(result)
             self.match_image.image = self._match_image(frame_name, image, result, kept_row)
             self.match_image.visible = True
@@ -424,16 +468,21 @@ class MapViewer:
         return self.traverse_names.get(int(self.view.traverse_ids[i]), "?"), int(self.view.seq_index[i])
 
     def _candidate_table(self, result: QueryResult) -> str:
-        lines = ["| rank | place | traverse | frame | score | inliers | kept kpts | global dist |",
-                 "|---:|---:|---|---:|---:|---:|---:|---:|"]
+        lines = [
+            "| rank | place | traverse | frame | score | inliers | kept kpts | global dist |",
+            "|---:|---:|---|---:|---:|---:|---:|---:|",
+        ]
         for rank, c in enumerate(result.candidates, 1):
             traverse, seq = self._where(c.place_id)
-            lines.append(f"| {rank} | {c.place_id} | {_md(traverse)} | {seq} | {c.score:.4f} | {c.inliers} | "
-                         f"{c.kept_keypoints} | {c.global_distance:.3f} |")
+            lines.append(
+                f"| {rank} | {c.place_id} | {_md(traverse)} | {seq} | {c.score:.4f} | {c.inliers} | "
+                f"{c.kept_keypoints} | {c.global_distance:.3f} |"
+            )
         return f"**Top {len(result.candidates)} candidates** (best first)\n\n" + "\n".join(lines)
 
-    def _match_image(self, frame_name: str, image: np.ndarray, result: QueryResult, kept_row: np.ndarray
-                     ) -> np.ndarray:
+    def _match_image(
+        self, frame_name: str, image: np.ndarray, result: QueryResult, kept_row: np.ndarray
+    ) -> np.ndarray:
         best = result.best
         reference = self.renderer.image(best.place_id)
         match = (result.matches or {}).get(best.place_id)
@@ -443,8 +492,9 @@ class MapViewer:
         elif len(ref) != best.kept_keypoints:  # matched under other kept clusters: indices would lie
             pair, note = overlays.side_by_side(image, reference), "kept keypoints differ from the query's"
         else:
-            pair = overlays.match_lines(image, reference, result.features.keypoints, ref.keypoints,
-                                        match.matches, match.inliers)
+            pair = overlays.match_lines(
+                image, reference, result.features.keypoints, ref.keypoints, match.matches, match.inliers
+            )
             note = f"{match.num_inliers} inliers"
         return overlays.caption(pair, _ascii(f"query {frame_name}  |  place {best.place_id}: {note}"))
 
@@ -516,8 +566,13 @@ def best_match(localizer: Localizer, image: np.ndarray, result: QueryResult) -> 
     return dataclasses.replace(result, features=features, matches={pid: match})
 
 
-def serve(target: str, host: str = "127.0.0.1", port: int = 8080, block: bool = True,
-          query: QuerySettings | None = None) -> MapViewer:
+def serve(
+    target: str,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    block: bool = True,
+    query: QuerySettings | None = None,
+) -> MapViewer:
     """`vprdb serve`: open the map read-only and serve the view; blocks until Ctrl-C unless told not to.
 
     `query` sets how uploaded images are answered (default: the paper's ES+PS, C=20).

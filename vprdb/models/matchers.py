@@ -24,6 +24,18 @@ RANSAC_THRESHOLD_PX = 3.0
 RANSAC_MAX_ITERS = 2000
 RANSAC_CONFIDENCE = 0.995
 MIN_HOMOGRAPHY_MATCHES = 4
+# The homography estimators on offer. Classic RANSAC (the paper's) runs all its iterations on a wrong
+# candidate: 31-60 ms per candidate on this CPU against 1.5-3.3 ms for OpenCV's USAC_ACCURATE. On
+# GardensPoint (benchmarks/bench_ransac.py, 100 queries) USAC kept Recall@1 on day_right -> night_right
+# (93.0 both) but lost 3 points on the hard day_left -> night_right pair (82.0 -> 79.0), so the paper's
+# RANSAC stays the default and USAC is the fast choice (`--estimator usac_accurate`).
+ESTIMATORS = {
+    "ransac": cv2.RANSAC,
+    "usac_accurate": cv2.USAC_ACCURATE,
+    "usac_magsac": cv2.USAC_MAGSAC,
+    "usac_default": cv2.USAC_DEFAULT,
+}
+DEFAULT_ESTIMATOR = "ransac"
 
 
 def normalized(descriptors: np.ndarray) -> np.ndarray:
@@ -52,18 +64,25 @@ def mutual_nearest_neighbours(desc0: np.ndarray, desc1: np.ndarray) -> np.ndarra
     return np.stack([idx0, nn01[idx0]], axis=1).astype(np.int64)
 
 
-def ransac_inliers(pts0: np.ndarray, pts1: np.ndarray, threshold: float = RANSAC_THRESHOLD_PX) -> np.ndarray:
-    """Inlier mask of a RANSAC homography pts0 -> pts1; all False below 4 matches or without a model.
+def ransac_inliers(
+    pts0: np.ndarray,
+    pts1: np.ndarray,
+    threshold: float = RANSAC_THRESHOLD_PX,
+    estimator: str = DEFAULT_ESTIMATOR,
+) -> np.ndarray:
+    """Inlier mask of a robust homography pts0 -> pts1; all False below 4 matches or without a model.
 
-    OpenCV seeds its RANSAC generator on every call, so the result is deterministic.
+    OpenCV seeds its random generator on every call, so the result is deterministic.
     """
+    if estimator not in ESTIMATORS:
+        raise VprdbError(f"unknown homography estimator {estimator!r}; known: {', '.join(ESTIMATORS)}")
     mask = np.zeros(len(pts0), bool)
     if len(pts0) < MIN_HOMOGRAPHY_MATCHES:
         return mask
     _, found = cv2.findHomography(
         np.ascontiguousarray(pts0, np.float32),
         np.ascontiguousarray(pts1, np.float32),
-        cv2.RANSAC,
+        ESTIMATORS[estimator],
         threshold,
         maxIters=RANSAC_MAX_ITERS,
         confidence=RANSAC_CONFIDENCE,
@@ -74,12 +93,16 @@ def ransac_inliers(pts0: np.ndarray, pts1: np.ndarray, threshold: float = RANSAC
 
 
 class MNNRansacMatcher:
-    """Mutual nearest neighbour on L2-normalised descriptors, then a RANSAC homography at 3 px.
+    """Mutual nearest neighbour on L2-normalised descriptors, then a robust homography at 3 px.
 
-    The HEAPUtil pipeline (cv2.BFMatcher crossCheck + cv2.findHomography(RANSAC) there, vectorised here).
+    The HEAPUtil pipeline (cv2.BFMatcher crossCheck + cv2.findHomography(RANSAC) there, vectorised here);
+    `estimator` picks the verifier: "ransac" (the paper's, default) or one of OpenCV's faster USAC ones.
     """
 
-    default_conf: ClassVar[dict[str, Any]] = {"ransac_threshold": RANSAC_THRESHOLD_PX}
+    default_conf: ClassVar[dict[str, Any]] = {
+        "ransac_threshold": RANSAC_THRESHOLD_PX,
+        "estimator": DEFAULT_ESTIMATOR,
+    }
 
     def __init__(self, name: str = "mnn-ransac", **conf: Any) -> None:
         conf.pop("extractor", None)  # accepts any descriptors
@@ -96,7 +119,10 @@ class MNNRansacMatcher:
         if len(matches) == 0:
             return MatchResult.empty()
         inliers = ransac_inliers(
-            q.keypoints[matches[:, 0]], r.keypoints[matches[:, 1]], float(self.conf["ransac_threshold"])
+            q.keypoints[matches[:, 0]],
+            r.keypoints[matches[:, 1]],
+            float(self.conf["ransac_threshold"]),
+            self.conf["estimator"],
         )
         return MatchResult(matches, inliers)
 

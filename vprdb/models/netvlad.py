@@ -45,8 +45,14 @@ def read_checkpoint(path: Path) -> dict[str, torch.Tensor]:
     # pytorch-NetVlad saves argparse flags and numpy scores beside the weights; allow just those
     # (numpy scalars under their numpy 2 and numpy 1 names).
     scalar = np._core.multiarray.scalar
-    safe = [argparse.Namespace, np.dtype, np.dtypes.Float64DType, np.dtypes.Float32DType, scalar,
-            (scalar, "numpy.core.multiarray.scalar")]
+    safe = [
+        argparse.Namespace,
+        np.dtype,
+        np.dtypes.Float64DType,
+        np.dtypes.Float32DType,
+        scalar,
+        (scalar, "numpy.core.multiarray.scalar"),
+    ]
     try:
         with torch.serialization.safe_globals(safe):
             ckpt = torch.load(path, map_location="cpu", weights_only=True)

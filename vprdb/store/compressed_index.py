@@ -84,9 +84,7 @@ def nearest(x: np.ndarray, centroids: np.ndarray, x_sq: np.ndarray | None = None
 
 
 class CompressedIndex:
-    def __init__(
-        self, place_ids: np.ndarray, vectors: np.ndarray, conf: dict | None = None
-    ) -> None:
+    def __init__(self, place_ids: np.ndarray, vectors: np.ndarray, conf: dict | None = None) -> None:
         """Fit on the map's own vectors and index all of them (the map fits in memory)."""
         vectors = _matrix(vectors, len(place_ids))
         self._setup(vectors, len(vectors), conf)
@@ -162,8 +160,15 @@ class CompressedIndex:
         """Memory of what a search reads: reduced vectors, norms, ids, projection, lists, full vectors."""
         if not self._built:
             self._build()
-        parts = (self.reduced, self._sq_norms, self.place_ids, self.mean, self.components, self.centroids,
-                 self._offsets)
+        parts = (
+            self.reduced,
+            self._sq_norms,
+            self.place_ids,
+            self.mean,
+            self.components,
+            self.centroids,
+            self._offsets,
+        )
         return int(sum(a.nbytes for a in parts) + (self.full.nbytes if self.full is not None else 0))
 
     def search(self, queries: np.ndarray, top_c: int) -> tuple[np.ndarray, np.ndarray]:
@@ -203,10 +208,15 @@ class CompressedIndex:
             spans = [(0, len(self.place_ids))]
         q_sq = float(q @ q)
         rows = np.concatenate([np.arange(lo, hi) for lo, hi in spans])
-        sq = np.concatenate([
-            self._sq_norms[lo:hi] - 2.0 * (self.reduced[lo:hi].astype(np.float32, copy=False) @ q)
-            for lo, hi in spans
-        ]) + q_sq
+        sq = (
+            np.concatenate(
+                [
+                    self._sq_norms[lo:hi] - 2.0 * (self.reduced[lo:hi].astype(np.float32, copy=False) @ q)
+                    for lo, hi in spans
+                ]
+            )
+            + q_sq
+        )
         return rows, sq
 
 

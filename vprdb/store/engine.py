@@ -94,8 +94,10 @@ def database_errors(name: str) -> Iterator[None]:
         yield
     except (sa.exc.OperationalError, sa.exc.InterfaceError) as e:
         reason = str(e.orig if e.orig is not None else e).strip().splitlines()[0]
-        raise VprdbError(f"map {name}: the database connection failed ({reason}); "
-                         "the open transaction was rolled back, committed places are kept") from None
+        raise VprdbError(
+            f"map {name}: the database connection failed ({reason}); "
+            "the open transaction was rolled back, committed places are kept"
+        ) from None
 
 
 def utf8(text: str) -> str:

@@ -15,8 +15,9 @@ class GlobalIndex:
         self.place_ids = np.asarray(place_ids, np.int64)
         self.vectors = np.ascontiguousarray(vectors, np.float32)
         if self.vectors.ndim != 2 or self.vectors.shape[0] != self.place_ids.shape[0]:
-            raise VprdbError(f"vectors must be (N, dim) for N={len(self.place_ids)}, "
-                             f"got {self.vectors.shape}")
+            raise VprdbError(
+                f"vectors must be (N, dim) for N={len(self.place_ids)}, got {self.vectors.shape}"
+            )
         self._sq_norms = np.einsum("ij,ij->i", self.vectors, self.vectors)
 
     def __len__(self) -> int:

@@ -63,10 +63,16 @@ class MapStore:
                 if any(inspector.has_table(t) for t in (migrate.VERSION_TABLE, *MAP_TABLES)):
                     raise VprdbError(f"{name} already holds a vprdb map (or tables of the same names)")
                 migrate.run_upgrade(conn)
-                conn.execute(sa.insert(map_meta).values(
-                    id=1, settings=settings.to_json(), model_versions=json.dumps({"vprdb": __version__}),
-                    created_at=utc_now(), es_sum=to_blob(np.zeros(settings.num_clusters), "f8"), es_places=0,
-                ))
+                conn.execute(
+                    sa.insert(map_meta).values(
+                        id=1,
+                        settings=settings.to_json(),
+                        model_versions=json.dumps({"vprdb": __version__}),
+                        created_at=utc_now(),
+                        es_sum=to_blob(np.zeros(settings.num_clusters), "f8"),
+                        es_places=0,
+                    )
+                )
         except BaseException:
             engine.dispose()
             if path is not None:
@@ -147,8 +153,11 @@ class MapStore:
         """One transaction with the map's write lock held; an exception rolls everything back."""
         if self._readonly:
             raise VprdbError(f"map {self._name} is open read-only")
-        with eng.database_errors(self._name), eng.connect(self._engine, self._name, readonly=False) as conn, \
-                conn.begin():
+        with (
+            eng.database_errors(self._name),
+            eng.connect(self._engine, self._name, readonly=False) as conn,
+            conn.begin(),
+        ):
             if conn.dialect.name == "postgresql":
                 conn.execute(sa.select(sa.func.pg_advisory_xact_lock(PG_WRITE_LOCK_KEY)))
             yield MapWriter(conn, self._settings)
@@ -174,10 +183,16 @@ class MapStore:
         return from_blob(blob, "f8"), int(n)
 
     def traverses(self) -> list[TraverseInfo]:
-        counts = (sa.select(places.c.traverse_id, sa.func.count().label("n"))
-                  .group_by(places.c.traverse_id).subquery())
-        stmt = (sa.select(traverses, sa.func.coalesce(counts.c.n, 0))
-                .outerjoin(counts, counts.c.traverse_id == traverses.c.id).order_by(traverses.c.id))
+        counts = (
+            sa.select(places.c.traverse_id, sa.func.count().label("n"))
+            .group_by(places.c.traverse_id)
+            .subquery()
+        )
+        stmt = (
+            sa.select(traverses, sa.func.coalesce(counts.c.n, 0))
+            .outerjoin(counts, counts.c.traverse_id == traverses.c.id)
+            .order_by(traverses.c.id)
+        )
         with self._read() as conn:
             return [TraverseInfo(int(r[0]), r[1], r[2], r[3], int(r[4])) for r in conn.execute(stmt)]
 
@@ -245,18 +260,37 @@ class MapStore:
     def keypoint_counts(self) -> tuple[np.ndarray, np.ndarray]:
         """(place_ids (N,), keypoints per cluster (N, K)), without reading any keypoint."""
         k = self._settings.num_clusters
-        stmt = (sa.select(place_clusters.c.place_id, place_clusters.c.num_keypoints)
-                .order_by(place_clusters.c.place_id, place_clusters.c.cluster))
+        stmt = sa.select(place_clusters.c.place_id, place_clusters.c.num_keypoints).order_by(
+            place_clusters.c.place_id, place_clusters.c.cluster
+        )
         with self._read() as conn:
             ids, counts = columns(conn, stmt)
         return np.asarray(ids, np.int64)[::k].copy(), np.asarray(counts, np.int64).reshape(-1, k)
 
     def place(self, place_id: int) -> PlaceInfo:
-        cols = [places.c[n] for n in ("id", "traverse_id")] + [traverses.c.name] + [
-            places.c[n] for n in ("seq_index", "x", "y", "lat", "lon", "timestamp", "original_path", "sha256",
-                                  "num_keypoints")]
-        stmt = sa.select(*cols).join(traverses, traverses.c.id == places.c.traverse_id).where(
-            places.c.id == place_id)
+        cols = (
+            [places.c[n] for n in ("id", "traverse_id")]
+            + [traverses.c.name]
+            + [
+                places.c[n]
+                for n in (
+                    "seq_index",
+                    "x",
+                    "y",
+                    "lat",
+                    "lon",
+                    "timestamp",
+                    "original_path",
+                    "sha256",
+                    "num_keypoints",
+                )
+            ]
+        )
+        stmt = (
+            sa.select(*cols)
+            .join(traverses, traverses.c.id == places.c.traverse_id)
+            .where(places.c.id == place_id)
+        )
         with self._read() as conn:
             row = conn.execute(stmt).one_or_none()
         if row is None:

@@ -33,16 +33,30 @@ def columns(conn: Connection, stmt: sa.Select) -> list[Sequence]:
 def utility_rows(conn: Connection, num_clusters: int, after_id: int = 0) -> UtilityRows:
     """Every place with id > after_id: two queries, one over places and one over their cluster rows."""
     k = num_clusters
-    ids, tids, seqs, xs, ys, vlads, negs = columns(conn, (
-        sa.select(places.c.id, places.c.traverse_id, places.c.seq_index, places.c.x, places.c.y,
-                  places.c.vlad, places.c.neg_count)
-        .where(places.c.id > int(after_id)).order_by(places.c.id)
-    ))
-    present, residuals, ps = columns(conn, (
-        sa.select(place_clusters.c.present, place_clusters.c.residual, place_clusters.c.ps_sum)
-        .where(place_clusters.c.place_id > int(after_id))
-        .order_by(place_clusters.c.place_id, place_clusters.c.cluster)
-    ))
+    ids, tids, seqs, xs, ys, vlads, negs = columns(
+        conn,
+        (
+            sa.select(
+                places.c.id,
+                places.c.traverse_id,
+                places.c.seq_index,
+                places.c.x,
+                places.c.y,
+                places.c.vlad,
+                places.c.neg_count,
+            )
+            .where(places.c.id > int(after_id))
+            .order_by(places.c.id)
+        ),
+    )
+    present, residuals, ps = columns(
+        conn,
+        (
+            sa.select(place_clusters.c.present, place_clusters.c.residual, place_clusters.c.ps_sum)
+            .where(place_clusters.c.place_id > int(after_id))
+            .order_by(place_clusters.c.place_id, place_clusters.c.cluster)
+        ),
+    )
     n = len(ids)
     if len(present) != n * k:
         raise VprdbError(f"the map holds {len(present)} cluster rows for {n} places of {k} clusters")
@@ -67,11 +81,21 @@ def keypoints_of(
     ids = [int(i) for i in place_ids]
     if not ids:
         return {}
-    cols = (keypoints.c.place_id, keypoints.c.cluster, keypoints.c.count, keypoints.c.dim,
-            keypoints.c.xy, keypoints.c.descriptors, keypoints.c.scores)
+    cols = (
+        keypoints.c.place_id,
+        keypoints.c.cluster,
+        keypoints.c.count,
+        keypoints.c.dim,
+        keypoints.c.xy,
+        keypoints.c.descriptors,
+        keypoints.c.scores,
+    )
     every = np.arange(num_clusters)
-    keys = [i * KEY_STRIDE + int(c) for i in ids
-            for c in (every if kept is None else np.flatnonzero(np.asarray(kept[i], bool)))]
+    keys = [
+        i * KEY_STRIDE + int(c)
+        for i in ids
+        for c in (every if kept is None else np.flatnonzero(np.asarray(kept[i], bool)))
+    ]
     rows = []
     if keys:
         rows = conn.execute(sa.select(*cols).where(keypoints.c.key.in_(keys)).order_by(keypoints.c.key)).all()

@@ -29,6 +29,7 @@ def _duckdb_column(element: CreateColumn, compiler, **kw) -> str:
     method = element.element.info.get("duckdb_compression")
     return f"{text} USING COMPRESSION {method}" if text and method else text
 
+
 traverse_id_seq = sa.Sequence("traverse_id_seq", metadata=metadata)
 place_id_seq = sa.Sequence("place_id_seq", metadata=metadata)
 
@@ -51,8 +52,9 @@ map_meta = sa.Table(
 traverses = sa.Table(
     "traverses",
     metadata,
-    sa.Column("id", sa.BigInteger, traverse_id_seq, primary_key=True,
-              server_default=traverse_id_seq.next_value()),
+    sa.Column(
+        "id", sa.BigInteger, traverse_id_seq, primary_key=True, server_default=traverse_id_seq.next_value()
+    ),
     sa.Column("name", sa.Text, nullable=False, unique=True),
     sa.Column("conditions", sa.Text, nullable=False),
     sa.Column("created_at", sa.DateTime, nullable=False),  # UTC

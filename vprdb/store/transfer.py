@@ -78,8 +78,10 @@ def _into_new(name: str, url: sa.URL, fill: Callable[[Connection], dict[str, int
         with eng.connect(engine, name, readonly=False) as conn, conn.begin():
             present = set(sa.inspect(conn).get_table_names())
             if present:
-                raise VprdbError(f"{name} is not empty (it holds {', '.join(sorted(present))}); "
-                                 "copy into an empty database")
+                raise VprdbError(
+                    f"{name} is not empty (it holds {', '.join(sorted(present))}); "
+                    "copy into an empty database"
+                )
             migrate.run_upgrade(conn)
             return fill(conn)
     except BaseException:
@@ -113,8 +115,9 @@ def _copy_all(src: Connection, dst: Connection, progress: Progress | None) -> di
 
 
 def _row_bytes(table: sa.Table) -> sa.ColumnElement:
-    blobs = [sa.func.coalesce(sa.func.octet_length(c), 0)
-             for c in table.c if isinstance(c.type, sa.LargeBinary)]
+    blobs = [
+        sa.func.coalesce(sa.func.octet_length(c), 0) for c in table.c if isinstance(c.type, sa.LargeBinary)
+    ]
     return sum(blobs[1:], blobs[0]) + 64 if blobs else sa.literal(64)
 
 
@@ -147,5 +150,8 @@ def _advance(conn: Connection, seq: sa.Sequence, last: int) -> None:
         return
     current = conn.execute(sa.select(seq.next_value())).scalar_one()
     if current < last:  # max() makes every row draw a value (a bare count could skip the column)
-        conn.execute(sa.select(sa.func.max(seq.next_value()))
-                     .select_from(sa.func.generate_series(current + 1, int(last))))
+        conn.execute(
+            sa.select(sa.func.max(seq.next_value())).select_from(
+                sa.func.generate_series(current + 1, int(last))
+            )
+        )

@@ -68,10 +68,13 @@ class MapWriter:
         found = self._conn.execute(sa.select(traverses.c.id).where(traverses.c.name == name)).scalar()
         if found is not None:
             return int(found)
-        return int(self._conn.execute(
-            sa.insert(traverses).values(name=name, conditions=conditions, created_at=utc_now())
-            .returning(traverses.c.id)
-        ).scalar_one())
+        return int(
+            self._conn.execute(
+                sa.insert(traverses)
+                .values(name=name, conditions=conditions, created_at=utc_now())
+                .returning(traverses.c.id)
+            ).scalar_one()
+        )
 
     def rows_after(self, last_place_id: int) -> UtilityRows:
         """Places committed (by any writer) after `last_place_id`, as this transaction sees them."""
@@ -95,8 +98,10 @@ class MapWriter:
                 insert_rows(self._conn, keypoints, keypoint_rows)
         except (sa.exc.IntegrityError, duckdb.ConstraintException) as e:
             reason = str(getattr(e, "orig", None) or e).splitlines()[0]
-            raise VprdbError(f"cannot store this batch of places (a place of a traverse is stored once, "
-                             f"by sha256): {reason}") from None
+            raise VprdbError(
+                f"cannot store this batch of places (a place of a traverse is stored once, "
+                f"by sha256): {reason}"
+            ) from None
         return ids
 
     def _allocate_ids(self, n: int) -> list[int]:
@@ -111,13 +116,18 @@ class MapWriter:
         neg_delta = np.asarray(neg_delta, np.int64)
         t = place_ids.shape[0]
         if ps_delta.shape != (t, self._k) or neg_delta.shape != (t,):
-            raise VprdbError(f"utility deltas must be ({t}, {self._k}) and ({t},), "
-                             f"got {ps_delta.shape} and {neg_delta.shape}")
+            raise VprdbError(
+                f"utility deltas must be ({t}, {self._k}) and ({t},), "
+                f"got {ps_delta.shape} and {neg_delta.shape}"
+            )
         if np.unique(place_ids).size != t:
             raise VprdbError("utility deltas must name each place once")
         rows, cols = np.nonzero(ps_delta)
-        ps_stage = {"place_id": place_ids[rows], "cluster": cols.astype(np.int16),
-                    "delta": ps_delta[rows, cols]}
+        ps_stage = {
+            "place_id": place_ids[rows],
+            "cluster": cols.astype(np.int16),
+            "delta": ps_delta[rows, cols],
+        }
         nz = np.flatnonzero(neg_delta)
         neg_stage = {"id": place_ids[nz], "delta": neg_delta[nz]}
         apply = _apply_duckdb if self._conn.dialect.name == "duckdb" else _apply_generic
@@ -133,8 +143,10 @@ def _rows(pid: int, rec: PlaceRecord, k: int) -> tuple[dict, list[dict], list[di
     where = f"place {rec.original_path!r}"
     residuals = np.asarray(d.residuals, np.float32)
     if residuals.ndim != 2 or residuals.shape[0] != k or d.presence.shape != (k,):
-        raise VprdbError(f"{where}: residuals must be ({k}, D) and presence ({k},), "
-                         f"got {residuals.shape} and {d.presence.shape}")
+        raise VprdbError(
+            f"{where}: residuals must be ({k}, D) and presence ({k},), "
+            f"got {residuals.shape} and {d.presence.shape}"
+        )
     clusters = np.asarray(rec.keypoint_clusters, np.int64)
     if clusters.shape != (len(f),) or (clusters.size and (clusters.min() < 0 or clusters.max() >= k)):
         raise VprdbError(f"{where}: keypoint clusters must be {len(f)} values in [0, {k})")
@@ -143,33 +155,55 @@ def _rows(pid: int, rec: PlaceRecord, k: int) -> tuple[dict, list[dict], list[di
         raise VprdbError(f"{where}: ps_sum must be ({k},), got {ps_sum.shape}")
     assignment = np.asarray(d.assignment, np.int16)
     place = {
-        "id": pid, "traverse_id": rec.traverse_id, "seq_index": rec.seq_index, "image": rec.image_jpeg,
-        "original_path": utf8(rec.original_path), "sha256": rec.sha256,
-        "x": _opt(rec.x), "y": _opt(rec.y), "lat": _opt(rec.lat), "lon": _opt(rec.lon),
+        "id": pid,
+        "traverse_id": rec.traverse_id,
+        "seq_index": rec.seq_index,
+        "image": rec.image_jpeg,
+        "original_path": utf8(rec.original_path),
+        "sha256": rec.sha256,
+        "x": _opt(rec.x),
+        "y": _opt(rec.y),
+        "lat": _opt(rec.lat),
+        "lon": _opt(rec.lon),
         "timestamp": _opt(rec.timestamp),
-        "vlad": to_blob(d.vlad, "f4"), "assignment": to_blob(assignment, "i2"),
-        "assign_h": int(assignment.shape[0]), "assign_w": int(assignment.shape[1]),
-        "neg_count": int(rec.neg_count), "num_keypoints": len(f),
+        "vlad": to_blob(d.vlad, "f4"),
+        "assignment": to_blob(assignment, "i2"),
+        "assign_h": int(assignment.shape[0]),
+        "assign_w": int(assignment.shape[1]),
+        "neg_count": int(rec.neg_count),
+        "num_keypoints": len(f),
     }
     order = np.argsort(clusters, kind="stable")
     counts = np.bincount(clusters, minlength=k)
     starts = np.concatenate([[0], np.cumsum(counts)])
     presence = np.asarray(d.presence, bool)
     cluster_rows = [
-        {"place_id": pid, "cluster": c, "present": bool(presence[c]), "residual": to_blob(residuals[c], "f4"),
-         "ps_sum": float(ps_sum[c]), "num_keypoints": int(counts[c])}
+        {
+            "place_id": pid,
+            "cluster": c,
+            "present": bool(presence[c]),
+            "residual": to_blob(residuals[c], "f4"),
+            "ps_sum": float(ps_sum[c]),
+            "num_keypoints": int(counts[c]),
+        }
         for c in range(k)
     ]
     dim = int(f.descriptors.shape[1]) if f.descriptors.ndim == 2 else 0
     keypoint_rows = []
     for c in np.flatnonzero(counts):
-        sel = order[starts[c]:starts[c + 1]]
-        keypoint_rows.append({
-            "key": pid * KEY_STRIDE + int(c), "place_id": pid, "cluster": int(c),
-            "count": int(counts[c]), "dim": dim,
-            "xy": to_blob(f.keypoints[sel], "f4"), "descriptors": to_blob(f.descriptors[sel], "f2"),
-            "scores": to_blob(f.scores[sel], "f2"),
-        })
+        sel = order[starts[c] : starts[c + 1]]
+        keypoint_rows.append(
+            {
+                "key": pid * KEY_STRIDE + int(c),
+                "place_id": pid,
+                "cluster": int(c),
+                "count": int(counts[c]),
+                "dim": dim,
+                "xy": to_blob(f.keypoints[sel], "f4"),
+                "descriptors": to_blob(f.descriptors[sel], "f2"),
+                "scores": to_blob(f.scores[sel], "f2"),
+            }
+        )
     return place, cluster_rows, keypoint_rows
 
 
@@ -204,8 +238,9 @@ def _apply_duckdb(conn: Connection, table: sa.Table, column: str, stage: dict[st
     """
     on = " AND ".join(f"t.{key} = s.{key}" for key in stage if key != "delta")
     with _registered(conn, stage) as (raw, name):
-        raw.execute(f"UPDATE {table.name} AS t SET {column} = t.{column} + s.delta "
-                    f"FROM {name} AS s WHERE {on}")
+        raw.execute(
+            f"UPDATE {table.name} AS t SET {column} = t.{column} + s.delta FROM {name} AS s WHERE {on}"
+        )
 
 
 @contextmanager
@@ -223,15 +258,24 @@ def _apply_generic(conn: Connection, table: sa.Table, column: str, stage: dict[s
     """Stage the deltas in a temporary table (one executemany), then one UPDATE ... FROM."""
     keys = [key for key in stage if key != "delta"]
     delta_type = sa.Double if stage["delta"].dtype.kind == "f" else sa.BigInteger
-    tmp = sa.Table(f"vprdb_stage_{next(_stage_names)}", sa.MetaData(),
-                   *(sa.Column(key, sa.BigInteger) for key in keys), sa.Column("delta", delta_type),
-                   prefixes=["TEMPORARY"])
+    tmp = sa.Table(
+        f"vprdb_stage_{next(_stage_names)}",
+        sa.MetaData(),
+        *(sa.Column(key, sa.BigInteger) for key in keys),
+        sa.Column("delta", delta_type),
+        prefixes=["TEMPORARY"],
+    )
     tmp.create(conn)
     try:
         columns = {key: stage[key].tolist() for key in stage}
-        conn.execute(sa.insert(tmp), [dict(zip(columns, row, strict=True)) for row in zip(*columns.values(),
-                                                                                            strict=True)])
-        conn.execute(sa.update(table).values({column: table.c[column] + tmp.c.delta})
-                     .where(*(table.c[key] == tmp.c[key] for key in keys)))
+        conn.execute(
+            sa.insert(tmp),
+            [dict(zip(columns, row, strict=True)) for row in zip(*columns.values(), strict=True)],
+        )
+        conn.execute(
+            sa.update(table)
+            .values({column: table.c[column] + tmp.c.delta})
+            .where(*(table.c[key] == tmp.c[key] for key in keys))
+        )
     finally:
         tmp.drop(conn)
