@@ -66,6 +66,15 @@ def small_map(tmp_path_factory) -> Path:
     return path
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """CLI children use one torch thread: two spinning threads per process on 2 shared cores ran ingest
+    ~30x slower here (benchmarks/bench_concurrency.py --threads 2)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("OMP_NUM_THREADS", "1")
+        yield
+
+
 def need_gardens() -> Path:
     if not GARDENS.is_dir():
         pytest.skip(f"real data not present at {GARDENS}")

@@ -32,14 +32,7 @@ NASTY = "x'); DROP TABLE places; --"
 W, H = SMALL.width, SMALL.height
 NON_UTF8 = os.fsdecode(b"caf\xe9 au lait.jpg")  # a Latin-1 name: not UTF-8
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """CLI children use one torch thread: two spinning threads per process on 2 shared cores ran ingest
-    ~30x slower here (benchmarks/bench_concurrency.py --threads 2)."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("OMP_NUM_THREADS", "1")
-        yield
-
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def jpeg(rgb: np.ndarray, quality: int = 92) -> bytes:
@@ -68,42 +61,63 @@ def rotated_by_exif(frame: np.ndarray) -> bytes:
     """The frame stored turned a quarter left, with EXIF orientation 6 ("turn right to view")."""
     exif = Image.Exif()
     exif[0x0112] = 6
-    return pil_bytes(Image.fromarray(np.ascontiguousarray(np.rot90(frame, 1))), "JPEG", quality=92,
-                     exif=exif.tobytes())
+    return pil_bytes(
+        Image.fromarray(np.ascontiguousarray(np.rot90(frame, 1))), "JPEG", quality=92, exif=exif.tobytes()
+    )
 
 
 # name in the manifest -> what the run must do with it: "stored", "duplicate", or part of the reason
 EXPECTED = {
-    "frame_0.jpg": "stored", "frame_1.jpg": "stored", "frame_2.jpg": "stored",
-    "street corner 3.jpg": "stored", NON_UTF8: "stored",
-    "deep16.png": "stored", "gray.jpg": "stored", "rgba.png": "stored", "cmyk.jpg": "stored",
-    "rotated.jpg": "stored", "nordland.png": "stored", "huge.jpg": "stored", "extra_fields.jpg": "stored",
+    "frame_0.jpg": "stored",
+    "frame_1.jpg": "stored",
+    "frame_2.jpg": "stored",
+    "street corner 3.jpg": "stored",
+    NON_UTF8: "stored",
+    "deep16.png": "stored",
+    "gray.jpg": "stored",
+    "rgba.png": "stored",
+    "cmyk.jpg": "stored",
+    "rotated.jpg": "stored",
+    "nordland.png": "stored",
+    "huge.jpg": "stored",
+    "extra_fields.jpg": "stored",
     "copy_of_frame_0.jpg": "duplicate",
-    "truncated.jpg": "truncated JPEG", "empty.jpg": "empty file",
-    "notes.jpg": "not an image (looks like text)", "missing.jpg": "file not found",
-    "no_x.jpg": "position", "nan_x.jpg": "position",  # the manifest's reason would be more precise
+    "truncated.jpg": "truncated JPEG",
+    "empty.jpg": "empty file",
+    "notes.jpg": "not an image (looks like text)",
+    "missing.jpg": "file not found",
+    "no_x.jpg": "position",
+    "nan_x.jpg": "position",  # the manifest's reason would be more precise
     "../outside.jpg": "outside the manifest folder",
 }
 
 
 def write_bad_traverse(root: Path) -> Path:
-    frames = [Street(StreetConfig(seed=4, num_frames=16, width=W, height=H)).render(i, REFERENCE)
-              for i in range(16)]
+    frames = [
+        Street(StreetConfig(seed=4, num_frames=16, width=W, height=H)).render(i, REFERENCE) for i in range(16)
+    ]
     files = {
-        "frame_0.jpg": jpeg(frames[0]), "frame_1.jpg": jpeg(frames[1]), "frame_2.jpg": jpeg(frames[2]),
-        "street corner 3.jpg": jpeg(frames[3]), NON_UTF8: jpeg(frames[4]),
+        "frame_0.jpg": jpeg(frames[0]),
+        "frame_1.jpg": jpeg(frames[1]),
+        "frame_2.jpg": jpeg(frames[2]),
+        "street corner 3.jpg": jpeg(frames[3]),
+        NON_UTF8: jpeg(frames[4]),
         "deep16.png": png(cv2.cvtColor(frames[5], cv2.COLOR_RGB2BGR).astype(np.uint16) * 257),
         "gray.jpg": cv2.imencode(".jpg", cv2.cvtColor(frames[6], cv2.COLOR_RGB2GRAY))[1].tobytes(),
-        "rgba.png": png(np.dstack([cv2.cvtColor(frames[7], cv2.COLOR_RGB2BGR),
-                                   np.full((H, W), 200, np.uint8)])),
+        "rgba.png": png(
+            np.dstack([cv2.cvtColor(frames[7], cv2.COLOR_RGB2BGR), np.full((H, W), 200, np.uint8)])
+        ),
         "cmyk.jpg": pil_bytes(Image.fromarray(frames[8]).convert("CMYK"), "JPEG", quality=92),
         "rotated.jpg": rotated_by_exif(frames[9]),
         "nordland.png": nordland_or_tiny(frames[10]),
         "huge.jpg": jpeg(cv2.resize(frames[11], (8000, 6000), interpolation=cv2.INTER_LINEAR), 80),
         "extra_fields.jpg": jpeg(frames[12]),
         "copy_of_frame_0.jpg": jpeg(frames[0]),
-        "truncated.jpg": jpeg(frames[13])[:3000], "empty.jpg": b"", "notes.jpg": b"shopping list\n" * 40,
-        "no_x.jpg": jpeg(frames[14]), "nan_x.jpg": jpeg(frames[15]),
+        "truncated.jpg": jpeg(frames[13])[:3000],
+        "empty.jpg": b"",
+        "notes.jpg": b"shopping list\n" * 40,
+        "no_x.jpg": jpeg(frames[14]),
+        "nan_x.jpg": jpeg(frames[15]),
     }
     folder = root / "traverse"
     folder.mkdir()
@@ -124,8 +138,10 @@ def write_bad_traverse(root: Path) -> Path:
 def stored_paths(target: str) -> dict[str, int]:
     """Stored place ids by file name (as the map shows it)."""
     with MapStore.open(target, readonly=True) as store:
-        return {os.path.basename(store.place(int(i)).original_path): int(i)
-                for i in store.utility_rows().place_ids}
+        return {
+            os.path.basename(store.place(int(i)).original_path): int(i)
+            for i in store.utility_rows().place_ids
+        }
 
 
 def test_one_manifest_of_bad_input_stores_the_good_frames_and_skips_the_rest_in_one_line_each(

@@ -20,18 +20,33 @@ from vprdb.viewer import serve
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts" / "browser"
 CHROMIUM_FLAGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-    "--disable-component-update", "--no-first-run", "--enable-unsafe-swiftshader",
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--no-first-run",
+    "--enable-unsafe-swiftshader",
     "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
     # viser's client builds the page from websocket messages after load; this budget of virtual time
     # lets it connect and render before the DOM is dumped (10 s was too short on a loaded 2-core box).
     "--virtual-time-budget=25000",
 ]
-PANEL_LABELS = ("Place browser", "Traverse", "Overlay", "Selection mode", "Place image", "Map",
-                "ES utility per cluster", "Query", "Upload a query image")
+PANEL_LABELS = (
+    "Place browser",
+    "Traverse",
+    "Overlay",
+    "Selection mode",
+    "Place image",
+    "Map",
+    "ES utility per cluster",
+    "Query",
+    "Upload a query image",
+)
 
 needs_chromium = pytest.mark.skipif(
-    not Path(CHROMIUM).exists(), reason="Chromium is not installed (apt-get install -y chromium)")
+    not Path(CHROMIUM).exists(), reason="Chromium is not installed (apt-get install -y chromium)"
+)
 
 
 def free_port() -> int:
@@ -50,9 +65,19 @@ def page_text(dom: str) -> str:
 def open_in_chromium(url: str, profile: Path, screenshot: Path) -> str:
     """Load the page once: its DOM text, and a 1600x1000 screenshot."""
     run = subprocess.run(
-        [CHROMIUM, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "--window-size=1600,1000",
-         f"--screenshot={screenshot}", "--dump-dom", url],
-        capture_output=True, text=True, timeout=90)
+        [
+            CHROMIUM,
+            *CHROMIUM_FLAGS,
+            f"--user-data-dir={profile}",
+            "--window-size=1600,1000",
+            f"--screenshot={screenshot}",
+            "--dump-dom",
+            url,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=90,
+    )
     assert run.returncode == 0, run.stderr[-2000:]
     return page_text(run.stdout)
 
@@ -73,8 +98,13 @@ def test_the_page_shows_the_panels_and_a_query_pushed_to_the_server(small_map, t
     missing = [label for label in PANEL_LABELS if label not in text]
     assert not missing, f"panel labels missing from the page: {missing}\n{text[:1500]}"
     assert "No query yet" not in text
-    for shown in ("frame_0005.jpg", f"place {result.best.place_id}", "Top 5 candidates",
-                  "Best match (inliers)", "Candidate kept keypoints"):
+    for shown in (
+        "frame_0005.jpg",
+        f"place {result.best.place_id}",
+        "Top 5 candidates",
+        "Best match (inliers)",
+        "Candidate kept keypoints",
+    ):
         assert shown in text, f"the pushed query is not on the page: {shown!r} missing"
     image = cv2.imread(str(shot))
     assert image is not None and image.shape[:2] == (1000, 1600)
@@ -85,8 +115,12 @@ def test_the_page_shows_the_panels_and_a_query_pushed_to_the_server(small_map, t
 
 def test_the_serve_entry_point_binds_loopback_and_stops_on_ctrl_c(small_map):
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "vprdb.viewer", str(small_map), "--port", str(port)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vprdb.viewer", str(small_map), "--port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         url = proc.stdout.readline().strip()
         assert url == f"http://127.0.0.1:{port}", url or proc.stderr.read()
@@ -106,7 +140,11 @@ def test_the_serve_entry_point_binds_loopback_and_stops_on_ctrl_c(small_map):
 
 
 def test_the_serve_entry_point_names_a_missing_map(tmp_path):
-    run = subprocess.run([sys.executable, "-m", "vprdb.viewer", str(tmp_path / "nope.vprdb")],
-                         capture_output=True, text=True, timeout=60)
+    run = subprocess.run(
+        [sys.executable, "-m", "vprdb.viewer", str(tmp_path / "nope.vprdb")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert run.returncode != 0
     assert "nope.vprdb does not exist" in run.stderr.strip().splitlines()[-1]

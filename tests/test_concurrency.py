@@ -30,14 +30,7 @@ pytest_plugins = ["pgserver"]
 FRAMES = 6
 TEAMS = [f"team{i}" for i in range(1, 5)]
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """CLI children use one torch thread: two spinning threads per process on 2 shared cores ran ingest
-    ~30x slower here (benchmarks/bench_concurrency.py --threads 2)."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("OMP_NUM_THREADS", "1")
-        yield
-
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
@@ -56,9 +49,23 @@ def base_map(traverses, tmp_path_factory) -> str:
 
 def ingest_process(target: str, source: str, traverse: str) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "vprdb", "ingest", target, source, "--traverse", traverse, "--frame-positions",
-         "--batch-size", "2"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+        [
+            sys.executable,
+            "-m",
+            "vprdb",
+            "ingest",
+            target,
+            source,
+            "--traverse",
+            traverse,
+            "--frame-positions",
+            "--batch-size",
+            "2",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
 
@@ -98,16 +105,19 @@ with MapStore.open(sys.argv[1]).writer() as w:
 """
 
 
-def test_a_second_duckdb_writer_gets_a_one_line_busy_error_and_the_file_stays_whole(base_map, tmp_path,
-                                                                                     traverses):
+def test_a_second_duckdb_writer_gets_a_one_line_busy_error_and_the_file_stays_whole(
+    base_map, tmp_path, traverses
+):
     path = str(tmp_path / "city.vprdb")
     Path(path).write_bytes(Path(base_map).read_bytes())
-    holder = subprocess.Popen([sys.executable, "-c", HOLD_WRITER, path], stdout=subprocess.PIPE, text=True,
-                              cwd=REPO)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD_WRITER, path], stdout=subprocess.PIPE, text=True, cwd=REPO
+    )
     try:
         assert holder.stdout.readline().strip() == "holding"
-        proc = run_cli("ingest", path, traverses["team1"], "--traverse", "team1", "--frame-positions",
-                       check=False)
+        proc = run_cli(
+            "ingest", path, traverses["team1"], "--traverse", "team1", "--frame-positions", check=False
+        )
         assert proc.returncode == 1
         assert proc.stderr.strip().splitlines() == [f"error: map {path} is in use by another writer"]
     finally:

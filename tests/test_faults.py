@@ -22,14 +22,7 @@ from mapcheck import create_small_map, map_problems, recompute_gap, traverse_cou
 pytest_plugins = ["pgserver"]
 FRAMES = 10
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """CLI children use one torch thread: two spinning threads per process on 2 shared cores ran ingest
-    ~30x slower here (benchmarks/bench_concurrency.py --threads 2)."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("OMP_NUM_THREADS", "1")
-        yield
-
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
@@ -39,9 +32,23 @@ def route(tmp_path_factory) -> str:
 
 def start_ingest(target: str, source: str) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "vprdb", "ingest", target, source, "--traverse", "day", "--frame-positions",
-         "--batch-size", "2"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO,
+        [
+            sys.executable,
+            "-m",
+            "vprdb",
+            "ingest",
+            target,
+            source,
+            "--traverse",
+            "day",
+            "--frame-positions",
+            "--batch-size",
+            "2",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
 
@@ -131,8 +138,12 @@ def test_a_connection_cut_inside_a_write_is_a_one_line_error_and_rolls_back(pg_d
     with pytest.raises(VprdbError) as err, store.writer() as w:
         w.ensure_traverse("day")
         with admin.connect() as conn:  # what a server shutdown or a network cut does to the writer
-            conn.execute(sa.text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
-                                 "WHERE datname = current_database() AND pid <> pg_backend_pid()"))
+            conn.execute(
+                sa.text(
+                    "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                    "WHERE datname = current_database() AND pid <> pg_backend_pid()"
+                )
+            )
         w.ensure_traverse("night")
     admin.dispose()
     message = str(err.value)

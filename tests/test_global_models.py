@@ -203,8 +203,15 @@ def save_netvlad_checkpoint(path: Path, num_clusters: int = 16, bias: bool = Fal
     state["pool.conv.weight"] = torch.randn(num_clusters, 512, 1, 1)
     if bias:
         state["pool.conv.bias"] = torch.randn(num_clusters)
-    torch.save({"epoch": 7, "state_dict": state, "best_score": np.float64(0.81),
-                "parse_args": argparse.Namespace(num_clusters=num_clusters)}, path)
+    torch.save(
+        {
+            "epoch": 7,
+            "state_dict": state,
+            "best_score": np.float64(0.81),
+            "parse_args": argparse.Namespace(num_clusters=num_clusters),
+        },
+        path,
+    )
     return state
 
 

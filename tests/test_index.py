@@ -20,8 +20,10 @@ def brute_force(vectors: np.ndarray, queries: np.ndarray, c: int) -> tuple[np.nd
 def routes(n: int, dim: int = 224, latent: int = 12, seed: int = 0) -> np.ndarray:
     """Places along smooth walks in a low-dimensional space, lifted with noise and L2-normalised."""
     rng = np.random.default_rng(seed)
-    walk = np.cumsum(0.3 * rng.standard_normal((n, latent)), 0) + np.repeat(
-        rng.standard_normal((n // 100 + 1, latent)) * 3, 100, 0)[:n]
+    walk = (
+        np.cumsum(0.3 * rng.standard_normal((n, latent)), 0)
+        + np.repeat(rng.standard_normal((n // 100 + 1, latent)) * 3, 100, 0)[:n]
+    )
     x = walk @ rng.standard_normal((latent, dim)) + 0.3 * rng.standard_normal((n, dim))
     return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
 
@@ -79,10 +81,13 @@ def test_a_compressed_index_filled_in_chunks_equals_one_built_at_once():
     np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("make", [
-    lambda x: GlobalIndex(np.arange(len(x)), x),
-    lambda x: CompressedIndex(np.arange(len(x)), x, {"dim": 8}),
-])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda x: GlobalIndex(np.arange(len(x)), x),
+        lambda x: CompressedIndex(np.arange(len(x)), x, {"dim": 8}),
+    ],
+)
 def test_a_query_of_the_wrong_dimension_is_a_clear_error(make):
     index = make(routes(300, dim=64))
     with pytest.raises(VprdbError, match="query dimension 32 does not match the index \\(64\\)"):
@@ -104,14 +109,30 @@ def test_a_map_above_the_threshold_gets_a_compressed_index_with_the_same_answers
         with store.writer() as w:
             t = w.ensure_traverse("t")
             none = np.zeros((0, 2), np.float32)
-            w.add_places([
-                PlaceRecord(t, i, b"jpeg", f"{i}.jpg", f"{i:064d}", float(i), 0.0, None, None, None,
-                            GlobalDescription(x[i], x[i].reshape(k, d), np.ones(k, bool),
-                                              np.zeros((3, 4), np.int16)),
-                            LocalFeatures(none, np.zeros((0, 4), np.float32), np.zeros(0, np.float32)),
-                            np.zeros(0, np.int16), np.zeros(k), 0)
-                for i in range(n)
-            ])
+            w.add_places(
+                [
+                    PlaceRecord(
+                        t,
+                        i,
+                        b"jpeg",
+                        f"{i}.jpg",
+                        f"{i:064d}",
+                        float(i),
+                        0.0,
+                        None,
+                        None,
+                        None,
+                        GlobalDescription(
+                            x[i], x[i].reshape(k, d), np.ones(k, bool), np.zeros((3, 4), np.int16)
+                        ),
+                        LocalFeatures(none, np.zeros((0, 4), np.float32), np.zeros(0, np.float32)),
+                        np.zeros(0, np.int16),
+                        np.zeros(k),
+                        0,
+                    )
+                    for i in range(n)
+                ]
+            )
         exact = store.global_index()
         compressed = store.global_index(exact_below=50, conf={"dim": 64, "probe": 11}, chunk=40)
     assert isinstance(exact, GlobalIndex) and isinstance(compressed, CompressedIndex)

@@ -59,8 +59,11 @@ def sql(target: str, statement: str) -> list[tuple]:
 
 
 def columns(target: str) -> dict[str, set[str]]:
-    rows = sql(target, "SELECT table_name, column_name FROM information_schema.columns "
-                       "WHERE table_schema IN ('main', 'public')")
+    rows = sql(
+        target,
+        "SELECT table_name, column_name FROM information_schema.columns "
+        "WHERE table_schema IN ('main', 'public')",
+    )
     out: dict[str, set[str]] = {}
     for table, column in rows:
         out.setdefault(table, set()).add(column)
@@ -111,8 +114,9 @@ def test_a_map_at_an_older_revision_is_refused_until_upgraded(target, releases, 
     for readonly in (True, False):
         with pytest.raises(VprdbError) as err:
             MapStore.open(path, readonly=readonly)
-        assert str(err.value) == (f"{path} is at schema revision 0001, older than this vprdb (0002): "
-                                  f"run `vprdb db upgrade {path}`")
+        assert str(err.value) == (
+            f"{path} is at schema revision 0001, older than this vprdb (0002): run `vprdb db upgrade {path}`"
+        )
     assert upgrade_map(path) == ("0001", "0002")
     with MapStore.open(path, readonly=True) as store:
         assert [t.name for t in store.traverses()] == ["day"]
@@ -126,8 +130,11 @@ def test_a_map_from_a_newer_vprdb_is_refused(target, releases, monkeypatch):
     run_as(monkeypatch, newer)
     MapStore.create(path, SETTINGS).close()
     run_as(monkeypatch, shipped)
-    for opener in (lambda: MapStore.open(path), lambda: MapStore.open(path, readonly=True),
-                   lambda: upgrade_map(path)):
+    for opener in (
+        lambda: MapStore.open(path),
+        lambda: MapStore.open(path, readonly=True),
+        lambda: upgrade_map(path),
+    ):
         with pytest.raises(VprdbError, match=r"at schema revision 0002, made by a newer vprdb"):
             opener()
 
@@ -151,8 +158,11 @@ def test_a_file_that_is_not_a_map_is_refused_and_left_alone(tmp_path, kind):
         with duckdb.connect(str(path)) as con:
             con.execute("CREATE TABLE sales (id INTEGER)")
     before = path.read_bytes()
-    for opener in (lambda: MapStore.open(path), lambda: MapStore.open(path, readonly=True),
-                   lambda: upgrade_map(path)):
+    for opener in (
+        lambda: MapStore.open(path),
+        lambda: MapStore.open(path, readonly=True),
+        lambda: upgrade_map(path),
+    ):
         with pytest.raises(VprdbError) as err:
             opener()
         assert str(err.value) == f"{path} is not a vprdb map"
@@ -170,10 +180,14 @@ def test_a_database_url_that_holds_no_map_is_refused(tmp_path):
 
 
 def test_an_empty_postgresql_database_is_not_a_map(pg_database):
-    for opener in (lambda: MapStore.open(pg_database), lambda: MapStore.open(pg_database, readonly=True),
-                   lambda: upgrade_map(pg_database)):
+    for opener in (
+        lambda: MapStore.open(pg_database),
+        lambda: MapStore.open(pg_database, readonly=True),
+        lambda: upgrade_map(pg_database),
+    ):
         with pytest.raises(VprdbError) as err:
             opener()
         assert str(err.value) == f"{pg_database} is not a vprdb map"
-    assert sql(pg_database, "SELECT count(*) FROM information_schema.tables WHERE table_schema = 'public'") \
-        == [(0,)]
+    assert sql(
+        pg_database, "SELECT count(*) FROM information_schema.tables WHERE table_schema = 'public'"
+    ) == [(0,)]

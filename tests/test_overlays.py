@@ -87,16 +87,18 @@ def test_match_lines_join_inlier_pairs_across_the_two_images():
     matches = np.array([[0, 0], [1, 1]])
     out = overlays.match_lines(query, reference, q, r, matches, np.array([True, False]), gap=8)
     assert out.shape == (H, 2 * W + 8, 3)
-    in_gap = out[20, W:W + 8].astype(int)  # the inlier's horizontal line crosses the white gap
+    in_gap = out[20, W : W + 8].astype(int)  # the inlier's horizontal line crosses the white gap
     assert ((in_gap[:, 1] > in_gap[:, 0] + 100) & (in_gap[:, 1] > in_gap[:, 2] + 100)).all()
+
     def reddish(img: np.ndarray) -> np.ndarray:
         img = img.astype(int)
         return (img[..., 0] > img[..., 1] + 100) & (img[..., 0] > img[..., 2] + 100)
 
     assert not reddish(out).any(), "outliers drawn though not asked for"
-    with_outliers = overlays.match_lines(query, reference, q, r, matches, np.array([True, False]),
-                                         draw_outliers=True, gap=8)
-    assert reddish(with_outliers[20:40, 30:W + 8 + 50]).any(), "the outlier's line is missing"
+    with_outliers = overlays.match_lines(
+        query, reference, q, r, matches, np.array([True, False]), draw_outliers=True, gap=8
+    )
+    assert reddish(with_outliers[20:40, 30 : W + 8 + 50]).any(), "the outlier's line is missing"
 
 
 def test_side_by_side_pads_the_shorter_image_white():

@@ -22,8 +22,10 @@ def dump(target: str) -> dict[str, list[tuple]]:
     engine = sa.create_engine(resolve(target)[1], poolclass=NullPool)
     try:
         with engine.connect() as conn:
-            out = {name: [tuple(r) for r in conn.execute(sa.select(t).order_by(*t.primary_key.columns))]
-                   for name, t in metadata.tables.items()}
+            out = {
+                name: [tuple(r) for r in conn.execute(sa.select(t).order_by(*t.primary_key.columns))]
+                for name, t in metadata.tables.items()
+            }
             out["alembic_version"] = conn.execute(sa.text("SELECT version_num FROM alembic_version")).all()
             return out
     finally:

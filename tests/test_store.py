@@ -37,17 +37,30 @@ def make_record(rng: np.random.Generator, traverse_id: int, index: int, n_kpts: 
     clusters[clusters == 3] = 4  # cluster 3 owns no keypoint: it must get no keypoint row
     image = rng.bytes(500)
     return PlaceRecord(
-        traverse_id=traverse_id, seq_index=index, image_jpeg=image, original_path=f"frames/{index:04d}.jpg",
+        traverse_id=traverse_id,
+        seq_index=index,
+        image_jpeg=image,
+        original_path=f"frames/{index:04d}.jpg",
         sha256=hashlib.sha256(image).hexdigest(),
-        x=float(index), y=0.5 * index,
-        lat=None if index % 2 else 48.1 + index, lon=None if index % 2 else 11.5,
+        x=float(index),
+        y=0.5 * index,
+        lat=None if index % 2 else 48.1 + index,
+        lon=None if index % 2 else 11.5,
         timestamp=None if index % 3 == 0 else 1000.0 + index,
-        description=GlobalDescription(vlad, rng.standard_normal((K, D)).astype(np.float32), presence,
-                                      rng.integers(0, K, (30, 40)).astype(np.int16)),
-        features=LocalFeatures(rng.random((n_kpts, 2)).astype(np.float32) * 640,
-                               rng.standard_normal((n_kpts, DL)).astype(np.float32),
-                               rng.random(n_kpts).astype(np.float32)),
-        keypoint_clusters=clusters, ps_sum=rng.random(K) * presence, neg_count=int(rng.integers(0, 50)),
+        description=GlobalDescription(
+            vlad,
+            rng.standard_normal((K, D)).astype(np.float32),
+            presence,
+            rng.integers(0, K, (30, 40)).astype(np.int16),
+        ),
+        features=LocalFeatures(
+            rng.random((n_kpts, 2)).astype(np.float32) * 640,
+            rng.standard_normal((n_kpts, DL)).astype(np.float32),
+            rng.random(n_kpts).astype(np.float32),
+        ),
+        keypoint_clusters=clusters,
+        ps_sum=rng.random(K) * presence,
+        neg_count=int(rng.integers(0, 50)),
     )
 
 
@@ -96,9 +109,18 @@ def test_every_stored_field_reads_back(target):
         for i, (pid, rec) in enumerate(zip(ids, records, strict=True)):
             info = ro.place(pid)
             assert (info.traverse, info.seq_index, info.original_path, info.sha256) == (
-                "day", rec.seq_index, rec.original_path, rec.sha256)
-            assert (info.x, info.y, info.lat, info.lon, info.timestamp) == (rec.x, rec.y, rec.lat, rec.lon,
-                                                                           rec.timestamp)
+                "day",
+                rec.seq_index,
+                rec.original_path,
+                rec.sha256,
+            )
+            assert (info.x, info.y, info.lat, info.lon, info.timestamp) == (
+                rec.x,
+                rec.y,
+                rec.lat,
+                rec.lon,
+                rec.timestamp,
+            )
             assert info.num_keypoints == len(rec.features)
             assert ro.place_image(pid) == rec.image_jpeg
             np.testing.assert_array_equal(ro.place_assignment(pid), rec.description.assignment)
@@ -275,8 +297,9 @@ def test_a_second_process_gets_a_busy_error_while_a_writer_holds_the_map(tmp_pat
     target = str(tmp_path / "city.vprdb")
     build_map(target, n=2)[0].close()
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    holder = subprocess.Popen([sys.executable, "-c", HOLD_WRITER, target], stdout=subprocess.PIPE, text=True,
-                              env=env)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD_WRITER, target], stdout=subprocess.PIPE, text=True, env=env
+    )
     try:
         assert holder.stdout.readline().strip() == "holding"
         for readonly in (True, False):

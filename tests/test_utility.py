@@ -138,8 +138,9 @@ def test_a_growing_map_equals_a_batch_recompute_after_every_insertion(seed):
         ps_sum, neg_count = stored.ps_sum.copy(), stored.neg_count.copy()
         ps_sum[update.touched] += update.ps_delta
         neg_count[update.touched] += update.neg_delta
-        stored = UtilityState(np.vstack([ps_sum, update.ps_sum]), np.append(neg_count, update.neg_count),
-                              update.es_sum)
+        stored = UtilityState(
+            np.vstack([ps_sum, update.ps_sum]), np.append(neg_count, update.neg_count), update.es_sum
+        )
         if i in (0, 1) or i == n - 1 or rng.random() < 0.2:
             expected = batch_utility(slices[: i + 1], presence[: i + 1], positions[: i + 1], radius)
             assert_state_close(inc.state, expected)
@@ -157,8 +158,9 @@ def test_a_map_resumed_from_its_persisted_sums_keeps_growing_exactly():
     first = IncrementalUtility(4, 1.0)
     first.add_many(slices[:head], presence[:head], positions[:head])
     saved = first.state
-    resumed = IncrementalUtility(4, 1.0, slices[:head], presence[:head], positions[:head],
-                                 saved.ps_sum, saved.neg_count, saved.es_sum)
+    resumed = IncrementalUtility(
+        4, 1.0, slices[:head], presence[:head], positions[:head], saved.ps_sum, saved.neg_count, saved.es_sum
+    )
     recomputed = IncrementalUtility(4, 1.0, slices[:head], presence[:head], positions[:head])
     for inc in (resumed, recomputed):
         inc.add_many(slices[head:], presence[head:], positions[head:])
@@ -249,24 +251,30 @@ def test_selection_modes_keep_the_documented_clusters():
     es_high[[0, 2, 3, 5, 7, 8, 9, 11, 14]] = True  # X' = 9 high-ES clusters, cluster 3 absent here
 
     assert select_clusters("vanilla", rank, present, es_high).sum() == k
-    np.testing.assert_array_equal(np.flatnonzero(select_clusters("es", rank, present, es_high)),
-                                  [0, 2, 5, 7, 8, 9, 11, 14])
-    np.testing.assert_array_equal(np.flatnonzero(select_clusters("ps", rank, present, es_high)),
-                                  [0, 1, 2, 4, 5, 6, 7, 8, 9, 10])
+    np.testing.assert_array_equal(
+        np.flatnonzero(select_clusters("es", rank, present, es_high)), [0, 2, 5, 7, 8, 9, 11, 14]
+    )
+    np.testing.assert_array_equal(
+        np.flatnonzero(select_clusters("ps", rank, present, es_high)), [0, 1, 2, 4, 5, 6, 7, 8, 9, 10]
+    )
     assert select_clusters("ps", rank, present, es_high, top_x=3).sum() == 3
     # es+ps: PS ranking of the high-ES clusters is 0,2,5,7,8,9,11,14 then absent 3; top X'-1 = 8 of those
     # drops the absent tail, so all 8 present high-ES clusters stay.
-    np.testing.assert_array_equal(np.flatnonzero(select_clusters("es+ps", rank, present, es_high)),
-                                  [0, 2, 5, 7, 8, 9, 11, 14])
+    np.testing.assert_array_equal(
+        np.flatnonzero(select_clusters("es+ps", rank, present, es_high)), [0, 2, 5, 7, 8, 9, 11, 14]
+    )
     present[3] = True
     rank = ps_ranking(ps, present)
     # now 9 present high-ES clusters: X'-1 = 8 drops the least salient one (14)
-    np.testing.assert_array_equal(np.flatnonzero(select_clusters("es+ps", rank, present, es_high)),
-                                  [0, 2, 3, 5, 7, 8, 9, 11])
-    np.testing.assert_array_equal(np.flatnonzero(select_clusters("es+ps", rank, present, es_high, top_x=2)),
-                                  [0, 2])
-    np.testing.assert_array_equal(np.flatnonzero(select_clusters("clusters", rank, present, es_high,
-                                                                 clusters=[1, 4, 12])), [1, 4])
+    np.testing.assert_array_equal(
+        np.flatnonzero(select_clusters("es+ps", rank, present, es_high)), [0, 2, 3, 5, 7, 8, 9, 11]
+    )
+    np.testing.assert_array_equal(
+        np.flatnonzero(select_clusters("es+ps", rank, present, es_high, top_x=2)), [0, 2]
+    )
+    np.testing.assert_array_equal(
+        np.flatnonzero(select_clusters("clusters", rank, present, es_high, clusters=[1, 4, 12])), [1, 4]
+    )
     with pytest.raises(VprdbError, match="unknown selection mode"):
         select_clusters("best", rank, present, es_high)
 

@@ -46,8 +46,9 @@ def query_bytes(small_map: Path, index: int) -> bytes:
 
 
 def query_image(small_map: Path, index: int) -> np.ndarray:
-    return cv2.cvtColor(cv2.imread(str(small_map.parent / "query" / f"frame_{index:04d}.jpg")),
-                        cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(
+        cv2.imread(str(small_map.parent / "query" / f"frame_{index:04d}.jpg")), cv2.COLOR_BGR2RGB
+    )
 
 
 def test_the_viewer_opens_on_the_first_place_of_the_first_traverse(viewer, store):
