@@ -45,10 +45,11 @@ def timed_queries(index, queries: np.ndarray, top_c: int = 20) -> tuple[np.ndarr
     return np.stack(found), 1e3 * float(np.median(wall)), 1e3 * float(np.median(cpu))
 
 
-def even_sample(gen: SyntheticVlad, n: int, size: int, blocks: int = 50) -> np.ndarray:
-    """`size` places from `blocks` evenly spaced stretches of the map (a map's sample is spread out)."""
-    per = max(1, min(size, n) // blocks)
-    starts = np.linspace(0, n - per, blocks).astype(int)
+def even_sample(gen: SyntheticVlad, n: int, size: int, per: int = 10) -> np.ndarray:
+    """`size` places in short stretches spread over the whole map, as MapStore samples every n-th place
+    (a sample of a few long stretches covers a few routes only, and the coarse lists go lopsided)."""
+    size = min(size, n)
+    starts = np.linspace(0, n - per, max(1, size // per)).astype(int)
     return np.concatenate([gen.places(int(s), int(s) + per) for s in starts])
 
 
@@ -92,8 +93,10 @@ def run_size(n: int, num_queries: int, gen: SyntheticVlad, seed: int = 1) -> dic
         del exact
     for name, index in indexes.items():
         found, ms, cpu_ms = timed_queries(index, queries)
+        sizes = index.list_sizes
         rows.append({"index": name, "ms": ms, "cpu_ms": cpu_ms, "mb": index.nbytes / 1e6,
-                     "agree@1": float(np.mean(found[:, 0] == exact_top1)), "recall@1": recall(found[:, 0])})
+                     "agree@1": float(np.mean(found[:, 0] == exact_top1)), "recall@1": recall(found[:, 0]),
+                     "lists": len(sizes), "largest_list_over_mean": float(sizes.max() / sizes.mean())})
     return {"n": n, "queries": num_queries, "fit_s": fit_s, "build_s": build_s,
             "exact_recall@1": recall(exact_top1), "rows": rows}
 
@@ -178,6 +181,8 @@ def print_table(result: dict) -> None:
         for r in size["rows"]:
             print(f"{size['n']:>8} {r['index']:24s} {r['ms']:8.2f} {r['cpu_ms']:8.2f} {r['mb']:9.1f} "
                   f"{r['agree@1']:8.3f} {r['recall@1']:6.3f}")
+        lop = ", ".join(f"{r['largest_list_over_mean']:.1f}" for r in size["rows"] if "lists" in r)
+        print(f"{'':>8} (largest coarse list / mean: {lop})")
         print(f"{'':>8} (exact R@1 {size['exact_recall@1']:.3f}; fit {size['fit_s']:.1f} s, "
               f"build {size['build_s']:.1f} s incl. generation)")
     if "gardens" in result:

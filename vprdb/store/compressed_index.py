@@ -156,6 +156,13 @@ class CompressedIndex:
         return self._input_dim
 
     @property
+    def list_sizes(self) -> np.ndarray:
+        """Places per coarse list (a lopsided split makes some queries scan far more)."""
+        if not self._built:
+            self._build()
+        return np.diff(self._offsets)
+
+    @property
     def nbytes(self) -> int:
         """Memory of what a search reads: reduced vectors, norms, ids, projection, lists, full vectors."""
         if not self._built:
