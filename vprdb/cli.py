@@ -6,7 +6,6 @@ Human output (rich) goes to stderr; machine output (JSON lines) to stdout, so `v
 from __future__ import annotations
 
 import json
-import os
 import signal
 import sys
 import threading
@@ -22,11 +21,6 @@ from rich.table import Table
 
 from .config import SELECTION_MODES, QuerySettings, SequenceSettings, map_settings
 from .errors import VprdbError
-
-# torch's OpenMP workers busy-wait between operators; beside the matcher's threads on 2 cores that
-# spinning made the networks 10-20x slower inside the query loop (benchmarks/bench_pipeline.py).
-# Must be set before torch is first imported, which every command does lazily below.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 app = typer.Typer(
     name="vprdb",
