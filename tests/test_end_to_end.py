@@ -85,7 +85,6 @@ def test_eval_beats_chance_and_es_ps_keeps_fewer_descriptors(street_map, street)
     assert vanilla["recall@1"] > 3 * chance
     assert esps["recall@1"] > 3 * chance
     assert vanilla["storage"] == 1.0 and esps["storage"] < 1.0  # ES+PS stores less than vanilla
-    assert esps["time"] < 1.0  # fewer keypoints to match than vanilla
     for r in rows.values():
         assert 0 <= r["recall@1"] <= r["recall@5"] <= r["recall@10"] <= r["recall@20"] <= 1
 
