@@ -186,19 +186,17 @@ def ingest(
     from .sources import open_source
 
     with _user_errors():
-        store = _open_or_create(map, "frames" if frame_positions else ("metres" if positions else None))
-        if frame_positions and store.settings.position_kind != "frames":
-            raise VprdbError(f"{map}: this map uses metric positions; drop --frame-positions")
-        frames = open_source(
+        frames = open_source(  # checks the source before a map is created for it
             source, every=every, positions=positions, allow_outside=allow_outside, mat_part=mat_part
         )
-        with _progress() as bar:
+        store = _open_or_create(map, "frames" if frame_positions else ("metres" if positions else None))
+        with store, _progress() as bar:
+            if frame_positions and store.settings.position_kind != "frames":
+                raise VprdbError(f"{map}: this map uses metric positions; drop --frame-positions")
             task = bar.add_task(f"ingest {traverse}", total=None, rate="")
-            state = {"bad": 0}
 
             def on_event(kind: str, payload: dict) -> None:
                 if kind == "bad":
-                    state["bad"] += 1
                     bar.console.print(
                         f"[yellow]skipped[/] {payload['error']}", highlight=False, soft_wrap=True
                     )
@@ -215,7 +213,6 @@ def ingest(
             report = Ingestor(store, batch_size=batch_size, strict=strict, events=on_event).run(
                 frames, traverse, conditions
             )
-        store.close()
     err.print(
         f"ingested {report.ingested}, skipped {report.bad}, duplicates {report.duplicates} "
         f"in {report.seconds:.1f} s ({report.rate:.2f} img/s)"
