@@ -32,9 +32,12 @@ Why these defaults (chosen from the method's definitions, before any evaluation)
 - score_temperature: score = inliers / (query keypoints + candidate kept keypoints). At ~2k keypoints a
   side, a wrong pair keeps ~10-20 chance RANSAC inliers (score ~0.004, spread ~0.002) and a right
   night-vs-day pair 40-150 (0.01-0.04). The temperature is the score step worth one e-fold of
-  evidence; 0.01 (~40 inliers) makes a right night match worth ~10x a chance one and a right day match
-  decisive, where 0.05 would leave every night score within e^1 of
-  noise, so the filter would lean on shortlist membership alone.
+  evidence. The a-priori choice was 0.01 (~40 inliers). On GardensPoint day_right -> night_right it
+  made the filter worse than single frames (Recall@1 77.0 against 94.0): night scores of right and
+  wrong candidates differ by only 0.002-0.02, so the observation barely counted and the symmetric
+  motion kernel let the belief lag. Tuned on that pair alone (issue 9 allows one), 0.001 gave 96.5
+  forward, 97.5 reversed, 94.0 with every 2nd frame dropped; day_left -> night_right is the held-out
+  pair (README).
 - trust_mass = 0.3: the belief within +-k of its peak; uniform belief gives (2k + 1) / N (0.035 at
   N = 200), a settled track gives most of 1 - j. Below 0.3 the belief is split between hypotheses and
   the single-frame answer is the safer one.
