@@ -682,5 +682,5 @@ def demo(
     )
     err.print(
         f"\nmap: {result.map_path}\nopen the web view:  vprdb serve {result.map_path}   "
-        "(then browse http://127.0.0.1:8080)"
+        "(.venv/bin/vprdb if the environment is not activated; then browse http://127.0.0.1:8080)"
     )
