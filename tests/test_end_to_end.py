@@ -103,3 +103,11 @@ def test_reingesting_the_same_traverse_changes_nothing(street_map, street, tmp_p
     proc = run_cli("ingest", str(copy), str(street.reference), "--traverse", "reference", "--frame-positions")
     assert "ingested 0, skipped 0, duplicates 24" in proc.stderr
     assert json.loads(run_cli("info", str(copy), "--json").stdout)["places"] == 24
+
+
+def test_a_manifest_with_positions_builds_a_metric_map(street, tmp_path):
+    path = tmp_path / "gps.vprdb"
+    run_cli("ingest", str(path), str(street.reference / "positions.csv"), "--traverse", "gps", "--every", "3")
+    data = json.loads(run_cli("info", str(path), "--json").stdout)
+    assert data["settings"]["position_kind"] == "metres"
+    assert data["places"] == 8

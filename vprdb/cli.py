@@ -189,7 +189,8 @@ def ingest(
         frames = open_source(  # checks the source before a map is created for it
             source, every=every, positions=positions, allow_outside=allow_outside, mat_part=mat_part
         )
-        store = _open_or_create(map, "frames" if frame_positions else ("metres" if positions else None))
+        metric_source = positions is not None or Path(source).suffix.lower() in (".csv", ".mat")
+        store = _open_or_create(map, "frames" if frame_positions else ("metres" if metric_source else None))
         with store, _progress() as bar:
             if frame_positions and store.settings.position_kind != "frames":
                 raise VprdbError(f"{map}: this map uses metric positions; drop --frame-positions")
