@@ -52,6 +52,15 @@ def looks_like_duckdb_file(path: Path) -> bool:
     return head[8:12] == _DUCKDB_MAGIC
 
 
+def claim_new_file(name: str, url: URL, hint: str) -> None:
+    """A new DuckDB map must not overwrite a file; its folder is made. Other backends: nothing to do."""
+    path = duckdb_path(url)
+    if path is not None:
+        if path.exists():
+            raise VprdbError(f"{name} already exists; {hint}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+
+
 def make_engine(url: URL, readonly: bool) -> Engine:
     if is_duckdb(url):
         return sa.create_engine(url, poolclass=NullPool, connect_args={"read_only": readonly})

@@ -51,11 +51,8 @@ class MapStore:
     def create(cls, target: str | Path, settings: MapSettings) -> MapStore:
         """A new, empty map at `target`, its schema built by the migrations; refuses an existing map."""
         name, url = eng.resolve(target)
+        eng.claim_new_file(name, url, "choose another path or remove it")
         path = eng.duckdb_path(url)
-        if path is not None:
-            if path.exists():
-                raise VprdbError(f"{name} already exists; choose another path or remove it")
-            path.parent.mkdir(parents=True, exist_ok=True)
         engine = eng.make_engine(url, readonly=False)
         try:
             with eng.connect(engine, name, readonly=False) as conn, conn.begin():

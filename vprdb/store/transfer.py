@@ -68,11 +68,8 @@ def copy_map(src: str | Path, dst: str | Path, progress: Progress | None = None)
 
 def _into_new(name: str, url: sa.URL, fill: Callable[[Connection], dict[str, int]]) -> dict[str, int]:
     """Build the schema at a new destination and `fill` it, all in one transaction (or nothing)."""
+    eng.claim_new_file(name, url, "copy to a new path")
     path = eng.duckdb_path(url)
-    if path is not None:
-        if path.exists():
-            raise VprdbError(f"{name} already exists; copy to a new path")
-        path.parent.mkdir(parents=True, exist_ok=True)
     engine = eng.make_engine(url, readonly=False)
     try:
         with eng.connect(engine, name, readonly=False) as conn, conn.begin():
