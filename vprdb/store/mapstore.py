@@ -28,7 +28,16 @@ from .compressed_index import default_conf as compressed_default_conf
 from .index import GlobalIndex
 from .reads import columns, keypoints_of, utility_rows
 from .records import PlaceInfo, TraverseInfo, UtilityRows
-from .schema import MAP_TABLES, keypoints, map_meta, place_clusters, places, traverses, utc_now
+from .schema import (
+    MAP_TABLES,
+    keypoint_bytes,
+    keypoints,
+    map_meta,
+    place_clusters,
+    places,
+    traverses,
+    utc_now,
+)
 from .writer import MapWriter
 
 # pg_advisory_xact_lock key of a map's writers: "vprdb" in ASCII; one map per database.
@@ -263,6 +272,19 @@ class MapStore:
         with self._read() as conn:
             ids, counts = columns(conn, stmt)
         return np.asarray(ids, np.int64)[::k].copy(), np.asarray(counts, np.int64).reshape(-1, k)
+
+    def bytes_per_keypoint(self) -> int:
+        """What one stored keypoint costs in its cluster's row; 0 while the map holds no keypoint."""
+        with self._read() as conn:
+            dim = conn.execute(sa.select(keypoints.c.dim).limit(1)).scalar()
+        return 0 if dim is None else keypoint_bytes(dim)
+
+    def file_bytes(self) -> int | None:
+        """Size on disk of a DuckDB map (its file and write-ahead log); None for a server database."""
+        path = eng.duckdb_path(self._url)
+        if path is None:
+            return None
+        return sum(p.stat().st_size for p in (path, path.with_name(path.name + ".wal")) if p.exists())
 
     def place(self, place_id: int) -> PlaceInfo:
         cols = (

@@ -113,6 +113,11 @@ keypoints = sa.Table(
 MAP_TABLES: tuple[str, ...] = tuple(metadata.tables)
 
 
+def keypoint_bytes(dim: int) -> int:
+    """Bytes of one keypoint in its cluster's row: xy float32 x 2, descriptor and score float16."""
+    return 2 * 4 + 2 * int(dim) + 2
+
+
 def utc_now() -> datetime:
     """Naive UTC, the form every DateTime column holds (no time zone support needed in DuckDB)."""
     return datetime.now(UTC).replace(tzinfo=None)

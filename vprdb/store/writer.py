@@ -136,6 +136,45 @@ class MapWriter:
         if nz.size:
             apply(self._conn, places, "neg_count", neg_stage)
 
+    # ------------------------------------------------------------------------------- keypoints
+    def drop_keypoints(self, place_ids: np.ndarray, dropped: np.ndarray) -> int:
+        """Delete each place's keypoints of its `dropped` (T, K) clusters; the keypoint counts follow.
+
+        Compaction's verb: the rows go for good. Clusters already without keypoints cost nothing, so a
+        second call with the same arguments changes nothing. Returns how many keypoints were deleted.
+        """
+        place_ids = np.asarray(place_ids, np.int64)
+        dropped = np.asarray(dropped, bool)
+        if dropped.shape != (place_ids.shape[0], self._k):
+            raise VprdbError(
+                f"dropped clusters must be ({place_ids.shape[0]}, {self._k}), got shape {dropped.shape}"
+            )
+        rows, cols = np.nonzero(dropped)
+        keys = [int(key) for key in place_ids[rows] * KEY_STRIDE + cols]
+        if not keys:
+            return 0
+        found = self._conn.execute(
+            sa.select(keypoints.c.key, keypoints.c.place_id, keypoints.c.cluster, keypoints.c.count).where(
+                keypoints.c.key.in_(keys)
+            )
+        ).all()
+        if not found:
+            return 0
+        self._conn.execute(sa.delete(keypoints).where(keypoints.c.key.in_([int(r[0]) for r in found])))
+        owner = np.array([r[1] for r in found], np.int64)
+        count = np.array([r[3] for r in found], np.int64)
+        apply = _apply_duckdb if self._conn.dialect.name == "duckdb" else _apply_generic
+        cluster_stage = {
+            "place_id": owner,
+            "cluster": np.array([r[2] for r in found], np.int16),
+            "delta": -count,
+        }
+        apply(self._conn, place_clusters, "num_keypoints", cluster_stage)
+        ids, which = np.unique(owner, return_inverse=True)
+        place_delta = np.bincount(which, weights=count).astype(np.int64)
+        apply(self._conn, places, "num_keypoints", {"id": ids, "delta": -place_delta})
+        return int(count.sum())
+
 
 def _rows(pid: int, rec: PlaceRecord, k: int) -> tuple[dict, list[dict], list[dict]]:
     """The rows of one place: itself, its K cluster rows, and one keypoint row per non-empty cluster."""
