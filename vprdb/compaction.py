@@ -1,0 +1,128 @@
+"""Compaction: delete the keypoints a selection mode never reads, so its storage saving is on disk.
+
+An ES+PS query reads only each place's kept clusters; the rest of the keypoints sit in the map unread.
+`compact` takes the selection the query makes (`UtilityView.kept_masks` under the map's current utility)
+and drops the other clusters' keypoint rows, one transaction per batch of places: a killed run leaves
+every place untouched or compacted. The utility is computed from residuals, not keypoints, so a re-run
+selects the same clusters and drops nothing more; afterwards a vanilla query reads exactly what an ES+PS
+query of the original map read. Places ingested later change the utility of the old ones: compacting
+again keeps, of each old place, what the new selection keeps of what is left.
+
+DuckDB does not shrink a file on DELETE (later writes reuse the freed blocks); `copy_map` into a new
+file writes only the rows that are left.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import VprdbError
+from .pipeline import UtilityView
+from .store import MapStore
+
+COMPACT_MODES = ("es", "ps", "es+ps")
+Progress = Callable[[int, int], None]  # (places compacted so far, places to compact)
+
+
+@dataclass
+class CompactionReport:
+    map: str
+    mode: str
+    top_x: int | None
+    dry_run: bool
+    places: int = 0
+    places_changed: int = 0  # places that lose keypoints (or lost them, unless a dry run)
+    keypoints_before: int = 0
+    keypoints_after: int = 0
+    bytes_per_keypoint: int = 0
+    file_bytes_before: int | None = None  # DuckDB maps only
+    file_bytes_after: int | None = None
+    seconds: float = 0.0
+
+    def keypoint_bytes_per_place(self, keypoints: int) -> float:
+        return keypoints * self.bytes_per_keypoint / self.places if self.places else 0.0
+
+    @property
+    def ratio(self) -> float:
+        return self.keypoints_after / self.keypoints_before if self.keypoints_before else 1.0
+
+    def as_dict(self) -> dict:
+        return {
+            **asdict(self),
+            "keypoint_bytes_per_place_before": round(self.keypoint_bytes_per_place(self.keypoints_before), 1),
+            "keypoint_bytes_per_place_after": round(self.keypoint_bytes_per_place(self.keypoints_after), 1),
+            "ratio": round(self.ratio, 4),
+            "seconds": round(self.seconds, 3),
+        }
+
+
+def dropped_clusters(counts: np.ndarray, kept: np.ndarray) -> np.ndarray:
+    """(N, K) bool: the clusters that hold keypoints the selection does not keep."""
+    return (np.asarray(counts) > 0) & ~np.asarray(kept, bool)
+
+
+def compact(
+    store: MapStore,
+    mode: str = "es+ps",
+    top_x: int | None = None,
+    *,
+    dry_run: bool = False,
+    batch_size: int = 64,
+    progress: Progress | None = None,
+) -> CompactionReport:
+    """Drop every place's keypoints outside the clusters `mode` keeps; a dry run only counts them."""
+    if mode not in COMPACT_MODES:
+        raise VprdbError(
+            f"compaction mode must be one of {', '.join(COMPACT_MODES)} (got {mode!r}); "
+            "vanilla keeps every keypoint"
+        )
+    if batch_size < 1:
+        raise VprdbError(f"batch size must be >= 1 (got {batch_size})")
+    if store.readonly and not dry_run:
+        raise VprdbError(f"map {store.target} is open read-only; compaction deletes keypoints in place")
+    start = time.perf_counter()
+    report = CompactionReport(store.target, mode, top_x, dry_run, file_bytes_before=store.file_bytes())
+    place_ids, counts = store.keypoint_counts()
+    report.places = len(place_ids)
+    report.bytes_per_keypoint = store.bytes_per_keypoint()
+    report.keypoints_before = int(counts.sum())
+    if report.places:
+        view = UtilityView.from_store(store)
+        kept = view.kept_masks(mode, top_x)[[view.row[int(p)] for p in place_ids]]
+    else:
+        kept = np.zeros(counts.shape, bool)
+    dropped = dropped_clusters(counts, kept)
+    changed = np.flatnonzero(dropped.any(axis=1))
+    report.places_changed = len(changed)
+    report.keypoints_after = int((counts * ~dropped).sum())
+    if not dry_run:
+        for i in range(0, len(changed), batch_size):
+            rows = changed[i : i + batch_size]
+            with store.writer() as w:
+                w.drop_keypoints(place_ids[rows], dropped[rows])
+            if progress is not None:
+                progress(i + len(rows), len(changed))
+        ids_now, counts_now = store.keypoint_counts()
+        report.keypoints_after = int(counts_now[np.isin(ids_now, place_ids)].sum())
+        report.file_bytes_after = store.file_bytes()
+    report.seconds = time.perf_counter() - start
+    return report
+
+
+def compact_map(
+    target: str | Path,
+    mode: str = "es+ps",
+    top_x: int | None = None,
+    *,
+    dry_run: bool = False,
+    batch_size: int = 64,
+    progress: Progress | None = None,
+) -> CompactionReport:
+    """`compact` on the map at `target` (opened read-only for a dry run)."""
+    with MapStore.open(target, readonly=dry_run) as store:
+        return compact(store, mode, top_x, dry_run=dry_run, batch_size=batch_size, progress=progress)
