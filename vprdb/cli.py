@@ -637,6 +637,57 @@ def copy(
     err.print(f"copied {src} -> {dst} at schema {report.revision} in {report.seconds:.1f} s ({rows})")
 
 
+# --------------------------------------------------------------------------------------------- compact
+
+
+@app.command()
+def compact(
+    map: MapArg,
+    mode: Annotated[str, typer.Option(help="Selection whose kept clusters stay: es, ps or es+ps.")] = "es+ps",
+    top_x: Annotated[
+        int | None, typer.Option(help="Clusters kept by ps / es+ps (default 10 / X'-1), as in query.")
+    ] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Count what would go; write nothing.")] = False,
+    batch_size: Annotated[int, typer.Option(help="Places per transaction.")] = 64,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object on stdout.")] = False,
+) -> None:
+    """Delete, for good, each place's keypoints outside the clusters a selection mode keeps.
+
+    The selection is the one `query --mode MODE` makes now; afterwards a vanilla query reads what an
+    ES+PS query read before. A killed run leaves each place whole or compacted; re-running it changes
+    nothing. DuckDB does not shrink a file on delete (later ingests reuse the space): `vprdb copy MAP
+    NEW.vprdb` writes a compact file (GardensPoint, 200 places: 115.6 MB, copy of the compacted map 78 MB).
+    """
+    from .compaction import compact as compact_store
+    from .store import MapStore
+
+    with _user_errors(), MapStore.open(map, readonly=dry_run) as store, _progress() as bar:
+        task = bar.add_task(f"compact {mode}", total=None, rate="")
+
+        def on_batch(done: int, total: int) -> None:
+            elapsed = bar.tasks[task].elapsed or 1e-9
+            bar.update(task, completed=done, total=total, rate=f"{done / elapsed:.0f} places/s")
+
+        report = compact_store(store, mode, top_x, dry_run=dry_run, batch_size=batch_size, progress=on_batch)
+    if as_json:
+        _emit(report.as_dict())
+    verb = "would drop" if dry_run else "dropped"
+    before, after = report.keypoints_before, report.keypoints_after
+    err.print(
+        f"{map} ({mode}, top X {'default' if top_x is None else top_x}): {report.places} places, "
+        f"{verb} keypoints of {report.places_changed}; keypoints {before} -> {after} ({report.ratio:.3f}x)"
+    )
+    err.print(
+        f"keypoint bytes per place: {report.keypoint_bytes_per_place(before):.0f} -> "
+        f"{report.keypoint_bytes_per_place(after):.0f} ({report.bytes_per_keypoint} B a keypoint)"
+    )
+    if report.file_bytes_after is not None:
+        err.print(
+            f"file: {report.file_bytes_before / 1e6:.1f} MB -> {report.file_bytes_after / 1e6:.1f} MB "
+            f"(DuckDB keeps freed space; `vprdb copy {map} NEW.vprdb` writes a compact file)"
+        )
+
+
 # -------------------------------------------------------------------------------------------------- db
 
 
