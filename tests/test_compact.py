@@ -158,3 +158,5 @@ def test_compact_refuses_a_missing_a_foreign_or_a_read_only_map(copy_of, tmp_pat
         compact(store)
     with pytest.raises(VprdbError, match="vanilla keeps every keypoint"):
         compact_map(copy_of, "vanilla")
+    with pytest.raises(VprdbError, match="0 would delete every keypoint"):
+        compact_map(copy_of, top_x=0)

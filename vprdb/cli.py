@@ -656,15 +656,19 @@ def compact(
     The selection is the one `query --mode MODE` makes now; afterwards a vanilla query reads what an
     ES+PS query read before. A killed run leaves each place whole or compacted; re-running it changes
     nothing. DuckDB does not shrink a file on delete (later ingests reuse the space): `vprdb copy MAP
-    NEW.vprdb` writes a compact file (GardensPoint, 200 places: 115.6 MB, copy of the compacted map 78 MB).
+    NEW.vprdb` writes a compact file. GardensPoint day_right (200 places, es+ps): keypoints 0.80x, the
+    file 115.6 -> 115.1 MB, its copy 65.5 MB (a copy of the uncompacted map: 78.7 MB).
     """
     from .compaction import compact as compact_store
     from .store import MapStore
 
     with _user_errors(), MapStore.open(map, readonly=dry_run) as store, _progress() as bar:
-        task = bar.add_task(f"compact {mode}", total=None, rate="")
+        tasks: list = []  # the bar appears with the first batch: none for a dry run or a compacted map
 
         def on_batch(done: int, total: int) -> None:
+            if not tasks:
+                tasks.append(bar.add_task(f"compact {mode}", total=total, rate=""))
+            task = tasks[0]
             elapsed = bar.tasks[task].elapsed or 1e-9
             bar.update(task, completed=done, total=total, rate=f"{done / elapsed:.0f} places/s")
 

@@ -81,6 +81,8 @@ def compact(
             f"compaction mode must be one of {', '.join(COMPACT_MODES)} (got {mode!r}); "
             "vanilla keeps every keypoint"
         )
+    if top_x is not None and top_x < 1:
+        raise VprdbError(f"top X must be >= 1 for compaction (got {top_x}; 0 would delete every keypoint)")
     if batch_size < 1:
         raise VprdbError(f"batch size must be >= 1 (got {batch_size})")
     if store.readonly and not dry_run:
