@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from conftest import run_cli
 from mapcheck import map_problems
+from test_store import K, build_map
 
 from vprdb.compaction import compact, compact_map
 from vprdb.config import QuerySettings
@@ -17,6 +18,8 @@ from vprdb.errors import VprdbError
 from vprdb.images import decode_image, to_working
 from vprdb.pipeline import Localizer, UtilityView
 from vprdb.store import MapStore, MapWriter
+
+pytest_plugins = ["pgserver"]
 
 
 @pytest.fixture
@@ -160,3 +163,30 @@ def test_compact_refuses_a_missing_a_foreign_or_a_read_only_map(copy_of, tmp_pat
         compact_map(copy_of, "vanilla")
     with pytest.raises(VprdbError, match="0 would delete every keypoint"):
         compact_map(copy_of, top_x=0)
+
+
+@pytest.fixture(params=["duckdb", "postgresql"])
+def target(request, tmp_path):
+    if request.param == "duckdb":
+        return str(tmp_path / "city.vprdb")
+    return request.getfixturevalue("pg_database")
+
+
+def test_dropped_keypoint_groups_leave_the_map_and_the_counts_follow(target):
+    store, ids, records = build_map(target, n=4)
+    dropped = np.zeros((len(ids), K), bool)
+    dropped[:, ::2] = True  # the even clusters of every place (cluster 3 owns no keypoint row)
+    dropped[1] = False  # one place keeps everything
+    with store, store.writer() as w:
+        gone = w.drop_keypoints(np.array(ids), dropped)
+    with MapStore.open(target) as store:
+        with store.writer() as w:
+            assert w.drop_keypoints(np.array(ids), dropped) == 0  # a second time: nothing left to drop
+        _, counts = store.keypoint_counts()
+        read = store.keypoints(ids)
+        for i, (pid, rec) in enumerate(zip(ids, records, strict=True)):
+            keep = ~dropped[i][rec.keypoint_clusters]
+            np.testing.assert_array_equal(counts[i], np.bincount(rec.keypoint_clusters[keep], minlength=K))
+            assert store.place(pid).num_keypoints == keep.sum() == len(read[pid][0])
+            assert set(read[pid][1].tolist()) == set(rec.keypoint_clusters[keep].tolist())
+    assert gone == sum(int(dropped[i][r.keypoint_clusters].sum()) for i, r in enumerate(records))
