@@ -84,13 +84,14 @@ class QuerySettings:
 
 @dataclass(frozen=True)
 class SequenceSettings:
-    """The causal place filter (`--sequence`): defaults reasoned before any evaluation, except the
-    score temperature, tuned on one GardensPoint pair (see vprdb/sequence.py)."""
+    """The causal place filter (`--sequence`); why these values: vprdb/sequence.py's docstring."""
 
-    max_speed: int = 3  # places per frame the motion model may move, forward or backward
+    max_speed: int = 3  # the fastest the stream may move along the map, in places per frame, either way
+    speed_change: float = 0.1  # per frame, the chance the speed steps to a neighbouring one
+    slip: float = 0.2  # per frame, the chance the stream lands one place short of or past its speed
     jump_probability: float = 0.05  # mass spread uniformly over all places each frame
-    likelihood_floor: float = 0.02  # relative likelihood of places outside the top-C shortlist
-    score_temperature: float = 0.001  # tuned on GardensPoint day_right -> night_right (see sequence.py)
+    score_power: float = 1.0  # evidence exponent on a candidate's score over the shortlist's median
+    unlisted_likelihood: float = 1.0  # a place outside the shortlist, against a below-median candidate
     trust_mass: float = 0.3  # belief mass above which the sequence answer is trusted
 
 

@@ -589,6 +589,7 @@ class TrajectoryTracker:
             "place": meta(int(view.place_ids[out.place])),
             "answer": meta(int(view.place_ids[out.answer])),
             "mass": round(out.mass, 4),
+            "speed": out.speed,
             "trusted": out.trusted,
             "jumped": out.jumped,
             "reset": bool(restarted),

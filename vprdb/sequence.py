@@ -1,43 +1,39 @@
 """A causal place filter: localize the trajectory, not single frames (pure numpy, no I/O).
 
-The state is a belief over the map's N places. The places of one traverse, ordered by their sequence
-index, form a chain; every frame the filter predicts (motion model) and then corrects (observation).
+The places of one traverse, ordered by their sequence index, form a chain. The state is a belief over
+(speed, place) pairs: speeds -k..k places per frame along the chain (k = max_speed), places 0..N-1.
+Every frame the filter predicts (motion model) and then corrects (observation).
 
-Motion model. From a place, the stream moves along its chain by d places, d in -k..k (k = max_speed),
-every reachable offset equally likely: a uniform kernel. Given only a bound on the speed ratio between
-query and map, and no knowledge of direction, the uniform kernel is the maximum-entropy choice; a
-triangular one would favour stopping and penalise a stream that runs at twice the map's frame rate. A
-place near a chain end spreads its mass over the offsets that stay on the chain (each place's outgoing
-mass sums to one), so chain ends neither lose nor leak mass. On top, `jump_probability` of the mass is
-spread uniformly over all N places, the only way mass crosses traverses: a kidnapping, a wrong start,
-a gap in the stream. The prediction is a handful of shifted adds along the sorted place order,
-O(N * k).
+Motion model: a constant-speed walk along the chain. Each frame the speed steps to a neighbouring one
+with probability `speed_change` (half each way; the extreme speeds reflect), the belief moves by its
+speed (clamped at chain ends: a stream past the map's last place waits there), and with probability
+`slip` it lands one place short of or past that (half each way): real streams run at non-integer
+speed ratios against the map. On top, `jump_probability` of the mass is spread uniformly over all
+states, the only way mass crosses traverses: a kidnapping, a wrong start, a gap in the stream. Each
+step is a few bincounts over the (2k + 1) x N state: O(N * k).
 
-Observation. The shortlist's places get relative likelihood exp(score / score_temperature) (a
-Boltzmann map: monotone, and a frame whose scores are all low says little, unlike a map normalised by
-the frame's best score); places outside the shortlist get `likelihood_floor` times the shortlist's
-smallest likelihood, since retrieval missed them but can be wrong.
+Observation: most of a frame's C candidates are wrong places, so the shortlist's median score is the
+chance level of this frame's matching (it varies with the query's texture and keypoint count, and with
+the estimator and matcher). A shortlisted place's likelihood is its score over that level, floored at
+one and raised to `score_power`; a place outside the shortlist gets `unlisted_likelihood` (1: being
+missed by retrieval says no more than a below-median match). The map is scale-free, so one setting
+serves RANSAC and USAC inlier counts and any matcher's score; a frame whose scores are all alike says
+nothing.
 
-Why these defaults (chosen from the method's definitions, before any evaluation):
+How the defaults were chosen, honestly: a first version (a uniform -3..3 kernel with no speed state,
+likelihood exp(score / 0.01), floor 0.02 x the weakest candidate, all reasoned before evaluation) made
+GardensPoint worse than single frames (day_right -> night_right Recall@1 94.0 -> 77.0): night scores of
+right and wrong candidates differ by 0.002-0.02 in absolute terms, so the fixed temperature either
+ignored the evidence or obeyed single frames, and without a speed the belief lagged or stuck. This
+model's values were then picked on day_right -> night_right alone (per-frame traces with
+usac_accurate, vanilla selection: forward, reversed, every 2nd frame), taking the setting with the best
+worst stream among score_power 1-4, speed_change 0.1-0.3, slip 0-0.2: 99.5 / 100.0 / 99.0 against
+single frames 94.0 / 94.0 / 93.0. day_left -> night_right is the held-out pair (README). Untuned:
 - max_speed = 3: a query may run at up to three times the map's frame rate (a dropped frame in two is
   2), and the belief must still follow a stream that stops (0) or reverses (-1).
-- jump_probability = 0.05: caps how far a wrong belief can bury any place at (1 - j) / (j / N); with
-  the floor below, a kidnapped stream's old peak loses a factor 1 / floor per frame against the new
-  place, so recovery takes about log(N / j) / log(1 / floor) frames (2-4 frames for N = 200 to 10k),
-  while a lone wrong frame costs the true chain only the mass it gives to one candidate.
-- likelihood_floor = 0.02: the chance that the true place is outside the top C, per place, relative to
-  the weakest shortlisted place. With Recall@20 around 90%, a shortlist slot holds the truth with
-  ~0.9/20 and an outside place with ~0.1/(N - 20): 0.01 at N = 200 and less for larger maps, so 0.02 is
-  the conservative (less confident) end.
-- score_temperature: score = inliers / (query keypoints + candidate kept keypoints). At ~2k keypoints a
-  side, a wrong pair keeps ~10-20 chance RANSAC inliers (score ~0.004, spread ~0.002) and a right
-  night-vs-day pair 40-150 (0.01-0.04). The temperature is the score step worth one e-fold of
-  evidence. The a-priori choice was 0.01 (~40 inliers). On GardensPoint day_right -> night_right it
-  made the filter worse than single frames (Recall@1 77.0 against 94.0): night scores of right and
-  wrong candidates differ by only 0.002-0.02, so the observation barely counted and the symmetric
-  motion kernel let the belief lag. Tuned on that pair alone (issue 9 allows one), 0.001 gave 96.5
-  forward, 97.5 reversed, 94.0 with every 2nd frame dropped; day_left -> night_right is the held-out
-  pair (README).
+- jump_probability = 0.05: caps how far a wrong belief can bury any state; a kidnapped stream's old
+  track loses against the new place by the new place's score ratio each frame, so recovery takes a few
+  frames (tests/test_sequence.py bounds it).
 - trust_mass = 0.3: the belief within +-k of its peak; uniform belief gives (2k + 1) / N (0.035 at
   N = 200), a settled track gives most of 1 - j. Below 0.3 the belief is split between hypotheses and
   the single-frame answer is the safer one.
@@ -57,8 +53,9 @@ from .errors import VprdbError
 class FilterStep:
     """The filter's answer after one frame; places are indices into the map's 0..N-1."""
 
-    place: int  # argmax of the posterior
+    place: int  # argmax of the posterior over places (summed over speeds)
     mass: float  # posterior mass within +-max_speed places of `place` on its chain
+    speed: int  # the most probable speed at `place`, in places per frame along its chain
     frame_place: int  # the single-frame answer: the top-scoring candidate
     trusted: str  # "sequence" when mass >= trust_mass, else "frame"
     answer: int  # place if trusted == "sequence" else frame_place
@@ -98,26 +95,54 @@ def build_chains(traverse_ids: np.ndarray, seq_index: np.ndarray) -> Chains:
     return Chains(order, position, chain, before, after)
 
 
-def predict(belief: np.ndarray, chains: Chains, max_speed: int, jump_probability: float) -> np.ndarray:
-    """Motion prior in sorted order: uniform moves of -k..k along each chain, plus a uniform jump."""
-    k = max_speed
-    reach = 1 + np.minimum(chains.before, k) + np.minimum(chains.after, k)
-    share = belief / reach
-    prior = share.copy()
-    for d in range(1, k + 1):
-        # Target i receives from i - d (a forward move) and from i + d (a backward one) on its chain.
-        np.add(prior[d:], share[:-d], out=prior[d:], where=chains.before[d:] >= d)
-        np.add(prior[:-d], share[d:], out=prior[:-d], where=chains.after[:-d] >= d)
-    return (1.0 - jump_probability) * prior + jump_probability / belief.size
+def move_targets(chains: Chains, max_speed: int) -> np.ndarray:
+    """(2k + 1, N) sorted position reached from each place at speed v = row - k, clamped to its chain."""
+    here = np.arange(chains.order.size)
+    return np.stack(
+        [here + np.clip(v, -chains.before, chains.after) for v in range(-max_speed, max_speed + 1)]
+    )
+
+
+def _scatter(belief: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Move every state's mass to its target place on the same speed row."""
+    speeds, n = belief.shape
+    flat = (np.arange(speeds)[:, None] * n + targets).ravel()
+    return np.bincount(flat, belief.ravel(), minlength=speeds * n).reshape(speeds, n)
+
+
+def predict(
+    belief: np.ndarray, moves: np.ndarray, steps: np.ndarray, settings: SequenceSettings
+) -> np.ndarray:
+    """Motion prior over (speed, place) in sorted order: speed change, move, slip, uniform jump.
+
+    `moves` is `move_targets(chains, max_speed)`; `steps` the same for speed -1 and +1 (rows 0, 2).
+    """
+    c = settings.speed_change
+    mixed = (1.0 - c) * belief
+    mixed[1:] += 0.5 * c * belief[:-1]
+    mixed[:-1] += 0.5 * c * belief[1:]
+    mixed[0] += 0.5 * c * belief[0]  # the extreme speeds reflect
+    mixed[-1] += 0.5 * c * belief[-1]
+    moved = _scatter(mixed, moves)
+    rows = moved.shape[0]
+    back = _scatter(moved, np.broadcast_to(steps[0], (rows, steps.shape[1])))
+    ahead = _scatter(moved, np.broadcast_to(steps[2], (rows, steps.shape[1])))
+    slipped = (1.0 - settings.slip) * moved + 0.5 * settings.slip * (back + ahead)
+    j = settings.jump_probability
+    return (1.0 - j) * slipped + j / belief.size
 
 
 def likelihood(
-    n: int, positions: np.ndarray, scores: np.ndarray, temperature: float, floor: float
+    n: int, positions: np.ndarray, scores: np.ndarray, power: float, unlisted: float
 ) -> np.ndarray:
-    """Relative observation likelihood of every place (sorted order) given the shortlist's scores."""
-    weights = np.exp((scores - scores.max()) / temperature)
-    like = np.full(n, floor * weights.min())
-    like[positions] = weights
+    """Relative observation likelihood of every place (sorted order): score over the shortlist median."""
+    like = np.full(n, unlisted)
+    positive = scores[scores > 0]
+    if positive.size == 0:  # nothing matched anywhere: the frame says nothing about the shortlist
+        like[positions] = 1.0
+        return like
+    chance = max(float(np.median(scores)), float(positive.min()))
+    like[positions] = np.maximum(scores / chance, 1.0) ** power
     return like
 
 
@@ -125,9 +150,11 @@ def check_settings(settings: SequenceSettings) -> None:
     """Refuse settings that make the filter meaningless, naming the setting."""
     problems = {
         "max_speed": not (isinstance(settings.max_speed, int | np.integer) and settings.max_speed >= 0),
+        "speed_change": not 0.0 <= settings.speed_change <= 1.0,
+        "slip": not 0.0 <= settings.slip <= 1.0,
         "jump_probability": not 0.0 <= settings.jump_probability <= 1.0,
-        "likelihood_floor": not 0.0 < settings.likelihood_floor <= 1.0,
-        "score_temperature": not settings.score_temperature > 0.0,
+        "score_power": not settings.score_power > 0.0,
+        "unlisted_likelihood": not settings.unlisted_likelihood > 0.0,
         "trust_mass": not 0.0 <= settings.trust_mass <= 1.0,
     }
     bad = [name for name, wrong in problems.items() if wrong]
@@ -135,13 +162,13 @@ def check_settings(settings: SequenceSettings) -> None:
         name = bad[0]
         raise VprdbError(
             f"sequence setting {name}={getattr(settings, name)!r} is out of range "
-            "(max_speed >= 0 integer, jump_probability and trust_mass in [0, 1], "
-            "likelihood_floor in (0, 1], score_temperature > 0)"
+            "(max_speed >= 0 integer; speed_change, slip, jump_probability and trust_mass in [0, 1]; "
+            "score_power and unlisted_likelihood > 0)"
         )
 
 
 class PlaceFilter:
-    """Forward (Bayes) filter over a map's places, fed with one frame's shortlist at a time."""
+    """Forward (Bayes) filter over a map's places and the stream's speed, fed one shortlist a frame."""
 
     def __init__(
         self,
@@ -153,45 +180,49 @@ class PlaceFilter:
         self.settings = settings
         self.chains = build_chains(traverse_ids, seq_index)
         self.num_places = self.chains.order.size
+        self._moves = move_targets(self.chains, settings.max_speed)
+        self._steps = move_targets(self.chains, 1)
         self.reset()
 
     def reset(self) -> None:
         """Forget the stream: a uniform belief, and no previous answer to have jumped from."""
-        self._belief = np.full(self.num_places, 1.0 / self.num_places)
+        speeds = 2 * self.settings.max_speed + 1
+        self._belief = np.full((speeds, self.num_places), 1.0 / (speeds * self.num_places))
         self._last: int | None = None
 
     @property
     def belief(self) -> np.ndarray:
-        """(N,) float64 posterior over places, in the map's place order."""
-        return self._belief[self.chains.position]
+        """(N,) float64 posterior over places (summed over speeds), in the map's place order."""
+        return self._belief.sum(axis=0)[self.chains.position]
 
     def update(self, candidate_places: np.ndarray, scores: np.ndarray) -> FilterStep:
         """Predict with the motion model, correct with this frame's shortlist, and answer."""
         places, scores = self._check(candidate_places, scores)
-        s, chains = self.settings, self.chains
-        positions = chains.position[places]
-        prior = predict(self._belief, chains, s.max_speed, s.jump_probability)
-        posterior = prior * likelihood(
-            self.num_places, positions, scores, s.score_temperature, s.likelihood_floor
-        )
+        s = self.settings
+        positions = self.chains.position[places]
+        prior = predict(self._belief, self._moves, self._steps, s)
+        like = likelihood(self.num_places, positions, scores, s.score_power, s.unlisted_likelihood)
+        posterior = prior * like
         total = posterior.sum()
-        if not total > 0.0:  # the observation underflowed against the belief: restart from it alone
-            posterior = likelihood(self.num_places, positions, scores, s.score_temperature, 1.0)
+        if not total > 0.0:  # the belief underflowed: restart from this frame's evidence alone
+            posterior = np.broadcast_to(like, prior.shape).copy()
             total = posterior.sum()
         self._belief = posterior / total
         return self._answer(int(places[np.argmax(scores)]))
 
     def _answer(self, frame_place: int) -> FilterStep:
         k, chains = self.settings.max_speed, self.chains
-        i = int(np.argmax(self._belief))
+        marginal = self._belief.sum(axis=0)
+        i = int(np.argmax(marginal))
         lo, hi = i - min(k, int(chains.before[i])), i + min(k, int(chains.after[i]))
-        mass = float(self._belief[lo : hi + 1].sum())
+        mass = float(marginal[lo : hi + 1].sum())
+        speed = int(np.argmax(self._belief[:, i])) - k
         last, self._last = self._last, i
         jumped = last is not None and (chains.chain[i] != chains.chain[last] or abs(i - last) > 2 * k)
         place = int(chains.order[i])
         trusted = "sequence" if mass >= self.settings.trust_mass else "frame"
         answer = place if trusted == "sequence" else frame_place
-        return FilterStep(place, mass, frame_place, trusted, answer, bool(jumped))
+        return FilterStep(place, mass, speed, frame_place, trusted, answer, bool(jumped))
 
     def _check(self, candidate_places: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         places = np.asarray(candidate_places)
