@@ -89,6 +89,22 @@ def test_eval_beats_chance_and_es_ps_keeps_fewer_descriptors(street_map, street)
         assert 0 <= r["recall@1"] <= r["recall@5"] <= r["recall@10"] <= r["recall@20"] <= 1
 
 
+def test_eval_sweeps_the_top_x_values_asked_for(street_map, street):
+    common = ("eval", str(street_map), str(street.query), "--gt", str(street.ground_truth), "--top-c", "5")
+    proc = run_cli(*common, "--modes", "vanilla,es+ps", "--sweep-x", "2,5-6", "--sequence", "--json")
+    sweep = json.loads(proc.stdout)["sweep"]
+    assert [(r["mode"], r["top_x"], r["sequence"]) for r in sweep] == [
+        (mode, x, seq) for x in (2, 5, 6) for mode, seq in (("es+ps", False), ("es+ps", True))
+    ]
+    storage = {r["top_x"]: r["storage"] for r in sweep}
+    assert 0 < storage[2] < storage[5] <= storage[6] < 1
+    assert "top-X sweep" in proc.stderr and "es+ps X=5 +seq" in proc.stderr
+    bad = run_cli(*common, "--modes", "vanilla", "--sweep-x", "3", check=False)
+    assert bad.returncode == 1 and "needs ps or es+ps" in bad.stderr
+    bad = run_cli(*common, "--sweep-x", "0,40", check=False)
+    assert bad.returncode == 1 and "1..16" in bad.stderr
+
+
 def test_stored_utility_equals_a_batch_recompute(street_map):
     proc = run_cli("utility", str(street_map), "--json", "--recompute", "--check")
     data = json.loads(proc.stdout)

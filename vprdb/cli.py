@@ -411,6 +411,22 @@ def _parse_clusters(text: str) -> tuple[int, ...]:
         raise VprdbError(f"--clusters must be integers separated by commas (got {text!r})") from None
 
 
+def _parse_sweep(text: str, num_clusters: int, default_all: bool) -> tuple[int, ...]:
+    """`--sweep-x`: '5,6,7' or '4-8'; empty means 1..K when a sweep output is asked for, else none."""
+    if not text.strip():
+        return tuple(range(1, num_clusters + 1)) if default_all else ()
+    values: list[int] = []
+    try:
+        for part in (p.strip() for p in text.split(",") if p.strip()):
+            lo, _, hi = part.partition("-")
+            values += range(int(lo), int(hi or lo) + 1)
+    except ValueError:
+        raise VprdbError(
+            f"--sweep-x must be integers or ranges like 4-8, separated by commas (got {text!r})"
+        ) from None
+    return tuple(dict.fromkeys(values))
+
+
 # ------------------------------------------------------------------------------------------------ eval
 
 
@@ -444,6 +460,13 @@ def eval_cmd(
     ] = None,
     sweep_csv: Annotated[Path | None, typer.Option(help="Write the top-X sweep (PS, ES+PS) as CSV.")] = None,
     sweep_png: Annotated[Path | None, typer.Option(help="Plot the top-X sweep as PNG.")] = None,
+    sweep_x: Annotated[
+        str,
+        typer.Option(
+            help="Top-X values to sweep, e.g. 5,6,7 or 4-8 (default with --sweep-csv/--sweep-png: "
+            "1..K). Runs the ps and es+ps modes among --modes at each X."
+        ),
+    ] = "",
     as_json: Annotated[bool, typer.Option("--json", help="Print the table as JSON on stdout.")] = False,
     csv_out: Annotated[Path | None, typer.Option("--csv", help="Write the table as CSV.")] = None,
     every: Annotated[int, typer.Option(help="Keep every N-th query frame.")] = 1,
@@ -493,7 +516,7 @@ def eval_cmd(
                 top_c=top_c,
                 clusters=_parse_clusters(clusters),
                 reference_traverse=traverse,
-                sweep=bool(sweep_csv or sweep_png),
+                sweep=_parse_sweep(sweep_x, store.settings.num_clusters, bool(sweep_csv or sweep_png)),
                 estimator=estimator,
                 sequence=SequenceSettings(max_speed, jump_probability, trust_mass=trust_mass)
                 if sequence
@@ -520,6 +543,8 @@ def eval_cmd(
             }
         )
     err.print(eval_table(report.rows, f"{report.queries} queries, tolerance {tol:g}, C={top_c}"))
+    if report.sweep:
+        err.print(eval_table(report.sweep, "top-X sweep"))
 
 
 def eval_table(rows, title: str) -> Table:
@@ -528,7 +553,7 @@ def eval_table(rows, title: str) -> Table:
         table.add_column(col, justify="right" if col not in ("mode", "matcher") else "left")
     for r in rows:
         table.add_row(
-            r.mode + (" +seq" if r.sequence else ""),
+            r.mode + ("" if r.top_x is None else f" X={r.top_x}") + (" +seq" if r.sequence else ""),
             r.matcher,
             *(f"{100 * r.recall[n]:.1f}" for n in (1, 5, 10, 20)),
             f"{r.storage:.2f}",

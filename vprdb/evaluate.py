@@ -187,13 +187,16 @@ def evaluate(
     top_c: int = 20,
     clusters: tuple[int, ...] = (),
     reference_traverse: str | None = None,
-    sweep: bool = False,
+    sweep: Sequence[int] = (),
     sequence: SequenceSettings | None = None,
     estimator: str | None = None,
     threads: int = 2,
     progress: Callable[[int], None] | None = None,
 ) -> EvalReport:
-    """Run every query once through retrieval and every (matcher, mode) through verification."""
+    """Run every query once through retrieval and every (matcher, mode) through verification.
+
+    `sweep` lists top-X values to run the PS and ES+PS modes among `modes` with (the paper's Fig. 4).
+    """
     start = time.perf_counter()
     localizer = Localizer(store, QuerySettings(mode="vanilla", top_c=top_c, threads=threads))
     judge = Correctness(store, gt, tolerance, reference_traverse)
@@ -206,14 +209,12 @@ def evaluate(
         for m in matcher_names
         for mode in modes
     ]
-    if sweep:
-        k = store.settings.num_clusters
-        configs += [
-            _Config(mode, m, view.kept_masks(mode, top_x=x), top_x=x)
-            for m in matcher_names
-            for mode in ("ps", "es+ps")
-            for x in range(1, k + 1)
-        ]
+    configs += [
+        _Config(mode, m, view.kept_masks(mode, top_x=x), top_x=x)
+        for m in matcher_names
+        for mode in sweep_modes(modes, sweep, store.settings.num_clusters)
+        for x in sweep
+    ]
     global_correct: list[np.ndarray] = []
     report = EvalReport(rows=[])
     for frame in frames:
@@ -286,6 +287,19 @@ def evaluate(
             (report.sweep if cfg.top_x is not None else report.rows).append(seq_row)
     report.seconds = time.perf_counter() - start
     return report
+
+
+def sweep_modes(modes: Sequence[str], sweep: Sequence[int], num_clusters: int) -> list[str]:
+    """The modes a top-X sweep runs: PS and ES+PS where asked for; refuses X outside 1..K."""
+    if not sweep:
+        return []
+    bad = [x for x in sweep if not 1 <= x <= num_clusters]
+    if bad:
+        raise VprdbError(f"top-X sweep values must lie in 1..{num_clusters} (got {bad[0]})")
+    chosen = [m for m in ("ps", "es+ps") if m in modes]
+    if not chosen:
+        raise VprdbError("the top-X sweep needs ps or es+ps among the modes")
+    return chosen
 
 
 def filter_traces(
