@@ -95,41 +95,47 @@ def build_chains(traverse_ids: np.ndarray, seq_index: np.ndarray) -> Chains:
     return Chains(order, position, chain, before, after)
 
 
-def move_targets(chains: Chains, max_speed: int) -> np.ndarray:
-    """(2k + 1, N) sorted position reached from each place at speed v = row - k, clamped to its chain."""
-    here = np.arange(chains.order.size)
-    return np.stack(
-        [here + np.clip(v, -chains.before, chains.after) for v in range(-max_speed, max_speed + 1)]
-    )
+@dataclass(frozen=True)
+class Moves:
+    """Flat (speed row * N + sorted position) targets of the motion model's three scatters."""
+
+    speed: np.ndarray  # each state moved by its own speed, clamped to its chain
+    back: np.ndarray  # each state one place back (a slip), clamped
+    ahead: np.ndarray  # each state one place ahead, clamped
 
 
-def _scatter(belief: np.ndarray, targets: np.ndarray) -> np.ndarray:
-    """Move every state's mass to its target place on the same speed row."""
-    speeds, n = belief.shape
-    flat = (np.arange(speeds)[:, None] * n + targets).ravel()
-    return np.bincount(flat, belief.ravel(), minlength=speeds * n).reshape(speeds, n)
+def build_moves(chains: Chains, max_speed: int) -> Moves:
+    """The targets of every (speed, place) state, speeds -k..k as rows 0..2k."""
+    n = chains.order.size
+    here = np.arange(n)
+    rows = np.arange(2 * max_speed + 1)[:, None] * n
+
+    def flat(offsets: np.ndarray) -> np.ndarray:
+        return (rows + here + np.clip(offsets, -chains.before, chains.after)).ravel()
+
+    speeds = np.arange(-max_speed, max_speed + 1)[:, None]
+    return Moves(flat(speeds), flat(np.full((1, n), -1)), flat(np.full((1, n), 1)))
 
 
-def predict(
-    belief: np.ndarray, moves: np.ndarray, steps: np.ndarray, settings: SequenceSettings
-) -> np.ndarray:
-    """Motion prior over (speed, place) in sorted order: speed change, move, slip, uniform jump.
-
-    `moves` is `move_targets(chains, max_speed)`; `steps` the same for speed -1 and +1 (rows 0, 2).
-    """
+def predict(belief: np.ndarray, moves: Moves, settings: SequenceSettings) -> np.ndarray:
+    """Motion prior over (speed, place) in sorted order: speed change, move, slip, uniform jump."""
     c = settings.speed_change
     mixed = (1.0 - c) * belief
     mixed[1:] += 0.5 * c * belief[:-1]
     mixed[:-1] += 0.5 * c * belief[1:]
     mixed[0] += 0.5 * c * belief[0]  # the extreme speeds reflect
     mixed[-1] += 0.5 * c * belief[-1]
-    moved = _scatter(mixed, moves)
-    rows = moved.shape[0]
-    back = _scatter(moved, np.broadcast_to(steps[0], (rows, steps.shape[1])))
-    ahead = _scatter(moved, np.broadcast_to(steps[2], (rows, steps.shape[1])))
-    slipped = (1.0 - settings.slip) * moved + 0.5 * settings.slip * (back + ahead)
+    size = belief.size
+    moved = np.bincount(moves.speed, mixed.ravel(), minlength=size)
+    slip = settings.slip
+    prior = (1.0 - slip) * moved
+    if slip:
+        prior += 0.5 * slip * np.bincount(moves.back, moved, minlength=size)
+        prior += 0.5 * slip * np.bincount(moves.ahead, moved, minlength=size)
     j = settings.jump_probability
-    return (1.0 - j) * slipped + j / belief.size
+    prior *= 1.0 - j
+    prior += j / size
+    return prior.reshape(belief.shape)
 
 
 def likelihood(
@@ -180,8 +186,7 @@ class PlaceFilter:
         self.settings = settings
         self.chains = build_chains(traverse_ids, seq_index)
         self.num_places = self.chains.order.size
-        self._moves = move_targets(self.chains, settings.max_speed)
-        self._steps = move_targets(self.chains, 1)
+        self._moves = build_moves(self.chains, settings.max_speed)
         self.reset()
 
     def reset(self) -> None:
@@ -200,7 +205,7 @@ class PlaceFilter:
         places, scores = self._check(candidate_places, scores)
         s = self.settings
         positions = self.chains.position[places]
-        prior = predict(self._belief, self._moves, self._steps, s)
+        prior = predict(self._belief, self._moves, s)
         like = likelihood(self.num_places, positions, scores, s.score_power, s.unlisted_likelihood)
         posterior = prior * like
         total = posterior.sum()
