@@ -13,6 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from . import geo, utility
 from .config import MapSettings, QuerySettings, SequenceSettings
@@ -378,9 +379,16 @@ class Localizer:
         self.traverse_names = {t.id: t.name for t in store.traverses()}
         self.cache = KeptKeypointCache(store, self.kept, self.view.row, query.cache_places)
         self._pool = ThreadPoolExecutor(max(1, query.threads))
+        # The pool verifies one candidate per thread; each mutual-NN product then ran OpenBLAS's own
+        # threads on top (numpy's and OpenCV's copies), oversubscribing the cores: single-threaded BLAS
+        # took a GardensPoint stream from 3.0 to 4.1 frames/s with USAC (RANSAC 1.42 -> 1.75).
+        self._blas = threadpool_limits(1, user_api="blas") if query.threads > 1 else None
 
     def close(self) -> None:
         self._pool.shutdown(wait=True)
+        if self._blas is not None:
+            self._blas.restore_original_limits()
+            self._blas = None
 
     def place_meta(self, place_id: int) -> dict:
         """Where a place is, from the in-memory view (no database read on the hot path)."""
