@@ -121,7 +121,7 @@ class Correctness:
     """Decides whether a map place is a correct answer for a query's ground truth."""
 
     def __init__(self, store: MapStore, gt: GroundTruth, tolerance: float, reference_traverse: str | None):
-        rows = store.utility_rows()
+        rows = store.utility_rows(slices=False)
         self.row = {int(p): i for i, p in enumerate(rows.place_ids)}
         self.seq = rows.seq_index
         self.positions = rows.positions

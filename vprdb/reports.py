@@ -14,7 +14,7 @@ from .store import MapStore
 
 def map_info(target: str) -> dict:
     with MapStore.open(target, readonly=True) as store:
-        rows = store.utility_rows()
+        rows = store.utility_rows(slices=False)
         es_sum, n = store.es_state()
         es = utility.es_values(utility.UtilityState(rows.ps_sum, rows.neg_count, es_sum))
         high = utility.es_bins(es) if n else np.ones(len(es_sum), bool)
@@ -42,7 +42,7 @@ def map_info(target: str) -> dict:
 
 def utility_report(target: str, recompute: bool = False) -> dict:
     with MapStore.open(target, readonly=True) as store:
-        rows = store.utility_rows()
+        rows = store.utility_rows(slices=False)
         es_sum, n = store.es_state()
         names = {t.id: t.name for t in store.traverses()}
         settings = store.settings

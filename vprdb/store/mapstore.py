@@ -216,9 +216,10 @@ class MapStore:
             stmt = sa.select(places.c.sha256).where(places.c.traverse_id == traverse_id)
             return set(conn.execute(stmt).scalars())
 
-    def utility_rows(self, after_id: int = 0) -> UtilityRows:
+    def utility_rows(self, after_id: int = 0, slices: bool = True) -> UtilityRows:
+        """Places after `after_id` as the utility sees them; `slices=False` skips VLADs and residuals."""
         with self._read() as conn:
-            return utility_rows(conn, self._settings.num_clusters, after_id)
+            return utility_rows(conn, self._settings.num_clusters, after_id, slices)
 
     def global_index(
         self, exact_below: int = EXACT_INDEX_BELOW, conf: dict | None = None, chunk: int = 50_000

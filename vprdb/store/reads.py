@@ -30,29 +30,25 @@ def columns(conn: Connection, stmt: sa.Select) -> list[Sequence]:
     return [c.filled(np.nan) if isinstance(c, np.ma.MaskedArray) else c for c in out]
 
 
-def utility_rows(conn: Connection, num_clusters: int, after_id: int = 0) -> UtilityRows:
-    """Every place with id > after_id: two queries, one over places and one over their cluster rows."""
+def utility_rows(conn: Connection, num_clusters: int, after_id: int = 0, slices: bool = True) -> UtilityRows:
+    """Every place with id > after_id: two queries, one over places and one over their cluster rows.
+
+    `slices=False` leaves out the VLAD vectors and residuals (empty (N, 0) arrays): the 14 kB a place that
+    only the utility update reads, not the query's view of the utility or the evaluation.
+    """
     k = num_clusters
-    ids, tids, seqs, xs, ys, vlads, negs = columns(
-        conn,
-        (
-            sa.select(
-                places.c.id,
-                places.c.traverse_id,
-                places.c.seq_index,
-                places.c.x,
-                places.c.y,
-                places.c.vlad,
-                places.c.neg_count,
-            )
-            .where(places.c.id > int(after_id))
-            .order_by(places.c.id)
-        ),
+    place_cols = [places.c[c] for c in ("id", "traverse_id", "seq_index", "x", "y", "neg_count")]
+    cluster_cols = [place_clusters.c.present, place_clusters.c.ps_sum]
+    if slices:
+        place_cols.append(places.c.vlad)
+        cluster_cols.append(place_clusters.c.residual)
+    ids, tids, seqs, xs, ys, negs, *vlads = columns(
+        conn, sa.select(*place_cols).where(places.c.id > int(after_id)).order_by(places.c.id)
     )
-    present, residuals, ps = columns(
+    present, ps, *residuals = columns(
         conn,
         (
-            sa.select(place_clusters.c.present, place_clusters.c.residual, place_clusters.c.ps_sum)
+            sa.select(*cluster_cols)
             .where(place_clusters.c.place_id > int(after_id))
             .order_by(place_clusters.c.place_id, place_clusters.c.cluster)
         ),
@@ -60,15 +56,15 @@ def utility_rows(conn: Connection, num_clusters: int, after_id: int = 0) -> Util
     n = len(ids)
     if len(present) != n * k:
         raise VprdbError(f"the map holds {len(present)} cluster rows for {n} places of {k} clusters")
-    dim = len(residuals[0]) // 4 if n else 0
+    dim = len(residuals[0][0]) // 4 if slices and n else 0
     return UtilityRows(
         place_ids=np.asarray(ids, np.int64),
         traverse_ids=np.asarray(tids, np.int64),
         seq_index=np.asarray(seqs, np.int64),
         positions=np.array([xs, ys], np.float64).T.reshape(n, 2),  # None becomes NaN
         presence=np.asarray(present, bool).reshape(n, k),
-        vlad=stack_blobs(vlads, "f4", (n, k * dim)),
-        residuals=stack_blobs(residuals, "f4", (n, k, dim)),
+        vlad=stack_blobs(vlads[0], "f4", (n, k * dim)) if slices else np.zeros((n, 0), np.float32),
+        residuals=stack_blobs(residuals[0], "f4", (n, k, dim)) if slices else np.zeros((n, k, 0), np.float32),
         ps_sum=np.asarray(ps, np.float64).reshape(n, k),
         neg_count=np.asarray(negs, np.int64),
     )
