@@ -183,7 +183,9 @@ def ingest_scaling(sizes: list[int], probe: list, vocabulary: np.ndarray, folder
             t2 = time.perf_counter()
             rows.append({"n": n, "places_before": state.n, "frames": rep.ingested, "startup_s": t1 - t0,
                          "run_s": t2 - t1, "rate": rep.ingested / (t2 - t0),
-                         "ms_per_place": 1e3 * (t2 - t0) / max(rep.ingested, 1), "fill_s": fill_s})
+                         "ms_per_place": 1e3 * (t2 - t0) / max(rep.ingested, 1), "fill_s": fill_s,
+                         "load_s": rep.load_seconds,
+                         "steady_rate": rep.ingested / max(t2 - t1 - rep.load_seconds, 1e-9)})
         places = store.place_count()
     return {"filler_keypoints": FILLER_KEYPOINTS, "rows": rows, "places": places}, path
 
@@ -229,6 +231,8 @@ def main(quick: bool, frames: int, sizes: list[int]) -> dict:
         target("matching time ES+PS / vanilla", m["time_ratio"], 0.8, "x"),
         target(f"ingest: slowest rate up to {sizes[-1]} places", min(r["rate"] for r in ingest), 4.0,
                "img/s", higher_is_better=True),
+        target(f"ingest: slowest rate up to {sizes[-1]} places, past the state load",
+               min(r["steady_rate"] for r in ingest), 4.0, "img/s", higher_is_better=True),
         target("ingest: growth exponent of the per-place time in N", growth_exponent(ingest), 1.0,
                "(t(N) - t(0) ~ N^b)"),
         target(f"query process peak RSS, {r['places']} places", r["peak_rss_mb"], 2048.0, "MB"),
@@ -268,10 +272,11 @@ def print_table(result: dict) -> None:
     print(f"(c) ingest of real frames into pre-filled maps ({result['ingest']['filler_keypoints']} keypoints "
           f"per filler place):")
     print(f"    {'N':>7} {'frames':>6} {'startup s':>9} {'run s':>7} {'img/s':>6} {'ms/place':>9} "
-          f"{'fill s':>7}")
+          f"{'load s':>7} {'steady img/s':>12} {'fill s':>7}")
     for r in result["ingest"]["rows"]:
         print(f"    {r['places_before']:>7} {r['frames']:>6} {r['startup_s']:9.2f} {r['run_s']:7.2f} "
-              f"{r['rate']:6.2f} {r['ms_per_place']:9.1f} {r['fill_s']:7.1f}")
+              f"{r['rate']:6.2f} {r['ms_per_place']:9.1f} {r['load_s']:7.2f} {r['steady_rate']:12.2f} "
+              f"{r['fill_s']:7.1f}")
     r = result["rss"]
     print(f"(d) `vprdb query` on {r['places']} places: peak RSS {r['peak_rss_mb']:.0f} MB "
           f"(exit {r['returncode']}, {r['seconds']:.1f} s)")

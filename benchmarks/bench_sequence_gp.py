@@ -4,6 +4,7 @@ Per-frame shortlists and scores do not depend on the stream's order, so the quer
 (`vprdb.evaluate.evaluate`) and the causal filter then runs over the same traces in the three orders.
 
     python -m benchmarks.bench_sequence_gp MAP QUERY_FOLDER --gt GT.csv [--estimator usac_accurate]
+        [--sweep-x 5,6,7]   # also ES+PS (and PS, if in --modes) at these top-X values
 """
 
 from __future__ import annotations
@@ -29,20 +30,30 @@ def main() -> None:
     ap.add_argument("--tolerance", type=float, default=2)
     ap.add_argument("--modes", default="vanilla,es+ps")
     ap.add_argument("--estimator", default=None)
+    ap.add_argument("--sweep-x", default="", help="comma-separated top-X values")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
 
     store = MapStore.open(args.map, readonly=True)
     gt = load_ground_truth(args.gt)
     modes = tuple(args.modes.split(","))
+    sweep = tuple(int(x) for x in args.sweep_x.split(",") if x)
     report = evaluate(
-        store, open_source(args.queries), gt, tolerance=args.tolerance, modes=modes, estimator=args.estimator
+        store,
+        open_source(args.queries),
+        gt,
+        tolerance=args.tolerance,
+        modes=modes,
+        estimator=args.estimator,
+        sweep=sweep,
     )
     view = UtilityView.from_store(store)
     judge = Correctness(store, gt, args.tolerance, None)
     rows = []
-    for mode in modes:
-        traces = report.traces[(store.settings.matcher, mode, None)]
+    rows_by = {
+        (r.mode, r.top_x): r for r in report.rows + report.sweep if r.mode != "global" and not r.sequence
+    }
+    for (_, mode, top_x), traces in report.traces.items():
         for stream, order in (("forward", traces), ("reversed", traces[::-1]), ("every 2nd", traces[::2])):
             single = np.mean([judge.flags(gt.target(t.name), t.place_ids[:1])[0] for t in order])
             answers = filter_traces(view, order, SequenceSettings())
@@ -52,6 +63,9 @@ def main() -> None:
             rows.append(
                 {
                     "mode": mode,
+                    "top_x": top_x,
+                    "storage": rows_by[(mode, top_x)].storage,
+                    "time": rows_by[(mode, top_x)].time,
                     "stream": stream,
                     "frames": len(order),
                     "single_r1": float(single),
@@ -59,12 +73,11 @@ def main() -> None:
                 }
             )
     print(f"{args.map} <- {args.queries} ({report.queries} queries, estimator {args.estimator or 'ransac'})")
-    print(f"{'mode':8s} {'stream':10s} {'frames':>6s} {'single R@1':>10s} {'sequence R@1':>12s}")
+    print(f"{'mode':12s} {'storage':>7s} {'time':>5s} {'stream':10s} {'frames':>6s} single R@1  seq R@1")
     for r in rows:
-        print(
-            f"{r['mode']:8s} {r['stream']:10s} {r['frames']:6d} {100 * r['single_r1']:10.1f} "
-            f"{100 * r['sequence_r1']:12.1f}"
-        )
+        mode = r["mode"] + ("" if r["top_x"] is None else f" X={r['top_x']}")
+        figures = f"{r['storage']:7.2f} {r['time']:5.2f} {r['stream']:10s} {r['frames']:6d}"
+        print(f"{mode:12s} {figures} {100 * r['single_r1']:10.1f} {100 * r['sequence_r1']:8.1f}")
     if args.out:
         args.out.write_text(json.dumps({"map": args.map, "rows": rows}, indent=2))
 

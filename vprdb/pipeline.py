@@ -72,6 +72,7 @@ class IngestReport:
     duplicates: int = 0
     bad: int = 0
     seconds: float = 0.0
+    load_seconds: float = 0.0  # of `seconds`: reading the map's utility state, once a run (grows with N)
     errors: list[str] = field(default_factory=list)
 
     @property
@@ -185,7 +186,9 @@ class Ingestor:
         with self.store.writer() as w:
             traverse_id = w.ensure_traverse(traverse, conditions)
         known = self.store.known_sha256(traverse_id)
+        t_load = time.perf_counter()
         state = MapUtilityState.load(self.store)
+        report.load_seconds = time.perf_counter() - t_load
         prepared = self._prepared(frames, known, report)
 
         pending_feats: np.ndarray | None = None
@@ -514,7 +517,7 @@ class UtilityView:
 
     @classmethod
     def from_store(cls, store: MapStore) -> UtilityView:
-        rows = store.utility_rows()
+        rows = store.utility_rows(slices=False)
         es_sum, _ = store.es_state()
         state = utility.UtilityState(rows.ps_sum, rows.neg_count, es_sum)
         es = utility.es_values(state)
