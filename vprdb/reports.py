@@ -42,7 +42,7 @@ def map_info(target: str) -> dict:
 
 def utility_report(target: str, recompute: bool = False) -> dict:
     with MapStore.open(target, readonly=True) as store:
-        rows = store.utility_rows(slices=False)
+        rows = store.utility_rows(slices=recompute)  # the descriptors only to recompute from them
         es_sum, n = store.es_state()
         names = {t.id: t.name for t in store.traverses()}
         settings = store.settings
