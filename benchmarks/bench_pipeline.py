@@ -97,9 +97,9 @@ def reference_map(data: dict) -> tuple[Path, dict]:
 # --------------------------------------------------------------------------------------- (a) streaming
 
 
-def streaming(map_path: Path, query: Path, frames: int) -> dict:
+def streaming(map_path: Path, query: Path, frames: int, estimator: str | None = None) -> dict:
     with MapStore.open(map_path, readonly=True) as store, store.hold():
-        localizer = Localizer(store, QuerySettings())
+        localizer = Localizer(store, QuerySettings(estimator=estimator))
         source = list(open_source(str(query)))[:frames]
         # warm-up: the first pass pays for lazy initialisation in torch and OpenCV
         next(localize_frames(localizer, source[:1]))
@@ -113,20 +113,21 @@ def streaming(map_path: Path, query: Path, frames: int) -> dict:
     med = {k: float(np.median([t[k] for t in timings])) for k in STAGES}
     nets = float(np.median([t["global"] + t["local"] for t in timings]))
     return {"frames": len(timings), "median_ms": med, "networks_ms": nets, "fps": len(timings) / wall,
-            "ratio": med["total"] / nets}
+            "ratio": med["total"] / nets, "estimator": estimator or "ransac"}
 
 
 # ------------------------------------------------------------------------------------- (b) ES+PS time
 
 
-def matching(map_path: Path, data: dict, queries: int | None) -> dict:
+def matching(map_path: Path, data: dict, queries: int | None, estimator: str | None = None) -> dict:
     with MapStore.open(map_path, readonly=True) as store, store.hold():
         frames = list(open_source(str(data["query"])))[:queries]
         report = evaluate(store, frames, load_ground_truth(data["gt"]), tolerance=2,
-                          modes=("vanilla", "es+ps"))
+                          modes=("vanilla", "es+ps"), estimator=estimator)
     rows = [r.as_dict() | {"match_ms": r.match_ms} for r in report.rows]
     es = next(r for r in report.rows if r.mode == "es+ps")
-    return {"queries": report.queries, "rows": rows, "time_ratio": es.time, "storage": es.storage}
+    return {"queries": report.queries, "rows": rows, "time_ratio": es.time, "storage": es.storage,
+            "estimator": estimator or "ransac"}
 
 
 # ----------------------------------------------------------------------------------------- (c) ingest
@@ -214,7 +215,9 @@ def main(quick: bool, frames: int, sizes: list[int]) -> dict:
     map_path, build = reference_map(data)
     result = {"benchmark": "pipeline", "machine": machine(), "data": data["name"], "reference_build": build}
     result["streaming"] = s = streaming(map_path, data["query"], frames)
+    result["streaming_usac"] = su = streaming(map_path, data["query"], frames, "usac_accurate")
     result["matching"] = m = matching(map_path, data, 20 if quick else None)
+    result["matching_usac"] = mu = matching(map_path, data, 20 if quick else None, "usac_accurate")
     with MapStore.open(map_path, readonly=True) as store:
         vocabulary = store.vocabulary()
     probe = list(open_source(str(data["map"])))[:8 if quick else 24]
@@ -228,10 +231,13 @@ def main(quick: bool, frames: int, sizes: list[int]) -> dict:
     t = [
         target("query: median end-to-end / network passes", s["ratio"], 1.3, "x"),
         target("query: sustained frames/s", s["fps"], 4.0, "fps", higher_is_better=True),
+        target("query, usac: median end-to-end / network passes", su["ratio"], 1.3, "x"),
+        target("query, usac: sustained frames/s", su["fps"], 4.0, "fps", higher_is_better=True),
         target("matching time ES+PS / vanilla", m["time_ratio"], 0.8, "x"),
+        target("matching time ES+PS / vanilla, usac", mu["time_ratio"], 0.8, "x"),
         target(f"ingest: slowest rate up to {sizes[-1]} places", min(r["rate"] for r in ingest), 4.0,
                "img/s", higher_is_better=True),
-        target(f"ingest: slowest rate up to {sizes[-1]} places, past the state load",
+        target(f"ingest: slowest steady rate up to {sizes[-1]} places",
                min(r["steady_rate"] for r in ingest), 4.0, "img/s", higher_is_better=True),
         target("ingest: growth exponent of the per-place time in N", growth_exponent(ingest), 1.0,
                "(t(N) - t(0) ~ N^b)"),
@@ -256,19 +262,20 @@ def growth_exponent(rows: list[dict]) -> float:
 
 
 def print_table(result: dict) -> None:
-    m, s = result["machine"], result["streaming"]
+    m = result["machine"]
     print(f"pipeline on {result['data']}; {m['cpu']}, {m['cores']} cores, load {m['load_avg']}")
     b = result["reference_build"]
     print(f"reference map build: {b['ingested']} places at {b['rate']:.2f} img/s")
-    print(f"(a) streaming, {s['frames']} frames, ES+PS, C=20: {s['fps']:.2f} frames/s sustained; "
-          f"median ms per stage:")
-    print("    " + " ".join(f"{k:>9s}" for k in STAGES) + f" {'networks':>9s}")
-    print("    " + " ".join(f"{s['median_ms'][k]:9.1f}" for k in STAGES) + f" {s['networks_ms']:9.1f}")
-    mm = result["matching"]
-    print(f"(b) matching, {mm['queries']} queries:")
-    for r in mm["rows"]:
-        print(f"    {r['mode']:8s} R@1 {r['recall@1']:.3f}  storage {r['storage']:.3f}  "
-              f"time {r['time']:.3f}  match {r['match_ms']:.0f} ms/query")
+    for s in (result["streaming"], result["streaming_usac"]):
+        print(f"(a) streaming, {s['frames']} frames, ES+PS, C=20, {s['estimator']}: {s['fps']:.2f} frames/s "
+              f"sustained; median ms per stage:")
+        print("    " + " ".join(f"{k:>9s}" for k in STAGES) + f" {'networks':>9s}")
+        print("    " + " ".join(f"{s['median_ms'][k]:9.1f}" for k in STAGES) + f" {s['networks_ms']:9.1f}")
+    for mm in (result["matching"], result["matching_usac"]):
+        print(f"(b) matching, {mm['queries']} queries, {mm['estimator']}:")
+        for r in mm["rows"]:
+            print(f"    {r['mode']:8s} R@1 {r['recall@1']:.3f}  storage {r['storage']:.3f}  "
+                  f"time {r['time']:.3f}  match {r['match_ms']:.0f} ms/query")
     print(f"(c) ingest of real frames into pre-filled maps ({result['ingest']['filler_keypoints']} keypoints "
           f"per filler place):")
     print(f"    {'N':>7} {'frames':>6} {'startup s':>9} {'run s':>7} {'img/s':>6} {'ms/place':>9} "

@@ -4,7 +4,8 @@
 
 Each `benchmarks/bench_*.py` runs as its own subprocess (a fresh process: no warm caches, no memory carried
 from one to the next, a crash stays one module's error), writing its figures to a temporary JSON file.
-bench_utility runs inside bench_pipeline (its part (e)) and is not run twice. --quick asks each module for
+bench_utility runs inside bench_pipeline (its part (e)) and is not run twice; bench_ransac and
+bench_sequence_gp take a map and a query folder and are run by hand. --quick asks each module for
 a smoke run (small sizes), a minute or two in all when the machine is idle.
 """
 
@@ -24,6 +25,8 @@ HERE = Path(__file__).resolve().parent
 # Runs first (bench_storage measures the map bench_pipeline builds) and inside another module.
 ORDER = ("bench_pipeline", "bench_storage", "bench_retrieval")
 INSIDE = {"bench_utility": "bench_pipeline"}
+# Run by hand on a map you built (their docstrings give the command): ~10 min each on GardensPoint.
+NEEDS_A_MAP = ("bench_ransac", "bench_sequence_gp")
 # Smoke-run arguments of modules that have no --quick of their own.
 QUICK_ARGS = {
     "bench_models": ["--repeats", "1", "--models", "effnet-lite0-vlad,xfeat,mnn-ransac"],
@@ -34,7 +37,7 @@ QUICK_ARGS = {
 def modules(only: list[str] | None) -> list[str]:
     found = sorted(p.stem for p in HERE.glob("bench_*.py"))
     ordered = [m for m in ORDER if m in found] + [m for m in found if m not in ORDER]
-    return [m for m in ordered if m not in INSIDE and (not only or m in only)]
+    return [m for m in ordered if m not in INSIDE and m not in NEEDS_A_MAP and (not only or m in only)]
 
 
 def command(name: str, out: Path, quick: bool, threads: int) -> list[str]:
