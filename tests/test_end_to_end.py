@@ -52,6 +52,31 @@ def test_query_of_a_folder_localizes_most_frames_near_their_place(street_map, st
     assert correct >= 18, f"only {correct}/24 query frames within 2 frames of their place"
 
 
+def test_query_with_sequence_follows_the_stream_and_takes_its_settings_by_name(street_map, street):
+    frames = sorted(street.query.glob("*.jpg"))[:12]
+    proc = run_cli(
+        "query",
+        str(street_map),
+        "-",
+        "--sequence",
+        "--jump-probability",
+        "0.1",
+        "--top-c",
+        "5",
+        input="\n".join(map(str, frames)) + "\n",
+    )
+    steps = [json.loads(line)["sequence"] for line in proc.stdout.splitlines()]
+    assert len(steps) == 12
+    assert set(steps[0]) == {"place", "answer", "mass", "speed", "trusted", "jumped", "reset"}
+    correct = sum(abs(s["answer"]["seq_index"] - i) <= 2 for i, s in enumerate(steps))
+    assert correct >= 10, f"only {correct}/12 sequence answers within 2 frames"
+    assert all(-3 <= s["speed"] <= 3 for s in steps)
+    bad = run_cli(
+        "query", str(street_map), str(frames[0]), "--sequence", "--jump-probability", "2", check=False
+    )
+    assert bad.returncode == 1 and "jump_probability=2.0" in bad.stderr
+
+
 def test_eval_beats_chance_and_es_ps_keeps_fewer_descriptors(street_map, street):
     proc = run_cli(
         "eval",

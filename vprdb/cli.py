@@ -368,7 +368,9 @@ def query(
             err.print(f"live view: {live.url}")
         tracker = None
         if sequence:
-            seq = SequenceSettings(max_speed, jump_probability, trust_mass=trust_mass)
+            seq = SequenceSettings(
+                max_speed=max_speed, jump_probability=jump_probability, trust_mass=trust_mass
+            )
             tracker = TrajectoryTracker(localizer, seq, reset_every=reset_every)
         frames = open_source(source, every=every, follow=follow, stop=stop)
         previous = signal.getsignal(signal.SIGINT)
@@ -518,7 +520,9 @@ def eval_cmd(
                 reference_traverse=traverse,
                 sweep=_parse_sweep(sweep_x, store.settings.num_clusters, bool(sweep_csv or sweep_png)),
                 estimator=estimator,
-                sequence=SequenceSettings(max_speed, jump_probability, trust_mass=trust_mass)
+                sequence=SequenceSettings(
+                    max_speed=max_speed, jump_probability=jump_probability, trust_mass=trust_mass
+                )
                 if sequence
                 else None,
                 progress=lambda n: bar.update(task, completed=n, rate=""),

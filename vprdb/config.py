@@ -82,7 +82,7 @@ class QuerySettings:
             raise VprdbError("mode 'clusters' needs a cluster list (--clusters 0,3,5)")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)  # by name only: the fields have grown and will again
 class SequenceSettings:
     """The causal place filter (`--sequence`); why these values: vprdb/sequence.py's docstring."""
 
