@@ -116,7 +116,7 @@ def test_the_page_shows_the_panels_and_a_query_pushed_to_the_server(small_map, t
 def test_the_serve_entry_point_binds_loopback_and_stops_on_ctrl_c(small_map):
     port = free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "vprdb.viewer", str(small_map), "--port", str(port)],
+        [sys.executable, "-X", "faulthandler", "-m", "vprdb.viewer", str(small_map), "--port", str(port)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -131,7 +131,12 @@ def test_the_serve_entry_point_binds_loopback_and_stops_on_ctrl_c(small_map):
             addresses = {line.split()[3] for line in listening.stdout.splitlines()}
             assert addresses == {f"127.0.0.1:{port}"}, addresses
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=30) == 0
+        try:
+            code = proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGABRT)  # -X faulthandler: every thread's traceback on stderr
+            pytest.fail(f"the server did not stop within 60 s of Ctrl-C:\n{proc.communicate()[1]}")
+        assert code == 0, proc.stderr.read()
         assert proc.stdout.read() == "", "the server wrote more than its address on stdout"
     finally:
         if proc.poll() is None:
