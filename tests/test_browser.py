@@ -120,6 +120,9 @@ def test_the_serve_entry_point_binds_loopback_and_stops_on_ctrl_c(small_map):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # A run started in the background (`cmd &` in a script) inherits SIGINT ignored, and Python then
+        # keeps it ignored; the user at a terminal this test stands for has the default.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         url = proc.stdout.readline().strip()
