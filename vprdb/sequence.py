@@ -6,11 +6,11 @@ Every frame the filter predicts (motion model) and then corrects (observation).
 
 Motion model: a constant-speed walk along the chain. Each frame the speed steps to a neighbouring one
 with probability `speed_change` (half each way; the extreme speeds reflect), the belief moves by its
-speed (clamped at chain ends: a stream past the map's last place waits there), and with probability
-`slip` it lands one place short of or past that (half each way): real streams run at non-integer
-speed ratios against the map. On top, `jump_probability` of the mass is spread uniformly over all
-states, the only way mass crosses traverses: a kidnapping, a wrong start, a gap in the stream. Each
-step is a few bincounts over the (2k + 1) x N state: O(N * k).
+speed (a move past a chain end leaves the map: clamping it there made the ends attract the belief), and
+with probability `slip` it lands one place short of or past that (half each way): real streams run at
+non-integer speed ratios against the map. On top, `jump_probability` of the mass is spread uniformly
+over all states, the only way mass crosses traverses: a kidnapping, a wrong start, a gap in the stream.
+Each step is a few bincounts over the (2k + 1) x N state: O(N * k).
 
 Observation: most of a frame's C candidates are wrong places, so the shortlist's median score is the
 chance level of this frame's matching (it varies with the query's texture and keypoint count, and with
@@ -104,22 +104,29 @@ def build_chains(traverse_ids: np.ndarray, seq_index: np.ndarray) -> Chains:
 class Moves:
     """Flat (speed row * N + sorted position) targets of the motion model's three scatters."""
 
-    speed: np.ndarray  # each state moved by its own speed, clamped to its chain
+    speed: np.ndarray  # each state moved by its own speed; past a chain end: the sink, `size`
     back: np.ndarray  # each state one place back (a slip), clamped
     ahead: np.ndarray  # each state one place ahead, clamped
 
 
 def build_moves(chains: Chains, max_speed: int) -> Moves:
-    """The targets of every (speed, place) state, speeds -k..k as rows 0..2k."""
+    """The targets of every (speed, place) state, speeds -k..k as rows 0..2k.
+
+    A move past a chain end leaves the map (target `size`, a sink the scatter drops): clamping it to
+    the end instead piled every fast hypothesis near an end onto the end place, which then won at the
+    start of a stream. A slip past an end stays at the end.
+    """
     n = chains.order.size
     here = np.arange(n)
-    rows = np.arange(2 * max_speed + 1)[:, None] * n
-
-    def flat(offsets: np.ndarray) -> np.ndarray:
-        return (rows + here + np.clip(offsets, -chains.before, chains.after)).ravel()
-
     speeds = np.arange(-max_speed, max_speed + 1)[:, None]
-    return Moves(flat(speeds), flat(np.full((1, n), -1)), flat(np.full((1, n), 1)))
+    rows = (speeds + max_speed) * n
+    inside = (speeds >= -chains.before) & (speeds <= chains.after)
+    moves = np.where(inside, rows + here + speeds, rows.size * n).ravel()
+
+    def slip(step: int) -> np.ndarray:
+        return (rows + here + np.clip(step, -chains.before, chains.after)).ravel()
+
+    return Moves(moves, slip(-1), slip(1))
 
 
 def predict(belief: np.ndarray, moves: Moves, settings: SequenceSettings) -> np.ndarray:
@@ -131,7 +138,7 @@ def predict(belief: np.ndarray, moves: Moves, settings: SequenceSettings) -> np.
     mixed[0] += 0.5 * c * belief[0]  # the extreme speeds reflect
     mixed[-1] += 0.5 * c * belief[-1]
     size = belief.size
-    moved = np.bincount(moves.speed, mixed.ravel(), minlength=size)
+    moved = np.bincount(moves.speed, mixed.ravel(), minlength=size + 1)[:size]  # the sink dropped
     slip = settings.slip
     prior = (1.0 - slip) * moved
     if slip:
