@@ -140,6 +140,21 @@ def test_a_stream_that_starts_mid_route_is_found_quickly():
         assert seq_ok[frames:].mean() >= 0.85
 
 
+def test_a_stream_starting_at_a_chain_end_is_not_pulled_back_onto_it():
+    """Neighbours within 4 places match nearly as well as the true one (0.01 less a place away), as
+    overlapping street frames do. Moves clamped at the chain end stacked the fast backward hypotheses
+    onto place 0, which then held frames 3-5 (the demo showed it)."""
+    route = Route([60])
+    filt = PlaceFilter(route.traverse, route.seq, SETTINGS)
+    for i in range(10):
+        near = list(range(max(0, i - 4), i + 5))
+        far = [j for j in range(20, 60) if abs(j - i) > 4][: 20 - len(near)]
+        places = np.array([route.place(0, j) for j in near + far])
+        scores = np.r_[[0.1 - 0.01 * abs(j - i) for j in near], np.full(len(far), 0.02)]
+        step = filt.update(places, scores)
+        assert route.correct(step.answer, 0, i), f"frame {i}: answer {route.seq[step.answer] // 10}"
+
+
 def test_motion_stays_within_a_traverse():
     route = Route([5, 5])
     exact = SequenceSettings(jump_probability=0.0, unlisted_likelihood=1e-12)
