@@ -31,6 +31,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode="markdown",  # docstring paragraphs reflow to the terminal instead of breaking twice
 )
 db_app = typer.Typer(help="Schema maintenance: upgrade a map made by an older vprdb.", no_args_is_help=True)
 app.add_typer(db_app, name="db")
