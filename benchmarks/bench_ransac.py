@@ -9,10 +9,8 @@ queries whose best place changes against cv2.RANSAC are what decide.
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -23,6 +21,8 @@ from vprdb.pipeline import Localizer, prepare_frame
 from vprdb.sources import open_source
 from vprdb.store import MapStore
 
+from .common import map_parser
+
 METHODS = tuple(ESTIMATORS)
 
 
@@ -31,13 +31,8 @@ def inliers(p0: np.ndarray, p1: np.ndarray, method: str) -> int:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("map")
-    ap.add_argument("queries")
-    ap.add_argument("--gt", required=True)
-    ap.add_argument("--tolerance", type=float, default=2)
+    ap = map_parser(__doc__)
     ap.add_argument("--every", type=int, default=1)
-    ap.add_argument("--out", type=Path)
     args = ap.parse_args()
 
     store = MapStore.open(args.map, readonly=True)

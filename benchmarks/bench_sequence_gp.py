@@ -9,9 +9,7 @@ Per-frame shortlists and scores do not depend on the stream's order, so the quer
 
 from __future__ import annotations
 
-import argparse
 import json
-from pathlib import Path
 
 import numpy as np
 
@@ -21,17 +19,14 @@ from vprdb.pipeline import UtilityView
 from vprdb.sources import open_source
 from vprdb.store import MapStore
 
+from .common import map_parser
+
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("map")
-    ap.add_argument("queries")
-    ap.add_argument("--gt", required=True)
-    ap.add_argument("--tolerance", type=float, default=2)
+    ap = map_parser(__doc__)
     ap.add_argument("--modes", default="vanilla,es+ps")
     ap.add_argument("--estimator", default=None)
     ap.add_argument("--sweep-x", default="", help="comma-separated top-X values")
-    ap.add_argument("--out", type=Path)
     args = ap.parse_args()
 
     store = MapStore.open(args.map, readonly=True)

@@ -43,6 +43,17 @@ def parser(doc: str) -> argparse.ArgumentParser:
     return p
 
 
+def map_parser(doc: str) -> argparse.ArgumentParser:
+    """The arguments of the benchmarks run by hand on a built map: MAP QUERY_FOLDER --gt GT.csv."""
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("map")
+    p.add_argument("queries")
+    p.add_argument("--gt", required=True)
+    p.add_argument("--tolerance", type=float, default=2)
+    p.add_argument("--out", type=Path)
+    return p
+
+
 def write_json(result: dict, out: Path | None) -> None:
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
