@@ -19,7 +19,7 @@ from ..errors import VprdbError
 from .base import LocalFeatures, MatchResult
 from .extractors import carrier_file, load_weights, merge_conf
 
-# cv2.findHomography's own defaults, named: changing them changed decisions on hard pairs (DESIGN.md).
+# cv2.findHomography's own defaults, named: other values changed the verdict on hard pairs.
 RANSAC_THRESHOLD_PX = 3.0
 RANSAC_MAX_ITERS = 2000
 RANSAC_CONFIDENCE = 0.995

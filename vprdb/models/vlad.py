@@ -174,7 +174,7 @@ class VLADEncoder:
         "weights": None,  # a weights file; None: the carrier package's
         "device": "cpu",
         # Images per forward pass. On CPU a batch is slower per image (EfficientNet-Lite0 at 640x480 on
-        # this project's 2-core machine: 73 / 100 / 110 / 160 ms an image at 1 / 2 / 4 / 8), as the
+        # a 2-core x86_64 CPU: 73 / 100 / 110 / 160 ms an image at 1 / 2 / 4 / 8), as the
         # activations of several images no longer fit in cache; results do not depend on it.
         "batch_size": 1,
         "max_vocabulary_cells": 100_000,
