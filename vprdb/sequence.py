@@ -20,25 +20,13 @@ missed by retrieval says no more than a below-median match). The map is scale-fr
 serves RANSAC and USAC inlier counts and any matcher's score; a frame whose scores are all alike says
 nothing.
 
-How the defaults were chosen, honestly: a first version (a uniform -3..3 kernel with no speed state,
-likelihood exp(score / 0.01), floor 0.02 x the weakest candidate, all reasoned before evaluation) made
-GardensPoint worse than single frames (day_right -> night_right Recall@1 94.0 -> 77.0): night scores of
-right and wrong candidates differ by 0.002-0.02 in absolute terms, so the fixed temperature either
-ignored the evidence or obeyed single frames, and without a speed the belief lagged or stuck. This
-model's values were then picked on day_right -> night_right alone (per-frame traces with
-usac_accurate, vanilla selection: forward, reversed, every 2nd frame), taking the setting with the best
-worst stream among score_power 1-4, speed_change 0.1-0.3, slip 0-0.2 and unlisted_likelihood
-0.1-1: 99.5 / 100.0 / 99.0 against
-single frames 94.0 / 94.0 / 93.0. day_left -> night_right is the held-out pair (README). One more
-look was taken there, and it is reported: score_power 2 ties on day_right and halves the recovery time
-after a kidnapping on the synthetic streams of tests/test_sequence.py, but gave 91.0 instead of 97.0 on
-the held-out forward stream, so the tuning pair's pick (1) stays. Untuned:
+The defaults were picked on GardensPoint day_right -> night_right, with day_left -> night_right
+held out; docs/sequence-tuning.md has the figures. The ones not tuned, and why:
 - max_speed = 3: a query may run at up to three times the map's frame rate (a dropped frame in two is
   2), and the belief must still follow a stream that stops (0) or reverses (-1).
 - jump_probability = 0.05: caps how far a wrong belief can bury any state; a kidnapped stream's old
   track loses against the new place by the new place's score ratio on each informative frame, so
-  recovery takes log((1 - j) N (2k + 1) / j) / log(ratio) such frames (tests/test_sequence.py bounds
-  it; 0.05 and 0.1 gave the same GardensPoint figures).
+  recovery takes log((1 - j) N (2k + 1) / j) / log(ratio) such frames (tests/test_sequence.py bounds it).
 - trust_mass = 0.3: the belief within +-k of its peak; uniform belief gives (2k + 1) / N (0.035 at
   N = 200), a settled track gives most of 1 - j. Below 0.3 the belief is split between hypotheses and
   the single-frame answer is the safer one.
