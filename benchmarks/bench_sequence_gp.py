@@ -15,7 +15,6 @@ import numpy as np
 
 from vprdb.config import SequenceSettings
 from vprdb.evaluate import Correctness, evaluate, filter_traces, load_ground_truth
-from vprdb.pipeline import UtilityView
 from vprdb.sources import open_source
 from vprdb.store import MapStore
 
@@ -42,7 +41,7 @@ def main() -> None:
         estimator=args.estimator,
         sweep=sweep,
     )
-    view = UtilityView.from_store(store)
+    view = store.utility_view()
     judge = Correctness(store, gt, args.tolerance, None)
     rows = []
     rows_by = {

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 
-from vprdb.pipeline import UtilityView
 from vprdb.store import MapStore
 
 from .common import machine, parser, print_targets, target, write_json
@@ -32,7 +31,7 @@ def measure(map_path: Path, sample: int = 500) -> dict:
         first = store.keypoints([int(place_ids[0])])[int(place_ids[0])][0]
         dim = first.descriptors.shape[1]
         per_keypoint = 2 * 4 + 2 * dim + 2
-        view = UtilityView.from_store(store)
+        view = store.utility_view()
         order = np.array([view.row[int(p)] for p in place_ids], int)
         kept = {mode: view.kept_masks(mode)[order] for mode in ("es", "ps", "es+ps")}
         k = store.settings.num_clusters

@@ -16,7 +16,7 @@ from vprdb.compaction import compact, compact_map
 from vprdb.config import QuerySettings
 from vprdb.errors import VprdbError
 from vprdb.images import decode_image, to_working
-from vprdb.pipeline import Localizer, UtilityView
+from vprdb.pipeline import Localizer
 from vprdb.store import MapStore, MapWriter
 
 pytest_plugins = ["pgserver"]
@@ -42,7 +42,7 @@ def query_image(small_map, index: int) -> np.ndarray:
 def kept_keypoints(path, mode: str = "es+ps", top_x: int | None = None) -> dict:
     """What a query in `mode` reads of every place."""
     with MapStore.open(path, readonly=True) as store:
-        view = UtilityView.from_store(store)
+        view = store.utility_view()
         kept = view.kept_masks(mode, top_x)
         ids = [int(p) for p in view.place_ids]
         return store.keypoints(ids, {p: kept[view.row[p]] for p in ids})

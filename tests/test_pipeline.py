@@ -7,7 +7,7 @@ import pytest
 
 from vprdb.config import QuerySettings
 from vprdb.images import decode_image, to_working
-from vprdb.pipeline import KeptKeypointCache, Localizer, TrajectoryTracker, UtilityView
+from vprdb.pipeline import KeptKeypointCache, Localizer, TrajectoryTracker
 from vprdb.store import MapStore
 
 
@@ -23,7 +23,7 @@ def query_image(small_map, index: int) -> np.ndarray:
 
 
 def test_the_keypoint_cache_serves_what_the_map_holds_and_stays_bounded(store):
-    view = UtilityView.from_store(store)
+    view = store.utility_view()
     kept = view.kept_masks("ps")
     ids = [int(p) for p in view.place_ids[:5]]
     cache = KeptKeypointCache(store, kept, view.row, capacity=3)

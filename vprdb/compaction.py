@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 
 from .errors import VprdbError
-from .pipeline import UtilityView
 from .store import MapStore
 
 COMPACT_MODES = ("es", "ps", "es+ps")
@@ -94,7 +93,7 @@ def compact(
     report.bytes_per_keypoint = store.bytes_per_keypoint()
     report.keypoints_before = int(counts.sum())
     if report.places:
-        view = UtilityView.from_store(store)
+        view = store.utility_view()
         kept = view.kept_masks(mode, top_x)[[view.row[int(p)] for p in place_ids]]
     else:
         kept = np.zeros(counts.shape, bool)

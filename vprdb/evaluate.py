@@ -17,11 +17,12 @@ import numpy as np
 from . import utility
 from .config import QuerySettings, SequenceSettings
 from .errors import VprdbError
-from .models import LocalFeatures
-from .pipeline import Localizer, UtilityView, build_matcher, prepare_frame, rerank
+from .pipeline import Localizer, build_matcher, prepare_frame, rerank
 from .sequence import PlaceFilter
 from .sources import Frame
 from .store import MapStore
+from .types import LocalFeatures
+from .utility import UtilityView
 
 RECALL_AT = (1, 5, 10, 20)
 MODES = ("vanilla", "clusters", "es", "ps", "es+ps")
@@ -232,10 +233,9 @@ def evaluate(
         global_correct.append(judge.flags(target, ids))
         refs = store.keypoints([int(i) for i in ids], None)
         for cfg in configs:
-            localizer.matcher = matcher_objs[cfg.matcher]
             kept_refs = _kept(refs, cfg.kept, view.row)
             t0 = time.perf_counter()
-            candidates, _ = localizer.verify(features, ids, dists, kept_refs)
+            candidates, _ = localizer.verify(features, ids, dists, kept_refs, matcher_objs[cfg.matcher])
             cfg.match_s += time.perf_counter() - t0
             ranked = rerank(candidates)
             ranked_ids = [c.place_id for c in ranked]

@@ -14,10 +14,8 @@ from .store import MapStore
 
 def map_info(target: str) -> dict:
     with MapStore.open(target, readonly=True) as store:
-        rows = store.utility_rows(slices=False)
-        es_sum, n = store.es_state()
-        es = utility.es_values(utility.UtilityState(rows.ps_sum, rows.neg_count, es_sum))
-        high = utility.es_bins(es) if n else np.ones(len(es_sum), bool)
+        view = store.utility_view()
+        n = len(view)
         return {
             "map": target,
             "places": store.place_count(),
@@ -33,44 +31,42 @@ def map_info(target: str) -> dict:
             "settings": dataclasses.asdict(store.settings),
             "bytes": store.table_bytes(),
             "es": {
-                "values": [round(float(v), 6) for v in es] if n else [],
-                "low_clusters": [int(k) for k in np.flatnonzero(~high)] if n else [],
+                "values": [round(float(v), 6) for v in view.es] if n else [],
+                "low_clusters": [int(k) for k in np.flatnonzero(~view.es_high)] if n else [],
             },
-            "clusters_per_place": float(rows.presence.sum(1).mean()) if n else 0.0,
+            "clusters_per_place": float(view.presence.sum(1).mean()) if n else 0.0,
         }
 
 
 def utility_report(target: str, recompute: bool = False) -> dict:
     with MapStore.open(target, readonly=True) as store:
-        rows = store.utility_rows(slices=recompute)  # the descriptors only to recompute from them
-        es_sum, n = store.es_state()
+        view = store.utility_view()
         names = {t.id: t.name for t in store.traverses()}
         settings = store.settings
-    state = utility.UtilityState(rows.ps_sum, rows.neg_count, es_sum)
-    es = utility.es_values(state)
-    high = utility.es_bins(es) if n else np.ones(len(es_sum), bool)
-    ps = utility.ps_values(state)
+        if recompute:  # the descriptors only to recompute from them
+            rows = store.utility_rows()
+            es_sum, _ = store.es_state()
     data = {
         "map": target,
-        "places": int(n),
+        "places": len(view),
         "clusters": [
             {
                 "cluster": k,
-                "es": float(es[k]),
-                "bin": "high" if high[k] else "low",
-                "places_present": int(rows.presence[:, k].sum()),
+                "es": float(view.es[k]),
+                "bin": "high" if view.es_high[k] else "low",
+                "places_present": int(view.presence[:, k].sum()),
             }
-            for k in range(len(es))
+            for k in range(len(view.es))
         ],
         "rankings": [
             {
                 "place_id": int(pid),
                 "traverse": names.get(int(tid), "?"),
                 "seq_index": int(seq),
-                "ranking": [int(k) for k in utility.ps_ranking(ps[i], rows.presence[i])],
+                "ranking": [int(k) for k in view.ranking(i)],
             }
             for i, (pid, tid, seq) in enumerate(
-                zip(rows.place_ids, rows.traverse_ids, rows.seq_index, strict=True)
+                zip(view.place_ids, view.traverse_ids, view.seq_index, strict=True)
             )
         ],
     }

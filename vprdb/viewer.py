@@ -32,10 +32,11 @@ from . import overlays, utility
 from .config import QuerySettings
 from .errors import BadFrameError, VprdbError
 from .images import decode_image, decode_jpeg, to_working
-from .models.base import LocalFeatures
-from .pipeline import Localizer, QueryResult, UtilityView, prepare_frame
+from .pipeline import Localizer, QueryResult, prepare_frame
 from .sources import Frame
 from .store import MapStore
+from .types import LocalFeatures
+from .utility import UtilityView
 
 OVERLAYS = ("image", "es", "ps", "keypoints", "clusters")
 VIEW_MODES = ("vanilla", "es", "ps", "es+ps")
@@ -52,7 +53,7 @@ class PlaceRenderer:
 
     def __init__(self, store: MapStore, view: UtilityView | None = None) -> None:
         self.store = store
-        self.view = UtilityView.from_store(store) if view is None else view
+        self.view = store.utility_view() if view is None else view
 
     def image(self, place_id: int) -> np.ndarray:
         return decode_jpeg(self.store.place_image(place_id))

@@ -19,7 +19,8 @@ from sqlalchemy.engine import Connection
 from .. import __version__
 from ..config import MapSettings
 from ..errors import VprdbError
-from ..models.base import LocalFeatures
+from ..types import LocalFeatures
+from ..utility import UtilityState, UtilityView
 from . import engine as eng
 from . import migrate
 from .blobs import from_blob, stack_blobs, to_blob
@@ -220,6 +221,14 @@ class MapStore:
         """Places after `after_id` as the utility sees them; `slices=False` skips VLADs and residuals."""
         with self._read() as conn:
             return utility_rows(conn, self._settings.num_clusters, after_id, slices)
+
+    def utility_view(self) -> UtilityView:
+        """The map's current utility as readers use it (ES bins, PS rankings), without VLADs or residuals."""
+        rows = self.utility_rows(slices=False)
+        state = UtilityState(rows.ps_sum, rows.neg_count, self.es_state()[0])
+        return UtilityView.build(
+            rows.place_ids, rows.traverse_ids, rows.seq_index, rows.positions, rows.presence, state
+        )
 
     def global_index(
         self, exact_below: int = EXACT_INDEX_BELOW, conf: dict | None = None, chunk: int = 50_000

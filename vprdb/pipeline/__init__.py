@@ -1,0 +1,31 @@
+"""The two data flows that compose sources, models, utility and store.
+
+ingest (`ingest.py`):   frame -> decode -> encode_global -> extract_local -> utility update -> store
+query (`query.py`):     frame -> decode -> encode_global -> retrieve top C -> load kept keypoints -> match
+                        -> score -> rerank
+tracking (`tracking.py`): the causal place filter over a query stream's shortlists (`query --sequence`)
+"""
+
+from .components import build_encoder, build_extractor, build_matcher
+from .frames import prepare_frame
+from .ingest import Ingestor, IngestReport, MapUtilityState, PreparedFrame
+from .query import Candidate, KeptKeypointCache, Localizer, QueryResult, localize_frames, rerank
+from .tracking import TrajectoryTracker
+
+__all__ = [
+    "Candidate",
+    "IngestReport",
+    "Ingestor",
+    "KeptKeypointCache",
+    "Localizer",
+    "MapUtilityState",
+    "PreparedFrame",
+    "QueryResult",
+    "TrajectoryTracker",
+    "build_encoder",
+    "build_extractor",
+    "build_matcher",
+    "localize_frames",
+    "prepare_frame",
+    "rerank",
+]

@@ -1,0 +1,216 @@
+"""Query: frame -> decode -> encode_global -> retrieve top C -> load kept keypoints -> match -> rerank.
+
+The map is opened read-only; its utility is read once into a `UtilityView`, so the hot path reads only
+the kept keypoints of candidates not already in memory.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from ..config import QuerySettings
+from ..errors import BadFrameError, VprdbError
+from ..sources import Frame
+from ..store import MapStore
+from ..types import GlobalDescription, LocalFeatures, MatchResult
+from .components import build_encoder, build_extractor, build_matcher
+from .frames import prepare_frame
+
+Matcher = object
+
+
+@dataclass
+class Candidate:
+    place_id: int
+    global_distance: float
+    score: float = 0.0
+    inliers: int = 0
+    kept_keypoints: int = 0
+
+
+@dataclass
+class QueryResult:
+    candidates: list[Candidate]  # reranked: best first
+    query_keypoints: int
+    timings_ms: dict[str, float]
+    features: LocalFeatures | None = None
+    matches: dict[int, MatchResult] | None = None  # place_id -> MatchResult (for the viewer)
+
+    @property
+    def best(self) -> Candidate:
+        return self.candidates[0]
+
+
+class Localizer:
+    """Answers queries against a map opened read-only: retrieval, kept-keypoint matching, rerank."""
+
+    def __init__(self, store: MapStore, query: QuerySettings = QuerySettings()) -> None:
+        self.store = store
+        self.settings = store.settings
+        self.query = query
+        if store.place_count() == 0:
+            raise VprdbError(f"{store.target}: the map has no places yet (ingest a traverse first)")
+        self.encoder = build_encoder(self.settings, store.vocabulary())
+        self.extractor = build_extractor(self.settings)
+        self.matcher = build_matcher(query.matcher or self.settings.matcher, self.settings, query.estimator)
+        self.index = store.global_index()
+        self.view = store.utility_view()
+        self.kept = self.view.kept_masks(query.mode, query.top_x, query.clusters)
+        self.size = (self.settings.width, self.settings.height)
+        self.traverse_names = {t.id: t.name for t in store.traverses()}
+        self.cache = KeptKeypointCache(store, self.kept, self.view.row, query.cache_places)
+        self._pool = ThreadPoolExecutor(max(1, query.threads))
+        # The pool verifies one candidate per thread; each mutual-NN product then ran OpenBLAS's own
+        # threads on top (numpy's and OpenCV's copies), oversubscribing the cores: single-threaded BLAS
+        # took a GardensPoint stream from 3.0 to 4.1 frames/s with USAC (RANSAC 1.42 -> 1.75).
+        self._blas = threadpool_limits(1, user_api="blas") if query.threads > 1 else None
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)
+        if self._blas is not None:
+            self._blas.restore_original_limits()
+            self._blas = None
+
+    def place_meta(self, place_id: int) -> dict:
+        """Where a place is, from the in-memory view (no database read on the hot path)."""
+        i = self.view.row[place_id]
+        x, y = (float(v) for v in self.view.positions[i])
+        return {
+            "id": place_id,
+            "traverse": self.traverse_names.get(int(self.view.traverse_ids[i]), "?"),
+            "seq_index": int(self.view.seq_index[i]),
+            "x": None if np.isnan(x) else x,
+            "y": None if np.isnan(y) else y,
+        }
+
+    def observe(self, image: np.ndarray) -> tuple[GlobalDescription, LocalFeatures, dict[str, float]]:
+        """The two network passes over a query image."""
+        t0 = time.perf_counter()
+        description = self.encoder.encode(image[None])[0]
+        t1 = time.perf_counter()
+        features = self.extractor.extract(image)
+        t2 = time.perf_counter()
+        return description, features, {"global": (t1 - t0) * 1e3, "local": (t2 - t1) * 1e3}
+
+    def shortlist(
+        self, description: GlobalDescription, top_c: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        ids, dists = self.index.search(description.vlad, top_c or self.query.top_c)
+        return ids[0], dists[0]
+
+    def verify(
+        self,
+        features: LocalFeatures,
+        ids: np.ndarray,
+        dists: np.ndarray,
+        refs: dict[int, LocalFeatures],
+        matcher: Matcher | None = None,
+    ) -> tuple[list[Candidate], list[MatchResult]]:
+        """Match against each candidate's kept keypoints; the paper's score: inliers / (n_q + n_ref).
+
+        `matcher` replaces the localizer's own for this call (evaluation compares several on one shortlist).
+        """
+        matcher = matcher or self.matcher
+        results = list(self._pool.map(lambda i: matcher.match(features, refs[int(i)], self.size), ids))
+        candidates = []
+        for i, dist, res in zip(ids, dists, results, strict=True):
+            n_ref = len(refs[int(i)])
+            total = len(features) + n_ref
+            candidates.append(
+                Candidate(
+                    int(i), float(dist), res.num_inliers / total if total else 0.0, res.num_inliers, n_ref
+                )
+            )
+        return candidates, results
+
+    def rematch(self, image: np.ndarray, place_id: int) -> tuple[LocalFeatures, MatchResult]:
+        """The query's keypoints and their matches with one place's kept keypoints (what the view draws)."""
+        features = self.extractor.extract(image)
+        reference = self.cache.get([place_id])[place_id]
+        return features, self.matcher.match(features, reference, self.size)
+
+    def localize(
+        self, image: np.ndarray, *, decode_ms: float = 0.0, keep_matches: bool = False
+    ) -> QueryResult:
+        t0 = time.perf_counter()
+        description, features, t = self.observe(image)
+        t1 = time.perf_counter()
+        ids, dists = self.shortlist(description)
+        t2 = time.perf_counter()
+        refs = self.cache.get([int(i) for i in ids])
+        t3 = time.perf_counter()
+        candidates, results = self.verify(features, ids, dists, refs)
+        t4 = time.perf_counter()
+        ranked = rerank(candidates)
+        t5 = time.perf_counter()
+        timings = {
+            "decode": decode_ms,
+            **t,
+            "retrieve": (t2 - t1) * 1e3,
+            "load": (t3 - t2) * 1e3,
+            "match": (t4 - t3) * 1e3,
+            "score": (t5 - t4) * 1e3,
+            "total": decode_ms + (t5 - t0) * 1e3,
+        }
+        matches = {int(i): r for i, r in zip(ids, results, strict=True)} if keep_matches else None
+        return QueryResult(ranked, len(features), timings, features if keep_matches else None, matches)
+
+
+class KeptKeypointCache:
+    """The kept keypoints of recently retrieved places, least recently used evicted first.
+
+    Consecutive frames of a stream retrieve mostly the same places, so most candidates are served from
+    memory and the map is read (one query for all misses) only for the new ones.
+    """
+
+    def __init__(self, store: MapStore, kept: np.ndarray, row: dict[int, int], capacity: int) -> None:
+        self.store = store
+        self.kept = kept
+        self.row = row
+        self.capacity = max(0, capacity)
+        self._items: OrderedDict[int, LocalFeatures] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, place_ids: list[int]) -> dict[int, LocalFeatures]:
+        missing = [p for p in place_ids if p not in self._items]
+        loaded = {}
+        if missing:
+            rows = self.store.keypoints(missing, {p: self.kept[self.row[p]] for p in missing})
+            loaded = {p: feats for p, (feats, _) in rows.items()}
+        out = {p: loaded[p] if p in loaded else self._items[p] for p in place_ids}
+        for p in place_ids:
+            self._items[p] = out[p]
+            self._items.move_to_end(p)
+        while len(self._items) > self.capacity:
+            self._items.popitem(last=False)
+        return out
+
+
+def rerank(candidates: list[Candidate]) -> list[Candidate]:
+    """Best score first; ties keep the global retrieval order."""
+    order = sorted(range(len(candidates)), key=lambda j: (-candidates[j].score, j))
+    return [candidates[j] for j in order]
+
+
+def localize_frames(
+    localizer: Localizer, frames: Iterable[Frame], keep_matches: bool = False
+) -> Iterator[tuple[Frame, QueryResult | None, str | None]]:
+    """Stream frames through a localizer; a bad frame yields its error and the stream goes on."""
+    for frame in frames:
+        t0 = time.perf_counter()
+        try:
+            image, _ = prepare_frame(frame, localizer.settings)
+        except BadFrameError as exc:
+            yield frame, None, str(exc)
+            continue
+        decode_ms = (time.perf_counter() - t0) * 1e3
+        yield frame, localizer.localize(image, decode_ms=decode_ms, keep_matches=keep_matches), None

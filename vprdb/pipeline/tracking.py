@@ -1,0 +1,57 @@
+"""`query --sequence`: the causal place filter over a localizer's per-frame shortlists."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..config import SequenceSettings
+from ..sequence import PlaceFilter
+from .query import Localizer, QueryResult
+
+
+class TrajectoryTracker:
+    """`query --sequence`: a causal place filter over a Localizer's per-frame shortlists.
+
+    It starts afresh every `reset_every` frames (0: never) and after a pause longer than `reset_gap_s`
+    between frames (a new batch of files in a watched folder is a new stream).
+    """
+
+    def __init__(
+        self,
+        localizer: Localizer,
+        settings: SequenceSettings = SequenceSettings(),
+        reset_every: int = 0,
+        reset_gap_s: float = 30.0,
+    ) -> None:
+        self.localizer = localizer
+        view = localizer.view
+        self.filter = PlaceFilter(view.traverse_ids, view.seq_index, settings)
+        self.reset_every = reset_every
+        self.reset_gap_s = reset_gap_s
+        self.frames = 0
+        self.last_time: float | None = None
+
+    def step(self, result: QueryResult, now: float | None = None) -> dict:
+        now = time.monotonic() if now is None else now
+        restarted = (self.reset_every and self.frames and self.frames % self.reset_every == 0) or (
+            self.last_time is not None and now - self.last_time > self.reset_gap_s
+        )
+        if restarted:
+            self.filter.reset()
+        self.frames += 1
+        self.last_time = now
+        view = self.localizer.view
+        rows = np.array([view.row[c.place_id] for c in result.candidates], int)
+        out = self.filter.update(rows, np.array([c.score for c in result.candidates]))
+        meta = self.localizer.place_meta
+        return {
+            "place": meta(int(view.place_ids[out.place])),
+            "answer": meta(int(view.place_ids[out.answer])),
+            "mass": round(out.mass, 4),
+            "speed": out.speed,
+            "trusted": out.trusted,
+            "jumped": out.jumped,
+            "reset": bool(restarted),
+        }

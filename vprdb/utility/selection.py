@@ -1,0 +1,71 @@
+"""Which clusters, and so which keypoints, a reference place keeps under a selection mode."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from ..errors import VprdbError
+
+DEFAULT_TOP_X = 10
+
+
+def ps_ranking(ps_row: np.ndarray, presence_row: np.ndarray) -> np.ndarray:
+    """Clusters by decreasing PS utility, present before absent (the official code scores absent ones 0
+    and present ones mean + 1). Ties and nan (no negatives) rank by cluster index. Works on (..., K)."""
+    ps_row = np.asarray(ps_row, np.float64)
+    presence_row = np.asarray(presence_row, bool)
+    score = np.where(presence_row, np.nan_to_num(ps_row, nan=-np.inf), 0.0)
+    index = np.broadcast_to(np.arange(ps_row.shape[-1]), ps_row.shape)
+    return np.lexsort((index, -score, ~presence_row), axis=-1)
+
+
+def select_clusters(
+    mode: str,
+    ps_rank: np.ndarray,
+    presence: np.ndarray,
+    es_high: np.ndarray,
+    top_x: int | None = None,
+    clusters: Sequence[int] = (),
+) -> np.ndarray:
+    """(K,) bool: the clusters whose keypoints a reference place keeps under a selection mode.
+
+    vanilla: all; es: high-ES clusters; ps: top X (default 10) of the PS ranking; es+ps: the PS ranking
+    without low-ES clusters, top X'-1 where X' = number of high-ES clusters (or top X when given);
+    clusters: the given list (the paper's Cluster Consistency baseline). As in the official code the cut
+    is taken on the full ranking, absent clusters at its tail; the result keeps present clusters only.
+    """
+    ps_rank = np.asarray(ps_rank, np.int64)
+    presence = np.asarray(presence, bool)
+    es_high = np.asarray(es_high, bool)
+    k = presence.shape[0]
+    if top_x is not None and top_x < 0:
+        raise VprdbError(f"top X must be >= 0 (got {top_x})")
+    kept = np.zeros(k, bool)
+    if mode == "vanilla":
+        return np.ones(k, bool)
+    if mode == "es":
+        kept = es_high.copy()
+    elif mode == "ps":
+        kept[ps_rank[: DEFAULT_TOP_X if top_x is None else top_x]] = True
+    elif mode == "es+ps":
+        combined = ps_rank[es_high[ps_rank]]
+        kept[combined[: max(len(combined) - 1, 0) if top_x is None else top_x]] = True
+    elif mode == "clusters":
+        chosen = np.asarray(clusters, np.int64)
+        if chosen.size and (chosen.min() < 0 or chosen.max() >= k):
+            raise VprdbError(f"cluster ids must lie in 0..{k - 1} (got {list(clusters)})")
+        kept[chosen] = True
+    else:
+        raise VprdbError(f"unknown selection mode {mode!r}; choose vanilla, es, ps, es+ps or clusters")
+    return kept & presence
+
+
+def keypoint_mask(kept: np.ndarray, keypoint_clusters: np.ndarray) -> np.ndarray:
+    """(N,) bool: keypoints whose cluster is kept."""
+    kept = np.asarray(kept, bool)
+    ids = np.asarray(keypoint_clusters, np.int64)
+    if ids.size and (ids.min() < 0 or ids.max() >= kept.shape[0]):
+        raise VprdbError(f"keypoint cluster ids must lie in 0..{kept.shape[0] - 1}")
+    return kept[ids]
