@@ -8,10 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
-
-REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
-GARDENS = SHARED_DATA / "gardens_point_walking"
+from datapaths import GARDENS, REPO
 
 
 def run_cli(
@@ -68,8 +65,8 @@ def small_map(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def one_torch_thread():
-    """CLI children use one torch thread: two spinning threads per process on 2 shared cores ran ingest
-    ~30x slower here (benchmarks/bench_concurrency.py --threads 2)."""
+    """CLI children use one torch thread: with two spinning threads each, several processes on a 2-core CPU
+    ran ingest ~30x slower (benchmarks/bench_concurrency.py --threads 2)."""
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("OMP_NUM_THREADS", "1")
         yield

@@ -17,7 +17,8 @@ import cv2
 import numpy as np
 import pytest
 import sqlalchemy as sa
-from conftest import SHARED_DATA, run_cli
+from conftest import run_cli
+from datapaths import NORDLAND
 from mapcheck import SMALL, create_small_map, map_problems, recompute_gap, traverse_counts
 from PIL import Image
 from typer.testing import CliRunner
@@ -51,8 +52,8 @@ def pil_bytes(image: Image.Image, fmt: str, **kw) -> bytes:
 
 
 def nordland_or_tiny(frame: np.ndarray) -> bytes:
-    """A real 64x32 Nordland frame when ../shared/data is present, else one made here."""
-    folder = SHARED_DATA / "nordland_summer_winter" / "reference"
+    """A real 64x32 Nordland frame when the real data is present, else one made here."""
+    folder = NORDLAND / "reference"
     files = sorted(folder.glob("*.png")) if folder.is_dir() else []
     return files[0].read_bytes() if files else png(cv2.resize(frame, (64, 32), interpolation=cv2.INTER_AREA))
 

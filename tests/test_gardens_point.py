@@ -1,4 +1,4 @@
-"""Real data: the GardensPoint walking traverses (skipped when ../shared/data is absent)."""
+"""Real data: the GardensPoint walking traverses (skipped when they are absent; see tests/datapaths.py)."""
 
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ def test_the_reference_traverse_ingests_into_200_places_with_consistent_utility(
     info = json.loads(run_cli("info", str(path), "--json").stdout)
     assert info["places"] == 200
     assert info["traverses"][0]["places"] == 200
-    assert info["clusters_per_place"] > 14  # DESIGN.md: ~15.9 of 16 clusters appear in every 30x40 map
+    assert info["clusters_per_place"] > 14  # on GardensPoint ~15.9 of the 16 clusters appear in a 30x40 map
     check = json.loads(run_cli("utility", str(path), "--json", "--recompute", "--check").stdout)
     assert check["max_relative_difference"] < 1e-6
 

@@ -10,12 +10,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from datapaths import NORDLAND
 
 from vprdb.errors import BadFrameError
 from vprdb.geo import latlon_to_local
 from vprdb.images import decode_image, decode_jpeg, encode_jpeg, sha256_bytes, to_working
-
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
 def textured(h: int = 120, w: int = 160, seed: int = 0) -> np.ndarray:
@@ -224,7 +223,7 @@ def test_a_tiny_64x32_image_decodes_and_enlarges_to_working_size():
 
 @pytest.mark.realdata
 def test_the_nordland_64x32_images_decode():
-    folder = SHARED / "nordland_summer_winter" / "reference"
+    folder = NORDLAND / "reference"
     if not folder.is_dir():
         pytest.skip(f"{folder} is absent")
     files = sorted(folder.iterdir())[:20]

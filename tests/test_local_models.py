@@ -15,14 +15,14 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from datapaths import GARDENS
 
 from vprdb.errors import VprdbError
 from vprdb.models import LocalFeatures, get_extractor, get_matcher
 from vprdb.models.superglue import SuperGlueNet, log_optimal_transport
 from vprdb.models.superpoint import SuperPointNet
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-REAL_IMAGE = SHARED_DATA / "gardens_point_walking" / "reference" / "Image050.jpg"
+REAL_IMAGE = GARDENS / "reference" / "Image050.jpg"
 # A mild viewpoint change: rotation ~3 deg, scale ~0.92, some perspective.
 H_TRUE = np.array([[0.92, 0.05, 28.0], [-0.04, 0.95, 18.0], [1.0e-4, 5.0e-5, 1.0]])
 CORNERS = np.array([[0, 0], [639, 0], [639, 479], [0, 479]], np.float32)

@@ -12,12 +12,11 @@ import cv2
 import numpy as np
 import pytest
 import scipy.io
+from datapaths import NORDLAND
 
 from vprdb.errors import BadFrameError, VprdbError
 from vprdb.images import decode_image
 from vprdb.sources import OUTSIDE, display_name, natural_key, open_source, read_mat_struct
-
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
 def image(seed: int = 0, h: int = 48, w: int = 64) -> np.ndarray:
@@ -155,7 +154,7 @@ def test_an_unreadable_file_is_a_frame_error_not_a_crash(tmp_path):
 
 @pytest.mark.realdata
 def test_the_nordland_reference_folder_reads_in_order():
-    folder = SHARED / "nordland_summer_winter" / "reference"
+    folder = NORDLAND / "reference"
     if not folder.is_dir():
         pytest.skip(f"{folder} is absent")
     frames = list(open_source(folder, every=100))
