@@ -47,9 +47,26 @@ REPORT = re.compile(r"ingested (\d+), skipped \d+, duplicates \d+ in ([\d.]+) s"
 
 def ingest(target: str, source: str, traverse: str, threads: int) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": str(threads), "COLUMNS": "200"}
-    return subprocess.Popen([sys.executable, "-m", "vprdb", "ingest", target, source, "--traverse", traverse,
-                             "--frame-positions", "--batch-size", "2"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "vprdb",
+            "ingest",
+            target,
+            source,
+            "--traverse",
+            traverse,
+            "--frame-positions",
+            "--batch-size",
+            "2",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+        env=env,
+    )
 
 
 def run_writers(base: str, url: str, traverses: dict[str, str], teams: list[str], threads: int) -> dict:
@@ -66,12 +83,17 @@ def run_writers(base: str, url: str, traverses: dict[str, str], teams: list[str]
         own.append(int(found[1]) / float(found[2]))
     counts = traverse_counts(url)
     frames = sum(counts[t] for t in teams)
-    order = place_traverse_order(url)[counts["first"]:]
-    return {"writers": len(teams), "frames": frames, "wall_s": round(wall, 2),
-            "aggregate_img_per_s": round(frames / wall, 3),
-            "writer_img_per_s": [round(r, 3) for r in own],
-            "commit_order_switches": int(np.count_nonzero(np.diff(order))),
-            "recompute_gap": recompute_gap(url), "problems": map_problems(url)}
+    order = place_traverse_order(url)[counts["first"] :]
+    return {
+        "writers": len(teams),
+        "frames": frames,
+        "wall_s": round(wall, 2),
+        "aggregate_img_per_s": round(frames / wall, 3),
+        "writer_img_per_s": [round(r, 3) for r in own],
+        "commit_order_switches": int(np.count_nonzero(np.diff(order))),
+        "recompute_gap": recompute_gap(url),
+        "problems": map_problems(url),
+    }
 
 
 def main() -> None:
@@ -99,20 +121,31 @@ def main() -> None:
                 raise SystemExit(first.stderr.read())
             for n in writers:
                 url = server.create_database()
-                runs.append(run_writers(base, url, traverses, names[1:n + 1], args.threads))
+                runs.append(run_writers(base, url, traverses, names[1 : n + 1], args.threads))
                 r = runs[-1]
-                print(f"{n} writer(s): {r['frames']} frames in {r['wall_s']:.1f} s wall "
-                      f"({r['aggregate_img_per_s']:.2f} img/s aggregate, per writer "
-                      f"{', '.join(f'{v:.2f}' for v in r['writer_img_per_s'])} img/s), "
-                      f"{r['commit_order_switches']} traverse switches in commit order, "
-                      f"recompute gap {r['recompute_gap']:.1e}, problems {r['problems'] or 'none'}")
+                print(
+                    f"{n} writer(s): {r['frames']} frames in {r['wall_s']:.1f} s wall "
+                    f"({r['aggregate_img_per_s']:.2f} img/s aggregate, per writer "
+                    f"{', '.join(f'{v:.2f}' for v in r['writer_img_per_s'])} img/s), "
+                    f"{r['commit_order_switches']} traverse switches in commit order, "
+                    f"recompute gap {r['recompute_gap']:.1e}, problems {r['problems'] or 'none'}"
+                )
     finally:
         server.remove()
-    result = {"benchmark": "concurrency", "backend": "postgresql-15", "frames_per_traverse": frames,
-              "threads_per_writer": args.threads,
-              "settings": {"width": settings.width, "height": settings.height,
-                           "max_keypoints": settings.max_keypoints},
-              "load_avg": [round(v, 2) for v in os.getloadavg()], "cores": os.cpu_count(), "runs": runs}
+    result = {
+        "benchmark": "concurrency",
+        "backend": "postgresql-15",
+        "frames_per_traverse": frames,
+        "threads_per_writer": args.threads,
+        "settings": {
+            "width": settings.width,
+            "height": settings.height,
+            "max_keypoints": settings.max_keypoints,
+        },
+        "load_avg": [round(v, 2) for v in os.getloadavg()],
+        "cores": os.cpu_count(),
+        "runs": runs,
+    }
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=2) + "\n")

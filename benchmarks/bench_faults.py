@@ -34,9 +34,25 @@ from vprdb.store import MapStore  # noqa: E402
 
 def start(target: str, source: str) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen([sys.executable, "-m", "vprdb", "ingest", target, source, "--traverse", "day",
-                             "--frame-positions", "--batch-size", "2"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO, env=env)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "vprdb",
+            "ingest",
+            target,
+            source,
+            "--traverse",
+            "day",
+            "--frame-positions",
+            "--batch-size",
+            "2",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        cwd=REPO,
+        env=env,
+    )
 
 
 def progress(target: str) -> tuple[bool, int]:
@@ -88,8 +104,11 @@ def main() -> None:
     try:
         with tempfile.TemporaryDirectory() as tmp:
             route = write_traverses(Path(tmp), ["day"], frames=args.frames)["day"]
-            fresh = (server.create_database if server else
-                     lambda: str(Path(tmp) / f"round{completed_rounds}.vprdb"))
+            fresh = (
+                server.create_database
+                if server
+                else lambda: str(Path(tmp) / f"round{completed_rounds}.vprdb")
+            )
             target, before = create_small_map(fresh()), 0
             while tried < kills:
                 delay = rng.uniform(0.0, args.max_delay)
@@ -113,12 +132,22 @@ def main() -> None:
     finally:
         if server:
             server.remove()
-    result = {"benchmark": "faults", "backend": args.backend, "seed": args.seed, "frames": args.frames,
-              "kill_points_tried": tried, "kills_mid_run": mid_run, "rounds_completed": completed_rounds,
-              "violations": violations, "seconds": round(time.perf_counter() - started, 1),
-              "load_avg": [round(v, 2) for v in os.getloadavg()]}
-    print(f"{args.backend}: {tried} kill points tried ({mid_run} mid-run), {completed_rounds} rounds "
-          f"re-run to completion, {len(violations)} violations")
+    result = {
+        "benchmark": "faults",
+        "backend": args.backend,
+        "seed": args.seed,
+        "frames": args.frames,
+        "kill_points_tried": tried,
+        "kills_mid_run": mid_run,
+        "rounds_completed": completed_rounds,
+        "violations": violations,
+        "seconds": round(time.perf_counter() - started, 1),
+        "load_avg": [round(v, 2) for v in os.getloadavg()],
+    }
+    print(
+        f"{args.backend}: {tried} kill points tried ({mid_run} mid-run), {completed_rounds} rounds "
+        f"re-run to completion, {len(violations)} violations"
+    )
     for v in violations:
         print("  VIOLATION", v)
     if args.out:

@@ -4,10 +4,10 @@
                                       [--models a,b]
 
 Each figure is the median of `--repeats` runs after one warm-up, at 640x480. The image is GardensPoint
-reference Image050 when ../shared/data is present, else a synthetic one. Matchers run on the image
-against a known warp of it ("true pair", features from the first extractor they accept, xfeat for any)
-and against an unrelated image ("wrong pair"): RANSAC runs all its iterations on a wrong candidate,
-which is most of what a query verifies.
+reference Image050 when the real data is present (tests/datapaths.py), else a synthetic one. Matchers
+run on the image against a known warp of it ("true pair", features from the first extractor they accept,
+xfeat for any) and against an unrelated image ("wrong pair"): RANSAC runs all its iterations on a wrong
+candidate, which is most of what a query verifies.
 """
 
 from __future__ import annotations
@@ -28,8 +28,10 @@ import torch
 from vprdb.models import REGISTRY, get_encoder, get_extractor, get_matcher
 from vprdb.models.check import CHECK_HOMOGRAPHY, synthetic_image
 
+from .common import GARDENS
+
 WORK_SIZE = (640, 480)
-GARDENS = Path(__file__).resolve().parents[2] / "shared" / "data" / "gardens_point_walking" / "reference"
+REFERENCE = GARDENS / "reference"
 
 
 def load_rgb(path: Path) -> np.ndarray:
@@ -43,8 +45,8 @@ def bench_images(image: Path | None) -> tuple[np.ndarray, np.ndarray, str]:
     """The benchmark image and an unrelated one, with a label for the report."""
     if image is not None:
         return load_rgb(image), synthetic_image(WORK_SIZE, seed=1), str(image)
-    if (GARDENS / "Image050.jpg").is_file() and (GARDENS / "Image150.jpg").is_file():
-        return load_rgb(GARDENS / "Image050.jpg"), load_rgb(GARDENS / "Image150.jpg"), "gardens Image050"
+    if (REFERENCE / "Image050.jpg").is_file() and (REFERENCE / "Image150.jpg").is_file():
+        return load_rgb(REFERENCE / "Image050.jpg"), load_rgb(REFERENCE / "Image150.jpg"), "gardens Image050"
     return synthetic_image(WORK_SIZE, seed=0), synthetic_image(WORK_SIZE, seed=1), "synthetic"
 
 

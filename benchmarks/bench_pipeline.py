@@ -5,7 +5,7 @@
 (a) A map of GardensPoint day_right (built once with the Ingestor, cached under artifacts/bench_cache),
     queried with night_right frames one by one (`localize_frames`, ES+PS, C=20): median end-to-end per
     frame against the two network passes alone, sustained frames/s over the stream, per-stage medians.
-    Without ../shared/data: the synthetic street (vprdb.synthetic.write_demo, 80 frames).
+    Without the real data (tests/datapaths.py): the synthetic street (vprdb.synthetic.write_demo, 80 frames).
 (b) `evaluate` with modes vanilla and es+ps over every query: matching time ratio, storage, Recall@1.
 (c) Ingest of 24 real frames into maps pre-filled with N synthetic places (real shapes: 1792-d VLAD,
     (16, 112) residuals, 30x40 cluster map; 128 keypoints x 64-d instead of 2048 per filler place and an
@@ -66,16 +66,26 @@ def dataset(quick: bool) -> dict:
                 w = csv.writer(fh)
                 w.writerow(("query_image", "reference_index"))
                 w.writerows((f"Image{i:03d}.jpg", i) for i in range(200))
-        return {"name": "gardens day_right -> night_right", "map": GARDENS / "day_right",
-                "query": GARDENS / "query", "gt": gt, "key": "gardens_day_right"}
+        return {
+            "name": "gardens day_right -> night_right",
+            "map": GARDENS / "day_right",
+            "query": GARDENS / "query",
+            "gt": gt,
+            "key": "gardens_day_right",
+        }
     from vprdb.synthetic import StreetConfig, write_demo
 
     frames = 24 if quick else 80
     folder = CACHE / f"street_{frames}"
     if not (folder / "ground_truth.csv").is_file():
         write_demo(folder, StreetConfig(seed=0, num_frames=frames))
-    return {"name": f"synthetic street, {frames} frames", "map": folder / "reference",
-            "query": folder / "query", "gt": folder / "ground_truth.csv", "key": f"street_{frames}"}
+    return {
+        "name": f"synthetic street, {frames} frames",
+        "map": folder / "reference",
+        "query": folder / "query",
+        "gt": folder / "ground_truth.csv",
+        "key": f"street_{frames}",
+    }
 
 
 def reference_map(data: dict) -> tuple[Path, dict]:
@@ -112,8 +122,14 @@ def streaming(map_path: Path, query: Path, frames: int, estimator: str | None = 
         localizer.close()
     med = {k: float(np.median([t[k] for t in timings])) for k in STAGES}
     nets = float(np.median([t["global"] + t["local"] for t in timings]))
-    return {"frames": len(timings), "median_ms": med, "networks_ms": nets, "fps": len(timings) / wall,
-            "ratio": med["total"] / nets, "estimator": estimator or "ransac"}
+    return {
+        "frames": len(timings),
+        "median_ms": med,
+        "networks_ms": nets,
+        "fps": len(timings) / wall,
+        "ratio": med["total"] / nets,
+        "estimator": estimator or "ransac",
+    }
 
 
 # ------------------------------------------------------------------------------------- (b) ES+PS time
@@ -122,19 +138,31 @@ def streaming(map_path: Path, query: Path, frames: int, estimator: str | None = 
 def matching(map_path: Path, data: dict, queries: int | None, estimator: str | None = None) -> dict:
     with MapStore.open(map_path, readonly=True) as store, store.hold():
         frames = list(open_source(str(data["query"])))[:queries]
-        report = evaluate(store, frames, load_ground_truth(data["gt"]), tolerance=2,
-                          modes=("vanilla", "es+ps"), estimator=estimator)
+        report = evaluate(
+            store,
+            frames,
+            load_ground_truth(data["gt"]),
+            tolerance=2,
+            modes=("vanilla", "es+ps"),
+            estimator=estimator,
+        )
     rows = [r.as_dict() | {"match_ms": r.match_ms} for r in report.rows]
     es = next(r for r in report.rows if r.mode == "es+ps")
-    return {"queries": report.queries, "rows": rows, "time_ratio": es.time, "storage": es.storage,
-            "estimator": estimator or "ransac"}
+    return {
+        "queries": report.queries,
+        "rows": rows,
+        "time_ratio": es.time,
+        "storage": es.storage,
+        "estimator": estimator or "ransac",
+    }
 
 
 # ----------------------------------------------------------------------------------------- (c) ingest
 
 
-def filler_records(traverse_id: int, start: int, count: int, settings: MapSettings, jpeg: bytes,
-                   rng: np.random.Generator) -> list[PlaceRecord]:
+def filler_records(
+    traverse_id: int, start: int, count: int, settings: MapSettings, jpeg: bytes, rng: np.random.Generator
+) -> list[PlaceRecord]:
     k, d = settings.num_clusters, 112
     out = []
     for i in range(start, start + count):
@@ -143,20 +171,44 @@ def filler_records(traverse_id: int, start: int, count: int, settings: MapSettin
         vlad = (vlad / np.sqrt(k)).reshape(-1)
         n = FILLER_KEYPOINTS
         desc = rng.standard_normal((n, 64)).astype(np.float32)
-        feats = LocalFeatures((rng.random((n, 2)) * [settings.width, settings.height]).astype(np.float32),
-                              desc / np.linalg.norm(desc, axis=1, keepdims=True),
-                              rng.random(n).astype(np.float32))
-        out.append(PlaceRecord(
-            traverse_id, i, jpeg, f"filler/{i:06d}.jpg", hashlib.sha256(f"filler{i}".encode()).hexdigest(),
-            float(i), 0.0, None, None, None,
-            GlobalDescription(vlad, residuals, np.ones(k, bool),
-                              rng.integers(0, k, (30, 40)).astype(np.int16)),
-            feats, rng.integers(0, k, n).astype(np.int16), np.zeros(k), 0))
+        feats = LocalFeatures(
+            (rng.random((n, 2)) * [settings.width, settings.height]).astype(np.float32),
+            desc / np.linalg.norm(desc, axis=1, keepdims=True),
+            rng.random(n).astype(np.float32),
+        )
+        out.append(
+            PlaceRecord(
+                traverse_id,
+                i,
+                jpeg,
+                f"filler/{i:06d}.jpg",
+                hashlib.sha256(f"filler{i}".encode()).hexdigest(),
+                float(i),
+                0.0,
+                None,
+                None,
+                None,
+                GlobalDescription(
+                    vlad, residuals, np.ones(k, bool), rng.integers(0, k, (30, 40)).astype(np.int16)
+                ),
+                feats,
+                rng.integers(0, k, n).astype(np.int16),
+                np.zeros(k),
+                0,
+            )
+        )
     return out
 
 
-def fill(store: MapStore, state: MapUtilityState, target_n: int, traverse_id: int, jpeg: bytes,
-         rng: np.random.Generator, batch: int = 500) -> float:
+def fill(
+    store: MapStore,
+    state: MapUtilityState,
+    target_n: int,
+    traverse_id: int,
+    jpeg: bytes,
+    rng: np.random.Generator,
+    batch: int = 500,
+) -> float:
     start = time.perf_counter()
     while state.n < target_n:
         count = min(batch, target_n - state.n)
@@ -182,11 +234,20 @@ def ingest_scaling(sizes: list[int], probe: list, vocabulary: np.ndarray, folder
             t1 = time.perf_counter()
             rep = ingestor.run(probe, f"probe_{n}")
             t2 = time.perf_counter()
-            rows.append({"n": n, "places_before": state.n, "frames": rep.ingested, "startup_s": t1 - t0,
-                         "run_s": t2 - t1, "rate": rep.ingested / (t2 - t0),
-                         "ms_per_place": 1e3 * (t2 - t0) / max(rep.ingested, 1), "fill_s": fill_s,
-                         "load_s": rep.load_seconds,
-                         "steady_rate": rep.ingested / max(t2 - t1 - rep.load_seconds, 1e-9)})
+            rows.append(
+                {
+                    "n": n,
+                    "places_before": state.n,
+                    "frames": rep.ingested,
+                    "startup_s": t1 - t0,
+                    "run_s": t2 - t1,
+                    "rate": rep.ingested / (t2 - t0),
+                    "ms_per_place": 1e3 * (t2 - t0) / max(rep.ingested, 1),
+                    "fill_s": fill_s,
+                    "load_s": rep.load_seconds,
+                    "steady_rate": rep.ingested / max(t2 - t1 - rep.load_seconds, 1e-9),
+                }
+            )
         places = store.place_count()
     return {"filler_keypoints": FILLER_KEYPOINTS, "rows": rows, "places": places}, path
 
@@ -196,11 +257,24 @@ def ingest_scaling(sizes: list[int], probe: list, vocabulary: np.ndarray, folder
 
 def query_rss(map_path: Path, query: Path, every: int) -> dict:
     """Peak RSS of a fresh `vprdb query` process (ru_maxrss of a wrapper's only child)."""
-    code = ("import resource, subprocess, sys; "
-            "p = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL); "
-            "print(p.returncode, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
-    cmd = [sys.executable, "-c", code, sys.executable, "-m", "vprdb", "query", str(map_path), str(query),
-           "--every", str(every)]
+    code = (
+        "import resource, subprocess, sys; "
+        "p = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL); "
+        "print(p.returncode, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)"
+    )
+    cmd = [
+        sys.executable,
+        "-c",
+        code,
+        sys.executable,
+        "-m",
+        "vprdb",
+        "query",
+        str(map_path),
+        str(query),
+        "--every",
+        str(every),
+    ]
     start = time.perf_counter()
     out = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, check=True).stdout.split()
     seconds = time.perf_counter() - start
@@ -220,7 +294,7 @@ def main(quick: bool, frames: int, sizes: list[int]) -> dict:
     result["matching_usac"] = mu = matching(map_path, data, 20 if quick else None, "usac_accurate")
     with MapStore.open(map_path, readonly=True) as store:
         vocabulary = store.vocabulary()
-    probe = list(open_source(str(data["map"])))[:8 if quick else 24]
+    probe = list(open_source(str(data["map"])))[: 8 if quick else 24]
     with tempfile.TemporaryDirectory(dir=CACHE) as tmp:
         result["ingest"], scaling_map = ingest_scaling(sizes, probe, vocabulary, Path(tmp))
         result["rss"] = r = query_rss(scaling_map, data["query"], 20)
@@ -235,12 +309,26 @@ def main(quick: bool, frames: int, sizes: list[int]) -> dict:
         target("query, usac: sustained frames/s", su["fps"], 4.0, "fps", higher_is_better=True),
         target("matching time ES+PS / vanilla", m["time_ratio"], 0.8, "x"),
         target("matching time ES+PS / vanilla, usac", mu["time_ratio"], 0.8, "x"),
-        target(f"ingest: slowest rate up to {sizes[-1]} places", min(r["rate"] for r in ingest), 4.0,
-               "img/s", higher_is_better=True),
-        target(f"ingest: slowest steady rate up to {sizes[-1]} places",
-               min(r["steady_rate"] for r in ingest), 4.0, "img/s", higher_is_better=True),
-        target("ingest: growth exponent of the per-place time in N", growth_exponent(ingest), 1.0,
-               "(t(N) - t(0) ~ N^b)"),
+        target(
+            f"ingest: slowest rate up to {sizes[-1]} places",
+            min(r["rate"] for r in ingest),
+            4.0,
+            "img/s",
+            higher_is_better=True,
+        ),
+        target(
+            f"ingest: slowest steady rate up to {sizes[-1]} places",
+            min(r["steady_rate"] for r in ingest),
+            4.0,
+            "img/s",
+            higher_is_better=True,
+        ),
+        target(
+            "ingest: growth exponent of the per-place time in N",
+            growth_exponent(ingest),
+            1.0,
+            "(t(N) - t(0) ~ N^b)",
+        ),
         target(f"query process peak RSS, {r['places']} places", r["peak_rss_mb"], 2048.0, "MB"),
     ]
     n_ins = u["insert"][-1]
@@ -267,26 +355,38 @@ def print_table(result: dict) -> None:
     b = result["reference_build"]
     print(f"reference map build: {b['ingested']} places at {b['rate']:.2f} img/s")
     for s in (result["streaming"], result["streaming_usac"]):
-        print(f"(a) streaming, {s['frames']} frames, ES+PS, C=20, {s['estimator']}: {s['fps']:.2f} frames/s "
-              f"sustained; median ms per stage:")
+        print(
+            f"(a) streaming, {s['frames']} frames, ES+PS, C=20, {s['estimator']}: {s['fps']:.2f} frames/s "
+            f"sustained; median ms per stage:"
+        )
         print("    " + " ".join(f"{k:>9s}" for k in STAGES) + f" {'networks':>9s}")
         print("    " + " ".join(f"{s['median_ms'][k]:9.1f}" for k in STAGES) + f" {s['networks_ms']:9.1f}")
     for mm in (result["matching"], result["matching_usac"]):
         print(f"(b) matching, {mm['queries']} queries, {mm['estimator']}:")
         for r in mm["rows"]:
-            print(f"    {r['mode']:8s} R@1 {r['recall@1']:.3f}  storage {r['storage']:.3f}  "
-                  f"time {r['time']:.3f}  match {r['match_ms']:.0f} ms/query")
-    print(f"(c) ingest of real frames into pre-filled maps ({result['ingest']['filler_keypoints']} keypoints "
-          f"per filler place):")
-    print(f"    {'N':>7} {'frames':>6} {'startup s':>9} {'run s':>7} {'img/s':>6} {'ms/place':>9} "
-          f"{'load s':>7} {'steady img/s':>12} {'fill s':>7}")
+            print(
+                f"    {r['mode']:8s} R@1 {r['recall@1']:.3f}  storage {r['storage']:.3f}  "
+                f"time {r['time']:.3f}  match {r['match_ms']:.0f} ms/query"
+            )
+    print(
+        f"(c) ingest of real frames into pre-filled maps ({result['ingest']['filler_keypoints']} keypoints "
+        f"per filler place):"
+    )
+    print(
+        f"    {'N':>7} {'frames':>6} {'startup s':>9} {'run s':>7} {'img/s':>6} {'ms/place':>9} "
+        f"{'load s':>7} {'steady img/s':>12} {'fill s':>7}"
+    )
     for r in result["ingest"]["rows"]:
-        print(f"    {r['places_before']:>7} {r['frames']:>6} {r['startup_s']:9.2f} {r['run_s']:7.2f} "
-              f"{r['rate']:6.2f} {r['ms_per_place']:9.1f} {r['load_s']:7.2f} {r['steady_rate']:12.2f} "
-              f"{r['fill_s']:7.1f}")
+        print(
+            f"    {r['places_before']:>7} {r['frames']:>6} {r['startup_s']:9.2f} {r['run_s']:7.2f} "
+            f"{r['rate']:6.2f} {r['ms_per_place']:9.1f} {r['load_s']:7.2f} {r['steady_rate']:12.2f} "
+            f"{r['fill_s']:7.1f}"
+        )
     r = result["rss"]
-    print(f"(d) `vprdb query` on {r['places']} places: peak RSS {r['peak_rss_mb']:.0f} MB "
-          f"(exit {r['returncode']}, {r['seconds']:.1f} s)")
+    print(
+        f"(d) `vprdb query` on {r['places']} places: peak RSS {r['peak_rss_mb']:.0f} MB "
+        f"(exit {r['returncode']}, {r['seconds']:.1f} s)"
+    )
     print("(e) utility (benchmarks.bench_utility):")
     bench_utility.print_table(result["utility"])
     print_targets(result["targets"])

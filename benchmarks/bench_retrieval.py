@@ -7,9 +7,10 @@ chunks so that a 1M map never sits in memory whole. Per size: one query at a tim
 median wall and CPU ms over the queries; index memory as the arrays a search reads; agreement of the
 first candidate with the exact nearest neighbour, and Recall@1 of the revisited place (same route,
 +-2 places). The exact scan is timed where its matrix fits (<= 100k); at 1M the exact answers come
-from a streamed scan. With ../shared/data: Recall@1/5/20 on GardensPoint day_right -> night_right
-(EfficientNet-Lite0 VLAD-16, vocabulary fitted on day_right) of the exact and the compressed index.
-Target (issue 8): <= 50 ms per query with <= 1 GB at 1M, GardensPoint Recall@1 within 1 point of exact.
+from a streamed scan. With the real data (tests/datapaths.py): Recall@1/5/20 on GardensPoint
+day_right -> night_right (EfficientNet-Lite0 VLAD-16, vocabulary fitted on day_right) of the exact and
+the compressed index.
+Target: <= 50 ms per query with <= 1 GB at 1M, GardensPoint Recall@1 within 1 point of exact.
 """
 
 from __future__ import annotations
@@ -88,17 +89,40 @@ def run_size(n: int, num_queries: int, gen: SyntheticVlad, seed: int = 1) -> dic
         exact = GlobalIndex(np.arange(n), np.concatenate(full))
         del full
         found, ms, cpu_ms = timed_queries(exact, queries)
-        rows.append({"index": "exact-f32", "ms": ms, "cpu_ms": cpu_ms, "mb": exact.vectors.nbytes / 1e6,
-                     "agree@1": float(np.mean(found[:, 0] == exact_top1)), "recall@1": recall(found[:, 0])})
+        rows.append(
+            {
+                "index": "exact-f32",
+                "ms": ms,
+                "cpu_ms": cpu_ms,
+                "mb": exact.vectors.nbytes / 1e6,
+                "agree@1": float(np.mean(found[:, 0] == exact_top1)),
+                "recall@1": recall(found[:, 0]),
+            }
+        )
         del exact
     for name, index in indexes.items():
         found, ms, cpu_ms = timed_queries(index, queries)
         sizes = index.list_sizes
-        rows.append({"index": name, "ms": ms, "cpu_ms": cpu_ms, "mb": index.nbytes / 1e6,
-                     "agree@1": float(np.mean(found[:, 0] == exact_top1)), "recall@1": recall(found[:, 0]),
-                     "lists": len(sizes), "largest_list_over_mean": float(sizes.max() / sizes.mean())})
-    return {"n": n, "queries": num_queries, "fit_s": fit_s, "build_s": build_s,
-            "exact_recall@1": recall(exact_top1), "rows": rows}
+        rows.append(
+            {
+                "index": name,
+                "ms": ms,
+                "cpu_ms": cpu_ms,
+                "mb": index.nbytes / 1e6,
+                "agree@1": float(np.mean(found[:, 0] == exact_top1)),
+                "recall@1": recall(found[:, 0]),
+                "lists": len(sizes),
+                "largest_list_over_mean": float(sizes.max() / sizes.mean()),
+            }
+        )
+    return {
+        "n": n,
+        "queries": num_queries,
+        "fit_s": fit_s,
+        "build_s": build_s,
+        "exact_recall@1": recall(exact_top1),
+        "rows": rows,
+    }
 
 
 # ------------------------------------------------------------------------------------------ GardensPoint
@@ -155,8 +179,13 @@ def gardens_recall() -> dict:
 
 def main(sizes: list[int], num_queries: int, gardens: bool = True) -> dict:
     gen = SyntheticVlad()
-    result = {"benchmark": "retrieval", "machine": machine(), "candidates": CANDIDATES,
-              "default_conf": compressed_conf, "sizes": [run_size(n, num_queries, gen) for n in sizes]}
+    result = {
+        "benchmark": "retrieval",
+        "machine": machine(),
+        "candidates": CANDIDATES,
+        "default_conf": compressed_conf,
+        "sizes": [run_size(n, num_queries, gen) for n in sizes],
+    }
     targets = []
     largest = result["sizes"][-1]
     default = next(r for r in largest["rows"] if r["index"].endswith("(default)"))
@@ -166,31 +195,40 @@ def main(sizes: list[int], num_queries: int, gardens: bool = True) -> dict:
     if gardens and gardens_available():
         result["gardens"] = g = gardens_recall()
         exact, comp = g["rows"][0]["recall@1"], g["rows"][1]["recall@1"]
-        targets.append(target("GardensPoint R@1 drop, exact - compressed (points)", 100 * (exact - comp),
-                              1.0, "points"))
+        targets.append(
+            target("GardensPoint R@1 drop, exact - compressed (points)", 100 * (exact - comp), 1.0, "points")
+        )
     result["targets"] = targets
     return result
 
 
 def print_table(result: dict) -> None:
     m = result["machine"]
-    print(f"global retrieval, 1792-d synthetic VLAD, C=20, one query at a time; {m['cpu']}, {m['cores']} "
-          f"cores, load {m['load_avg']}")
+    print(
+        f"global retrieval, 1792-d synthetic VLAD, C=20, one query at a time; {m['cpu']}, {m['cores']} "
+        f"cores, load {m['load_avg']}"
+    )
     print(f"{'N':>8} {'index':24s} {'ms':>8s} {'cpu ms':>8s} {'MB':>9s} {'agree@1':>8s} {'R@1':>6s}")
     for size in result["sizes"]:
         for r in size["rows"]:
-            print(f"{size['n']:>8} {r['index']:24s} {r['ms']:8.2f} {r['cpu_ms']:8.2f} {r['mb']:9.1f} "
-                  f"{r['agree@1']:8.3f} {r['recall@1']:6.3f}")
+            print(
+                f"{size['n']:>8} {r['index']:24s} {r['ms']:8.2f} {r['cpu_ms']:8.2f} {r['mb']:9.1f} "
+                f"{r['agree@1']:8.3f} {r['recall@1']:6.3f}"
+            )
         lop = ", ".join(f"{r['largest_list_over_mean']:.1f}" for r in size["rows"] if "lists" in r)
         print(f"{'':>8} (largest coarse list / mean: {lop})")
-        print(f"{'':>8} (exact R@1 {size['exact_recall@1']:.3f}; fit {size['fit_s']:.1f} s, "
-              f"build {size['build_s']:.1f} s incl. generation)")
+        print(
+            f"{'':>8} (exact R@1 {size['exact_recall@1']:.3f}; fit {size['fit_s']:.1f} s, "
+            f"build {size['build_s']:.1f} s incl. generation)"
+        )
     if "gardens" in result:
         g = result["gardens"]
         print(f"GardensPoint {g['map']} -> {g['queries']} ({g['places']} places), +-2 frames:")
         for r in g["rows"]:
-            print(f"  {r['index']:44s} R@1 {r['recall@1']:.3f}  R@5 {r['recall@5']:.3f}  "
-                  f"R@20 {r['recall@20']:.3f}")
+            print(
+                f"  {r['index']:44s} R@1 {r['recall@1']:.3f}  R@5 {r['recall@5']:.3f}  "
+                f"R@20 {r['recall@20']:.3f}"
+            )
     print_targets(result["targets"])
 
 

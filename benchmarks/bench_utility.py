@@ -5,7 +5,7 @@
 Wall and process CPU time are both given: on a shared machine the CPU time is the steadier figure.
 Per-insert time is the median of several insertions into a map that already holds N places (the sums of a
 resumed map are given, so building a 100k map needs no O(N^2) recompute); the batch time is one
-`batch_utility` call over N places. Targets (issue 8): <= 100 ms per insert at 100k, >= 1000x faster than
+`batch_utility` call over N places. Targets: <= 100 ms per insert at 100k, >= 1000x faster than
 the batch at 10k.
 """
 
@@ -41,8 +41,14 @@ def time_inserts(n: int, repeats: int, conf: dict) -> dict:
     k = conf["num_clusters"]
     slices, presence, positions = synthetic_map(n + repeats, conf, rng)
     inc = IncrementalUtility(
-        k, conf["radius"], slices[:n], presence[:n], positions[:n],
-        ps_sum=np.zeros((n, k)), neg_count=np.zeros(n, np.int64), es_sum=np.zeros(k),
+        k,
+        conf["radius"],
+        slices[:n],
+        presence[:n],
+        positions[:n],
+        ps_sum=np.zeros((n, k)),
+        neg_count=np.zeros(n, np.int64),
+        es_sum=np.zeros(k),
     )
     wall, cpu = [], []
     for i in range(n, n + repeats):
@@ -50,8 +56,13 @@ def time_inserts(n: int, repeats: int, conf: dict) -> dict:
         inc.add(slices[i], presence[i], positions[i])
         wall.append(time.perf_counter() - start)
         cpu.append(time.process_time() - start_cpu)
-    return {"n": n, "median_ms": 1e3 * float(np.median(wall)), "max_ms": 1e3 * float(np.max(wall)),
-            "median_cpu_ms": 1e3 * float(np.median(cpu)), "repeats": repeats}
+    return {
+        "n": n,
+        "median_ms": 1e3 * float(np.median(wall)),
+        "max_ms": 1e3 * float(np.max(wall)),
+        "median_cpu_ms": 1e3 * float(np.median(cpu)),
+        "repeats": repeats,
+    }
 
 
 def time_batch(n: int, conf: dict) -> dict:
@@ -80,8 +91,10 @@ def main(sizes: list[int], batch_sizes: list[int], conf: dict | None = None) -> 
 def print_table(result: dict) -> None:
     conf = result["conf"]
     print(f"utility update, K={conf['num_clusters']} D={conf['dim']}, {result['machine']}")
-    print(f"{'N':>8} {'insert median ms':>17} {'(cpu ms)':>9} {'insert max ms':>14} {'batch s':>9} "
-          f"{'batch/insert':>13}")
+    print(
+        f"{'N':>8} {'insert median ms':>17} {'(cpu ms)':>9} {'insert max ms':>14} {'batch s':>9} "
+        f"{'batch/insert':>13}"
+    )
     batch = {b["n"]: b["seconds"] for b in result["batch"]}
     for r in result["insert"]:
         n = r["n"]

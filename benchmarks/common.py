@@ -8,31 +8,42 @@ import os
 import platform
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-GARDENS = REPO.parent / "shared" / "data" / "gardens_point_walking"
+from tests.datapaths import GARDENS, REPO
+
 CACHE = REPO / "artifacts" / "bench_cache"
 
 
 def machine() -> dict:
     load = os.getloadavg()
-    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-            "load_avg": [round(v, 2) for v in load]}
+    return {
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "load_avg": [round(v, 2) for v in load],
+    }
 
 
 def target(name: str, value: float, limit: float, unit: str, higher_is_better: bool = False) -> dict:
     """One judged figure: its value, the limit, value / limit and whether it meets it."""
     ratio = value / limit if limit else float("nan")
     met = value >= limit if higher_is_better else value <= limit
-    return {"name": name, "value": round(float(value), 4), "target": limit, "unit": unit,
-            "ratio": round(float(ratio), 4), "met": bool(met),
-            "rule": ">=" if higher_is_better else "<="}
+    return {
+        "name": name,
+        "value": round(float(value), 4),
+        "target": limit,
+        "unit": unit,
+        "ratio": round(float(ratio), 4),
+        "met": bool(met),
+        "rule": ">=" if higher_is_better else "<=",
+    }
 
 
 def print_targets(targets: list[dict]) -> None:
     print(f"{'figure':52s} {'value':>11s} {'target':>12s} {'ratio':>7s}  met")
     for t in targets:
-        print(f"{t['name']:52s} {t['value']:11.3f} {t['rule']}{t['target']:>10} {t['ratio']:7.3f}  "
-              f"{'yes' if t['met'] else 'NO'}  {t['unit']}")
+        print(
+            f"{t['name']:52s} {t['value']:11.3f} {t['rule']}{t['target']:>10} {t['ratio']:7.3f}  "
+            f"{'yes' if t['met'] else 'NO'}  {t['unit']}"
+        )
 
 
 def parser(doc: str) -> argparse.ArgumentParser:

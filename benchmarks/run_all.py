@@ -65,8 +65,13 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args()
     only = [m.strip() for m in args.only.split(",")] if args.only else None
-    report = {"machine": machine(), "quick": args.quick, "started": time.strftime("%Y-%m-%d %H:%M:%S"),
-              "benchmarks": {}, "targets": []}
+    report = {
+        "machine": machine(),
+        "quick": args.quick,
+        "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "benchmarks": {},
+        "targets": [],
+    }
     with tempfile.TemporaryDirectory() as tmp:
         for name in modules(only):
             out = Path(tmp) / f"{name}.json"

@@ -9,8 +9,16 @@ from __future__ import annotations
 
 import numpy as np
 
-default_conf = {"clusters": 16, "dim": 112, "latent": 48, "route": 500, "step": 0.25, "noise": 0.6,
-                "query_jitter": 0.1, "seed": 0}
+default_conf = {
+    "clusters": 16,
+    "dim": 112,
+    "latent": 48,
+    "route": 500,
+    "step": 0.25,
+    "noise": 0.6,
+    "query_jitter": 0.1,
+    "seed": 0,
+}
 
 
 class SyntheticVlad:
@@ -32,7 +40,8 @@ class SyntheticVlad:
         for r in range(start // c["route"], (stop - 1) // c["route"] + 1):
             rng = np.random.default_rng((c["seed"], 1, r))
             walk = rng.standard_normal(c["latent"]) + np.cumsum(
-                c["step"] * rng.standard_normal((c["route"], c["latent"])), 0)
+                c["step"] * rng.standard_normal((c["route"], c["latent"])), 0
+            )
             lo, hi = max(start - r * c["route"], 0), min(stop - r * c["route"], c["route"])
             out.append(walk[lo:hi])
         return np.concatenate(out).astype(np.float32)
