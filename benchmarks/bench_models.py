@@ -25,12 +25,12 @@ import cv2
 import numpy as np
 import torch
 
+from vprdb.config import WORK_SIZE
 from vprdb.models import REGISTRY, get_encoder, get_extractor, get_matcher
 from vprdb.models.check import CHECK_HOMOGRAPHY, synthetic_image
 
 from .common import GARDENS
 
-WORK_SIZE = (640, 480)
 REFERENCE = GARDENS / "reference"
 
 

@@ -19,7 +19,15 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from .config import SELECTION_MODES, QuerySettings, SequenceSettings, map_settings
+from .config import (
+    SELECTION_MODES,
+    TABLE_MODES,
+    UTILITY_MODES,
+    QuerySettings,
+    SequenceSettings,
+    map_settings,
+    parse_clusters,
+)
 from .errors import VprdbError
 
 app = typer.Typer(
@@ -55,6 +63,7 @@ SourceArg = Annotated[
 ]
 
 _SEQ = SequenceSettings()
+_QUERY = QuerySettings()
 MaxSpeedOpt = Annotated[
     int, typer.Option(help="Sequence filter: places per frame the stream may move, either way.")
 ]
@@ -315,10 +324,12 @@ def utility_cmd(
 def query(
     map: MapArg,
     source: SourceArg,
-    mode: Annotated[str, typer.Option(help=f"Keypoint selection: {', '.join(SELECTION_MODES)}.")] = "es+ps",
+    mode: Annotated[
+        str, typer.Option(help=f"Keypoint selection: {', '.join(SELECTION_MODES)}.")
+    ] = _QUERY.mode,
     matcher: Annotated[str | None, typer.Option(help="Matcher (default: the map's).")] = None,
     estimator: EstimatorOpt = None,
-    top_c: Annotated[int, typer.Option(help="Candidates retrieved by the global descriptor.")] = 20,
+    top_c: Annotated[int, typer.Option(help="Candidates retrieved by the global descriptor.")] = _QUERY.top_c,
     top_x: Annotated[
         int | None, typer.Option(help="Clusters kept by ps / es+ps (default 10 / X'-1).")
     ] = None,
@@ -328,7 +339,7 @@ def query(
     ] = False,
     top: Annotated[bool, typer.Option("--top", help="Include the top-C list with scores.")] = False,
     every: Annotated[int, typer.Option(help="Keep every N-th frame.")] = 1,
-    threads: Annotated[int, typer.Option(help="Candidates verified in parallel.")] = 2,
+    threads: Annotated[int, typer.Option(help="Candidates verified in parallel.")] = _QUERY.threads,
     view: Annotated[
         bool, typer.Option(help="Push each result to a live web view (see `vprdb serve`).")
     ] = False,
@@ -346,8 +357,7 @@ def query(
     With --sequence each line gains "sequence": the filtered place, its belief mass, and whether the
     filter trusts the sequence or the single-frame answer ("answer" is the one to use).
     """
-    from .pipeline import Localizer, TrajectoryTracker, localize_frames
-    from .reports import result_json
+    from .pipeline import Localizer, TrajectoryTracker, answer_stream
     from .sources import open_source
     from .store import MapStore
 
@@ -359,7 +369,7 @@ def query(
             estimator=estimator,
             top_c=top_c,
             top_x=top_x,
-            clusters=_parse_clusters(clusters),
+            clusters=parse_clusters(clusters),
             threads=threads,
         )
         store = MapStore.open(map, readonly=True)
@@ -379,18 +389,14 @@ def query(
             signal.signal(signal.SIGINT, lambda *_: stop.set())
         done = 0
         try:
-            for frame, result, error in localize_frames(localizer, frames, keep_matches=view):
-                if error:
-                    _emit({"frame": frame.name, "error": error})
+            for answer in answer_stream(localizer, frames, tracker=tracker, with_top=top, keep_matches=view):
+                _emit(answer.line)
+                if answer.result is None:
                     continue
-                line = result_json(localizer, frame, result, top)
-                if tracker is not None:
-                    line["sequence"] = tracker.step(result)
-                _emit(line)
                 if live is not None:
-                    live.show_query(frame, result, localizer)
+                    live.show_query(answer.frame, answer.result, localizer)
                 done += 1
-                total = result.timings_ms["total"]
+                total = answer.result.timings_ms["total"]
                 err.print(f"\r{done} frames, last {total:.0f} ms ({1e3 / max(total, 1e-9):.1f} fps)", end="")
         finally:
             signal.signal(signal.SIGINT, previous)
@@ -405,29 +411,6 @@ def _live_view(store, port: int):
     from .viewer import LiveView
 
     return LiveView(store, port=port)
-
-
-def _parse_clusters(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(c) for c in text.split(",") if c.strip())
-    except ValueError:
-        raise VprdbError(f"--clusters must be integers separated by commas (got {text!r})") from None
-
-
-def _parse_sweep(text: str, num_clusters: int, default_all: bool) -> tuple[int, ...]:
-    """`--sweep-x`: '5,6,7' or '4-8'; empty means 1..K when a sweep output is asked for, else none."""
-    if not text.strip():
-        return tuple(range(1, num_clusters + 1)) if default_all else ()
-    values: list[int] = []
-    try:
-        for part in (p.strip() for p in text.split(",") if p.strip()):
-            lo, _, hi = part.partition("-")
-            values += range(int(lo), int(hi or lo) + 1)
-    except ValueError:
-        raise VprdbError(
-            f"--sweep-x must be integers or ranges like 4-8, separated by commas (got {text!r})"
-        ) from None
-    return tuple(dict.fromkeys(values))
 
 
 # ------------------------------------------------------------------------------------------------ eval
@@ -448,16 +431,14 @@ def eval_cmd(
     ] = None,
     matchers: Annotated[str, typer.Option(help="Comma-separated matchers, or 'all' compatible ones.")] = "",
     estimator: EstimatorOpt = None,
-    modes: Annotated[
-        str, typer.Option(help="Comma-separated selection modes.")
-    ] = "vanilla,clusters,es,ps,es+ps",
+    modes: Annotated[str, typer.Option(help="Comma-separated selection modes.")] = ",".join(TABLE_MODES),
     clusters: Annotated[
         str,
         typer.Option(
             help="Cluster set for the Cluster Consistency row (default: top 10 by map-mean PS utility)."
         ),
     ] = "",
-    top_c: Annotated[int, typer.Option(help="Candidates per query.")] = 20,
+    top_c: Annotated[int, typer.Option(help="Candidates per query.")] = _QUERY.top_c,
     traverse: Annotated[
         str | None, typer.Option(help="Reference traverse for reference_index GT (default: the first).")
     ] = None,
@@ -482,53 +463,33 @@ def eval_cmd(
     trust_mass: TrustOpt = _SEQ.trust_mass,
 ) -> None:
     """The paper's Table I on your data: Recall@1/5/10/20, storage and time per mode and matcher."""
-    from .evaluate import evaluate, load_ground_truth, plot_sweep, write_csv
-    from .models import REGISTRY
-    from .sources import open_source
-    from .store import MapStore
+    from .evaluate import evaluate_source, plot_sweep, write_csv
 
     with _user_errors():
-        store = MapStore.open(map, readonly=True)
-        truth = load_ground_truth(gt)
-        tol = (
-            tolerance
-            if tolerance is not None
-            else (2.0 if truth.kind == "index" else store.settings.positive_radius)
-        )
-        names = [m for m in matchers.split(",") if m]
-        if names == ["all"]:
-            names = [
-                n
-                for n, s in REGISTRY.items()
-                if s.kind == "matcher"
-                and s.shipped
-                and (not s.extractors or store.settings.extractor in s.extractors)
-            ]
-        frames = list(open_source(query_source, every=every))
-        if reverse:
-            frames.reverse()
         with _progress() as bar:
-            task = bar.add_task("eval", total=len(frames), rate="")
-            report = evaluate(
-                store,
-                frames,
-                truth,
-                tolerance=tol,
-                matchers=names or None,
+            task = bar.add_task("eval", total=None, rate="")
+            report, tol = evaluate_source(
+                map,
+                query_source,
+                gt,
+                tolerance=tolerance,
+                matchers=[m for m in matchers.split(",") if m],
+                every=every,
+                reverse=reverse,
+                sweep=sweep_x,
+                sweep_all=bool(sweep_csv or sweep_png),
                 modes=[m for m in modes.split(",") if m],
                 top_c=top_c,
-                clusters=_parse_clusters(clusters),
+                clusters=parse_clusters(clusters),
                 reference_traverse=traverse,
-                sweep=_parse_sweep(sweep_x, store.settings.num_clusters, bool(sweep_csv or sweep_png)),
                 estimator=estimator,
                 sequence=SequenceSettings(
                     max_speed=max_speed, jump_probability=jump_probability, trust_mass=trust_mass
                 )
                 if sequence
                 else None,
-                progress=lambda n: bar.update(task, completed=n, rate=""),
+                progress=lambda n, total: bar.update(task, completed=n, total=total, rate=""),
             )
-        store.close()
         for line in report.skipped:
             err.print(f"[yellow]skipped[/] {line}", highlight=False)
         if csv_out:
@@ -577,7 +538,9 @@ def serve(
         str, typer.Option(help="Address to bind; the default keeps the view on this machine.")
     ] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port of the web view.")] = 8080,
-    mode: Annotated[str, typer.Option(help="Selection mode used to answer uploaded query images.")] = "es+ps",
+    mode: Annotated[
+        str, typer.Option(help="Selection mode used to answer uploaded query images.")
+    ] = _QUERY.mode,
 ) -> None:
     """Browse a map in the web browser: utility masks, kept keypoints, and matches of queries.
 
@@ -596,11 +559,11 @@ def render(
     place: Annotated[int, typer.Option(help="Place id (see `vprdb utility` or the web view).")],
     overlay: Annotated[str, typer.Option(help="es, ps, keypoints, clusters or image.")] = "es",
     out: Annotated[Path, typer.Option(help="PNG file to write.")] = Path("place.png"),
-    mode: Annotated[str, typer.Option(help="Selection mode for the keypoints overlay.")] = "es+ps",
+    mode: Annotated[str, typer.Option(help="Selection mode for the keypoints overlay.")] = _QUERY.mode,
 ) -> None:
     """Write a place's overlay (the same as the web view's) to a PNG, for reports."""
+    from .render import render_place, write_png
     from .store import MapStore
-    from .viewer import render_place, write_png
 
     with _user_errors(), MapStore.open(map, readonly=True) as store:
         written = write_png(out, render_place(store, place, overlay, mode))
@@ -673,7 +636,9 @@ def copy(
 @app.command()
 def compact(
     map: MapArg,
-    mode: Annotated[str, typer.Option(help="Selection whose kept clusters stay: es, ps or es+ps.")] = "es+ps",
+    mode: Annotated[
+        str, typer.Option(help=f"Selection whose kept clusters stay: {', '.join(UTILITY_MODES)}.")
+    ] = _QUERY.mode,
     top_x: Annotated[
         int | None, typer.Option(help="Clusters kept by ps / es+ps (default 10 / X'-1), as in query.")
     ] = None,
@@ -686,8 +651,7 @@ def compact(
     The selection is the one `query --mode MODE` makes now; afterwards a vanilla query reads what an
     ES+PS query read before. A killed run leaves each place whole or compacted; re-running it changes
     nothing. DuckDB does not shrink a file on delete (later ingests reuse the space): `vprdb copy MAP
-    NEW.vprdb` writes a compact file. GardensPoint day_right (200 places, es+ps): keypoints 0.80x, the
-    file 115.6 -> 115.1 MB, its copy 65.5 MB (a copy of the uncompacted map: 78.7 MB).
+    NEW.vprdb` writes a compact file.
     """
     from .compaction import compact as compact_store
     from .store import MapStore

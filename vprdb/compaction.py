@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import UTILITY_MODES
 from .errors import VprdbError
 from .store import MapStore
 
-COMPACT_MODES = ("es", "ps", "es+ps")
 Progress = Callable[[int, int], None]  # (places compacted so far, places to compact)
 
 
@@ -75,9 +75,9 @@ def compact(
     progress: Progress | None = None,
 ) -> CompactionReport:
     """Drop every place's keypoints outside the clusters `mode` keeps; a dry run only counts them."""
-    if mode not in COMPACT_MODES:
+    if mode not in UTILITY_MODES:
         raise VprdbError(
-            f"compaction mode must be one of {', '.join(COMPACT_MODES)} (got {mode!r}); "
+            f"compaction mode must be one of {', '.join(UTILITY_MODES)} (got {mode!r}); "
             "vanilla keeps every keypoint"
         )
     if top_x is not None and top_x < 1:

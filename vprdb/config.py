@@ -17,9 +17,13 @@ PositionKind = Literal["frames", "metres"]
 UtilityDistance = Literal["official", "raw"]
 SelectionMode = Literal["vanilla", "es", "ps", "es+ps", "clusters"]
 SELECTION_MODES: tuple[str, ...] = ("vanilla", "es", "ps", "es+ps", "clusters")
+PER_PLACE_MODES: tuple[str, ...] = SELECTION_MODES[:4]  # each place keeps its own clusters
+UTILITY_MODES: tuple[str, ...] = PER_PLACE_MODES[1:]  # decided by ES/PS utility (what compaction drops)
+TABLE_MODES: tuple[str, ...] = ("vanilla", "clusters", "es", "ps", "es+ps")  # the paper's Table I order
 
 WORK_WIDTH = 640
 WORK_HEIGHT = 480
+WORK_SIZE = (WORK_WIDTH, WORK_HEIGHT)  # (width, height) the paper works at
 
 
 @dataclass(frozen=True)
@@ -120,3 +124,27 @@ def map_settings(preset: str = "default", **overrides: Any) -> MapSettings:
     values = dict(PRESETS[preset])
     values.update({k: v for k, v in overrides.items() if v is not None})
     return from_dict(MapSettings, values)
+
+
+def parse_clusters(text: str) -> tuple[int, ...]:
+    """A cluster list as typed on the command line, '0,3,5'."""
+    try:
+        return tuple(int(c) for c in text.split(",") if c.strip())
+    except ValueError:
+        raise VprdbError(f"--clusters must be integers separated by commas (got {text!r})") from None
+
+
+def parse_top_x_values(text: str, num_clusters: int, default_all: bool) -> tuple[int, ...]:
+    """Top-X values of a sweep, '5,6,7' or '4-8'; empty means 1..K when `default_all`, else none."""
+    if not text.strip():
+        return tuple(range(1, num_clusters + 1)) if default_all else ()
+    values: list[int] = []
+    try:
+        for part in (p.strip() for p in text.split(",") if p.strip()):
+            lo, _, hi = part.partition("-")
+            values += range(int(lo), int(hi or lo) + 1)
+    except ValueError:
+        raise VprdbError(
+            f"--sweep-x must be integers or ranges like 4-8, separated by commas (got {text!r})"
+        ) from None
+    return tuple(dict.fromkeys(values))

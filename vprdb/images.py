@@ -15,9 +15,8 @@ import struct
 import cv2
 import numpy as np
 
+from .config import WORK_SIZE
 from .errors import BadFrameError, VprdbError
-
-WORK_SIZE = (640, 480)  # (width, height) the paper works at
 
 _SIGNATURES = (
     (b"\xff\xd8\xff", "JPEG"),

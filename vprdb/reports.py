@@ -1,4 +1,4 @@
-"""What `info`, `utility` and `query` report, as plain dicts (the CLI only prints them)."""
+"""What `info` and `utility` report, as plain dicts (the CLI only prints them)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,6 @@ import dataclasses
 import numpy as np
 
 from . import utility
-from .pipeline import Localizer, QueryResult
-from .sources import Frame
 from .store import MapStore
 
 
@@ -86,29 +84,3 @@ def _relative_difference(a: np.ndarray, b: np.ndarray) -> float:
         return 0.0
     scale = max(float(np.abs(a).max()), 1e-12)
     return float(np.abs(a - b).max() / scale)
-
-
-def result_json(localizer: Localizer, frame: Frame, result: QueryResult, with_top: bool) -> dict:
-    """One query's JSON line: the frame, the best place, its score, and per-stage timings."""
-    meta = localizer.place_meta
-    best = result.best
-    out = {
-        "frame": frame.name,
-        "place": meta(best.place_id),
-        "score": round(best.score, 5),
-        "inliers": best.inliers,
-        "query_keypoints": result.query_keypoints,
-        "timings_ms": {k: round(v, 2) for k, v in result.timings_ms.items()},
-    }
-    if with_top:
-        out["top"] = [
-            {
-                "place_id": c.place_id,
-                "score": round(c.score, 5),
-                "inliers": c.inliers,
-                "kept_keypoints": c.kept_keypoints,
-                "global_distance": round(c.global_distance, 5),
-            }
-            for c in result.candidates
-        ]
-    return out

@@ -145,8 +145,18 @@ def list_models() -> list[ModelSpec]:
     return list(REGISTRY.values())
 
 
+def compatible_matchers(extractor: str) -> list[str]:
+    """The shipped matchers that accept an extractor's descriptors (`vprdb eval --matchers all`)."""
+    return [
+        n
+        for n, s in REGISTRY.items()
+        if s.kind == "matcher" and s.shipped and (not s.extractors or extractor in s.extractors)
+    ]
+
+
 __all__ = [
     "REGISTRY",
+    "compatible_matchers",
     "GlobalDescription",
     "LocalFeatures",
     "MatchResult",

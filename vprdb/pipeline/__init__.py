@@ -4,12 +4,14 @@ ingest (`ingest.py`):   frame -> decode -> encode_global -> extract_local -> uti
 query (`query.py`):     frame -> decode -> encode_global -> retrieve top C -> load kept keypoints -> match
                         -> score -> rerank
 tracking (`tracking.py`): the causal place filter over a query stream's shortlists (`query --sequence`)
+stream (`stream.py`): a query stream's answers as JSON-ready lines (`vprdb query`)
 """
 
 from .components import build_encoder, build_extractor, build_matcher
 from .frames import prepare_frame
 from .ingest import Ingestor, IngestReport, MapUtilityState, PreparedFrame
 from .query import Candidate, KeptKeypointCache, Localizer, QueryResult, localize_frames, rerank
+from .stream import StreamAnswer, answer_stream, result_json
 from .tracking import TrajectoryTracker
 
 __all__ = [
@@ -21,11 +23,14 @@ __all__ = [
     "MapUtilityState",
     "PreparedFrame",
     "QueryResult",
+    "StreamAnswer",
     "TrajectoryTracker",
+    "answer_stream",
     "build_encoder",
     "build_extractor",
     "build_matcher",
     "localize_frames",
     "prepare_frame",
     "rerank",
+    "result_json",
 ]

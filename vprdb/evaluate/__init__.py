@@ -1,0 +1,149 @@
+"""The paper's evaluation: Recall@N, storage and matching time per selection mode and matcher (Table I).
+
+Every query is encoded once and retrieved once; each (matcher, mode) then matches the query against the
+same candidates' kept keypoints, so rows differ only in what the utility keeps. `collect` gathers the
+traces, `table` scores them, `outputs` writes them.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..config import TABLE_MODES, QuerySettings, SequenceSettings, parse_top_x_values
+from ..errors import VprdbError
+from ..models import compatible_matchers
+from ..pipeline import Localizer, build_matcher
+from ..sources import Frame, open_source
+from ..store import MapStore
+from .collect import QueryTrace, collect, plan_configs, sweep_modes
+from .ground_truth import Correctness, GroundTruth, default_tolerance, load_ground_truth
+from .outputs import plot_sweep, write_csv
+from .table import RECALL_AT, EvalRow, SequenceRows, filter_traces, recall_at, storage_of, table_rows
+
+
+@dataclass
+class EvalReport:
+    rows: list[EvalRow]
+    sweep: list[EvalRow] = field(default_factory=list)
+    traces: dict[tuple[str, str, int | None], list[QueryTrace]] = field(default_factory=dict)
+    queries: int = 0
+    skipped: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def evaluate(
+    store: MapStore,
+    frames: Iterable[Frame],
+    gt: GroundTruth,
+    *,
+    tolerance: float,
+    matchers: Sequence[str] | None = None,
+    modes: Sequence[str] = TABLE_MODES,
+    top_c: int = QuerySettings.top_c,
+    clusters: tuple[int, ...] = (),
+    reference_traverse: str | None = None,
+    sweep: Sequence[int] = (),
+    sequence: SequenceSettings | None = None,
+    estimator: str | None = None,
+    threads: int = QuerySettings.threads,
+    progress: Callable[[int], None] | None = None,
+) -> EvalReport:
+    """Run every query once through retrieval and every (matcher, mode) through verification.
+
+    `sweep` lists top-X values to run the PS and ES+PS modes among `modes` with (the paper's Fig. 4).
+    """
+    start = time.perf_counter()
+    localizer = Localizer(store, QuerySettings(mode="vanilla", top_c=top_c, threads=threads))
+    try:
+        judge = Correctness(store, gt, tolerance, reference_traverse)
+        names = list(matchers or [store.settings.matcher])
+        matcher_objs = {m: build_matcher(m, store.settings, estimator) for m in names}
+        view = localizer.view
+        configs = plan_configs(
+            view, names, modes, clusters=clusters, sweep=sweep, num_clusters=store.settings.num_clusters
+        )
+        collected = collect(localizer, frames, gt, judge, configs, matcher_objs, progress)
+    finally:
+        localizer.close()
+    if collected.queries == 0:
+        raise VprdbError("no query frame matched the ground truth (check the file names in query_image)")
+    place_ids, counts = store.keypoint_counts()
+    rows, sweep_rows = table_rows(
+        configs,
+        collected.global_correct,
+        collected.queries,
+        [storage_of(c.kept, view, place_ids, counts) for c in configs],
+        SequenceRows(view, judge, gt, sequence) if sequence is not None else None,
+    )
+    return EvalReport(
+        rows,
+        sweep_rows,
+        {(c.matcher, c.mode, c.top_x): c.traces for c in configs},
+        collected.queries,
+        collected.skipped,
+        time.perf_counter() - start,
+    )
+
+
+def evaluate_source(
+    target: str,
+    query_source: str,
+    gt_path: str | Path,
+    *,
+    tolerance: float | None = None,
+    matchers: Sequence[str] = (),
+    every: int = 1,
+    reverse: bool = False,
+    sweep: str = "",
+    sweep_all: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+    **options,
+) -> tuple[EvalReport, float]:
+    """`vprdb eval`: open the map read-only, read the ground truth and the queries, evaluate.
+
+    `tolerance` None takes the ground truth's default; `matchers` ['all'] means every shipped matcher
+    that accepts the map's descriptors; `sweep` is the --sweep-x text (all of 1..K when `sweep_all` and
+    empty); `options` go to `evaluate`. Returns the report and the tolerance used.
+    """
+    with MapStore.open(target, readonly=True) as store:
+        truth = load_ground_truth(gt_path)
+        tol = tolerance if tolerance is not None else default_tolerance(truth, store.settings)
+        names = list(matchers)
+        if names == ["all"]:
+            names = compatible_matchers(store.settings.extractor)
+        frames = list(open_source(query_source, every=every))
+        if reverse:
+            frames.reverse()
+        report = evaluate(
+            store,
+            frames,
+            truth,
+            tolerance=tol,
+            matchers=names or None,
+            sweep=parse_top_x_values(sweep, store.settings.num_clusters, sweep_all),
+            progress=(lambda n: progress(n, len(frames))) if progress else None,
+            **options,
+        )
+    return report, tol
+
+
+__all__ = [
+    "RECALL_AT",
+    "Correctness",
+    "EvalReport",
+    "EvalRow",
+    "GroundTruth",
+    "QueryTrace",
+    "default_tolerance",
+    "evaluate",
+    "evaluate_source",
+    "filter_traces",
+    "load_ground_truth",
+    "plot_sweep",
+    "recall_at",
+    "sweep_modes",
+    "write_csv",
+]

@@ -1,0 +1,144 @@
+"""Collecting traces: every query retrieved once, then verified under every (matcher, mode)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import VprdbError
+from ..pipeline import Localizer, prepare_frame, rerank
+from ..sources import Frame
+from ..types import LocalFeatures
+from ..utility import DEFAULT_TOP_X, UtilityView, keypoint_mask
+from .ground_truth import Correctness, GroundTruth
+
+
+@dataclass
+class QueryTrace:
+    """One query's reranked shortlist under one (matcher, mode): what the sequence filter consumes."""
+
+    name: str
+    place_ids: np.ndarray
+    scores: np.ndarray
+
+
+@dataclass
+class EvalConfig:
+    """One (matcher, mode[, top X]) of the table and what its queries gave."""
+
+    mode: str
+    matcher: str
+    kept: np.ndarray  # (N, K) bool
+    top_x: int | None = None
+    correct: list[np.ndarray] = field(default_factory=list)
+    match_s: float = 0.0
+    traces: list[QueryTrace] = field(default_factory=list)
+
+
+def default_consistent_clusters(view: UtilityView, top_x: int = DEFAULT_TOP_X) -> tuple[int, ...]:
+    """The Cluster Consistency baseline's one cluster set for all places: top X by map-mean PS utility."""
+    mean_ps = np.nanmean(np.where(view.presence, view.ps, np.nan), axis=0)
+    mean_ps = np.nan_to_num(mean_ps, nan=-np.inf)
+    return tuple(int(k) for k in np.argsort(-mean_ps, kind="stable")[:top_x])
+
+
+def sweep_modes(modes: Sequence[str], sweep: Sequence[int], num_clusters: int) -> list[str]:
+    """The modes a top-X sweep runs: PS and ES+PS where asked for; refuses X outside 1..K."""
+    if not sweep:
+        return []
+    bad = [x for x in sweep if not 1 <= x <= num_clusters]
+    if bad:
+        raise VprdbError(f"top-X sweep values must lie in 1..{num_clusters} (got {bad[0]})")
+    chosen = [m for m in ("ps", "es+ps") if m in modes]
+    if not chosen:
+        raise VprdbError("the top-X sweep needs ps or es+ps among the modes")
+    return chosen
+
+
+def _kept(
+    refs: dict[int, tuple[LocalFeatures, np.ndarray]], kept: np.ndarray, row: dict[int, int]
+) -> dict[int, LocalFeatures]:
+    """Each candidate's keypoints restricted to the clusters a mode keeps."""
+    return {
+        pid: feats.subset(keypoint_mask(kept[row[pid]], clusters)) for pid, (feats, clusters) in refs.items()
+    }
+
+
+def plan_configs(
+    view: UtilityView,
+    matchers: Sequence[str],
+    modes: Sequence[str],
+    *,
+    clusters: tuple[int, ...] = (),
+    sweep: Sequence[int] = (),
+    num_clusters: int,
+) -> list[EvalConfig]:
+    """Every (matcher, mode) of the table, then the sweep's (matcher, mode, X), with their kept clusters."""
+    consistent = clusters or default_consistent_clusters(view)
+    configs = [
+        EvalConfig(mode, m, view.kept_masks(mode, clusters=consistent if mode == "clusters" else ()))
+        for m in matchers
+        for mode in modes
+    ]
+    configs += [
+        EvalConfig(mode, m, view.kept_masks(mode, top_x=x), top_x=x)
+        for m in matchers
+        for mode in sweep_modes(modes, sweep, num_clusters)
+        for x in sweep
+    ]
+    return configs
+
+
+@dataclass
+class Collected:
+    """What the query pass gives besides the configs' own traces."""
+
+    global_correct: list[np.ndarray] = field(default_factory=list)
+    queries: int = 0
+    skipped: list[str] = field(default_factory=list)
+
+
+def collect(
+    localizer: Localizer,
+    frames: Iterable[Frame],
+    gt: GroundTruth,
+    judge: Correctness,
+    configs: Sequence[EvalConfig],
+    matchers: Mapping[str, object],
+    progress: Callable[[int], None] | None = None,
+) -> Collected:
+    """Encode and retrieve each query once; verify its shortlist under every config into the configs."""
+    store, view = localizer.store, localizer.view
+    out = Collected()
+    for frame in frames:
+        target = gt.target(frame.name)
+        if target is None:
+            out.skipped.append(f"{frame.name}: not in the ground truth")
+            continue
+        try:
+            image, _ = prepare_frame(frame, store.settings)
+        except VprdbError as exc:
+            out.skipped.append(str(exc))
+            continue
+        description, features, _ = localizer.observe(image)
+        ids, dists = localizer.shortlist(description)
+        out.global_correct.append(judge.flags(target, ids))
+        refs = store.keypoints([int(i) for i in ids], None)
+        for cfg in configs:
+            kept_refs = _kept(refs, cfg.kept, view.row)
+            t0 = time.perf_counter()
+            candidates, _ = localizer.verify(features, ids, dists, kept_refs, matchers[cfg.matcher])
+            cfg.match_s += time.perf_counter() - t0
+            ranked = rerank(candidates)
+            ranked_ids = [c.place_id for c in ranked]
+            cfg.correct.append(judge.flags(target, ranked_ids))
+            cfg.traces.append(
+                QueryTrace(frame.name, np.array(ranked_ids), np.array([c.score for c in ranked]))
+            )
+        out.queries += 1
+        if progress:
+            progress(out.queries)
+    return out

@@ -1,0 +1,122 @@
+"""Scoring collected traces into the rows of the paper's Table I (Recall@N, storage, time)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import PER_PLACE_MODES, SequenceSettings
+from ..sequence import PlaceFilter
+from ..utility import UtilityView
+from .collect import EvalConfig, QueryTrace
+from .ground_truth import Correctness, GroundTruth
+
+RECALL_AT = (1, 5, 10, 20)
+SEQUENCE_MODES = PER_PLACE_MODES  # the fixed cluster list of 'clusters' has no per-place meaning to filter
+
+
+@dataclass
+class EvalRow:
+    mode: str
+    matcher: str
+    recall: dict[int, float]
+    storage: float
+    time: float
+    match_ms: float
+    sequence: bool = False
+    top_x: int | None = None
+
+    def as_dict(self) -> dict:
+        out = {
+            "mode": self.mode,
+            "matcher": self.matcher,
+            **{f"recall@{n}": round(self.recall[n], 4) for n in RECALL_AT},
+            "storage": round(self.storage, 4),
+            "time": round(self.time, 4),
+            "sequence": self.sequence,
+        }
+        if self.top_x is not None:
+            out["top_x"] = self.top_x
+        return out
+
+
+def recall_at(correct: list[np.ndarray]) -> dict[int, float]:
+    """Fraction of queries with a correct place among the first N of their ranked list."""
+    if not correct:
+        return dict.fromkeys(RECALL_AT, 0.0)
+    return {n: float(np.mean([c[:n].any() for c in correct])) for n in RECALL_AT}
+
+
+def filter_traces(
+    view: UtilityView, traces: Sequence[QueryTrace], settings: SequenceSettings
+) -> list[np.ndarray]:
+    """Run the causal place filter over a query stream's shortlists, in stream order.
+
+    Each frame's ranked answer: the filter's answer first, then the places of highest belief.
+    """
+    place_filter = PlaceFilter(view.traverse_ids, view.seq_index, settings)
+    out = []
+    for trace in traces:
+        rows = np.array([view.row[int(p)] for p in trace.place_ids], int)
+        step = place_filter.update(rows, trace.scores)
+        top = np.argsort(-place_filter.belief, kind="stable")[: max(RECALL_AT)]
+        ranked = [step.answer, *[int(i) for i in top if i != step.answer]][: max(RECALL_AT)]
+        out.append(view.place_ids[ranked])
+    return out
+
+
+def storage_of(kept: np.ndarray, view: UtilityView, place_ids: np.ndarray, counts: np.ndarray) -> float:
+    """Kept keypoints over all keypoints of the map, for (N, K) kept clusters and per-cluster counts."""
+    total = counts.sum()
+    if not total:
+        return 1.0
+    order = np.array([view.row[int(p)] for p in place_ids], int)
+    return float((kept[order] * counts).sum() / total)
+
+
+def table_rows(
+    configs: Sequence[EvalConfig],
+    global_correct: list[np.ndarray],
+    queries: int,
+    storage: Sequence[float],
+    sequence: SequenceRows | None = None,
+) -> tuple[list[EvalRow], list[EvalRow]]:
+    """(table rows, sweep rows): the global row, then each config's row and, if asked, its +seq row."""
+    rows = [EvalRow("global", "-", recall_at(global_correct), 1.0, 0.0, 0.0)]
+    sweep: list[EvalRow] = []
+    vanilla_s = {c.matcher: c.match_s for c in configs if c.mode == "vanilla" and c.top_x is None}
+    for cfg, kept_share in zip(configs, storage, strict=True):
+        base = vanilla_s.get(cfg.matcher) or cfg.match_s or 1.0
+        row = EvalRow(
+            cfg.mode,
+            cfg.matcher,
+            recall_at(cfg.correct),
+            kept_share,
+            cfg.match_s / base,
+            cfg.match_s * 1e3 / queries,
+            top_x=cfg.top_x,
+        )
+        out = sweep if cfg.top_x is not None else rows
+        out.append(row)
+        if sequence is not None and cfg.mode in SEQUENCE_MODES:
+            out.append(dataclasses.replace(row, recall=sequence.recall(cfg.traces), sequence=True))
+    return rows, sweep
+
+
+@dataclass(frozen=True)
+class SequenceRows:
+    """Recall of the causal place filter run over a config's traces in stream order."""
+
+    view: UtilityView
+    judge: Correctness
+    gt: GroundTruth
+    settings: SequenceSettings
+
+    def recall(self, traces: Sequence[QueryTrace]) -> dict[int, float]:
+        answers = filter_traces(self.view, traces, self.settings)
+        return recall_at(
+            [self.judge.flags(self.gt.target(t.name), ids) for t, ids in zip(traces, answers, strict=True)]
+        )
