@@ -8,6 +8,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 import urllib.request
 from pathlib import Path
 
@@ -29,7 +30,7 @@ CHROMIUM_FLAGS = [
     "--enable-unsafe-swiftshader",
     "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
     # viser's client builds the page from websocket messages after load; this budget of virtual time
-    # lets it connect and render before the DOM is dumped (10 s was too short on a loaded 2-core box).
+    # lets it connect and render before the DOM is dumped (10 s was too short on a busy two-core CPU).
     "--virtual-time-budget=25000",
 ]
 PANEL_LABELS = (
@@ -113,10 +114,26 @@ def test_the_page_shows_the_panels_and_a_query_pushed_to_the_server(small_map, t
     assert float(query_panel.std()) > 20, "the query panel is empty in the screenshot"
 
 
-def test_the_serve_entry_point_binds_loopback_and_stops_on_ctrl_c(small_map):
+def wait_for_page(proc: subprocess.Popen, url: str, seconds: float = 60) -> bytes:
+    """The page's HTML once the server answers; fails with its stderr if the process exits first."""
+    deadline = time.monotonic() + seconds
+    while True:
+        if proc.poll() is not None:
+            pytest.fail(f"`vprdb serve` exited ({proc.returncode}) before serving:\n{proc.stderr.read()}")
+        try:
+            with urllib.request.urlopen(url + "/", timeout=10) as response:
+                return response.read()
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
+def test_vprdb_serve_binds_loopback_and_stops_on_ctrl_c(small_map):
     port = free_port()
+    url = f"http://127.0.0.1:{port}"
     proc = subprocess.Popen(
-        [sys.executable, "-X", "faulthandler", "-m", "vprdb.viewer", str(small_map), "--port", str(port)],
+        [sys.executable, "-X", "faulthandler", "-m", "vprdb", "serve", str(small_map), "--port", str(port)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -125,10 +142,7 @@ def test_the_serve_entry_point_binds_loopback_and_stops_on_ctrl_c(small_map):
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
-        url = proc.stdout.readline().strip()
-        assert url == f"http://127.0.0.1:{port}", url or proc.stderr.read()
-        with urllib.request.urlopen(url + "/", timeout=10) as response:
-            assert b"<html" in response.read().lower()
+        assert b"<html" in wait_for_page(proc, url).lower()
         listening = subprocess.run(["ss", "-ltnH", f"sport = :{port}"], capture_output=True, text=True)
         if listening.returncode == 0:
             addresses = {line.split()[3] for line in listening.stdout.splitlines()}
@@ -139,20 +153,23 @@ def test_the_serve_entry_point_binds_loopback_and_stops_on_ctrl_c(small_map):
         except subprocess.TimeoutExpired:
             proc.send_signal(signal.SIGABRT)  # -X faulthandler: every thread's traceback on stderr
             pytest.fail(f"the server did not stop within 60 s of Ctrl-C:\n{proc.communicate()[1]}")
-        assert code == 0, proc.stderr.read()
-        assert proc.stdout.read() == "", "the server wrote more than its address on stdout"
+        stderr = proc.stderr.read()
+        assert code == 0, stderr
+        assert url in stderr, stderr
+        assert proc.stdout.read() == "", "stdout carries JSON lines only; the server wrote on it"
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
 
 
-def test_the_serve_entry_point_names_a_missing_map(tmp_path):
+def test_vprdb_serve_names_a_missing_map_in_one_line(tmp_path):
     run = subprocess.run(
-        [sys.executable, "-m", "vprdb.viewer", str(tmp_path / "nope.vprdb")],
+        [sys.executable, "-m", "vprdb", "serve", str(tmp_path / "nope.vprdb")],
         capture_output=True,
         text=True,
         timeout=60,
     )
     assert run.returncode != 0
+    assert "Traceback" not in run.stderr, run.stderr
     assert "nope.vprdb does not exist" in run.stderr.strip().splitlines()[-1]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -9,14 +11,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import REPO
 
 from vprdb import overlays
 from vprdb.config import QuerySettings, map_settings
 from vprdb.errors import VprdbError
 from vprdb.pipeline import Localizer
+from vprdb.render import render_place, write_png
 from vprdb.sources import open_source
 from vprdb.store import MapStore
-from vprdb.viewer import LiveView, MapViewer, render_place, write_png
+from vprdb.viewer import LiveView, MapViewer
 
 FRAMES = 12
 
@@ -195,3 +199,21 @@ def test_render_names_a_bad_overlay_or_place(store):
         render_place(store, pid, "heat")
     with pytest.raises(VprdbError, match="no place with id 9999"):
         render_place(store, 9999, "es")
+
+
+def test_vprdb_render_runs_without_viser_or_torch(store, small_map, tmp_path):
+    pid = int(store.utility_rows().place_ids[1])
+    out = tmp_path / "place.png"
+    blocked = (  # None in sys.modules makes every import of that name fail
+        "import sys; sys.modules['viser'] = sys.modules['torch'] = None; from vprdb.cli import app; app()"
+    )
+    run = subprocess.run(
+        [sys.executable, "-c", blocked, "render", str(small_map), "--place", str(pid), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
+    assert run.returncode == 0, run.stderr
+    written = cv2.cvtColor(cv2.imread(str(out)), cv2.COLOR_BGR2RGB)
+    assert np.array_equal(written, render_place(store, pid, "es"))

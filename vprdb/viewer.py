@@ -9,12 +9,12 @@
 
 The server binds 127.0.0.1 unless told otherwise and only ever sends images decoded from the map or
 uploaded by the page; it never reads a file named by a client. It reads one snapshot of the map's
-utility when it starts: places ingested later appear after a restart.
+utility when it starts: places ingested later appear after a restart. The pictures are drawn by
+`vprdb.render`, as `vprdb render` draws them.
 """
 
 from __future__ import annotations
 
-import argparse
 import atexit
 import dataclasses
 import sys
@@ -28,132 +28,18 @@ import cv2
 import numpy as np
 import viser
 
-from . import overlays, utility
+from . import overlays
 from .config import QuerySettings
 from .errors import BadFrameError, VprdbError
-from .images import decode_image, decode_jpeg, to_working
+from .images import decode_image, to_working
 from .pipeline import Localizer, QueryResult, prepare_frame
+from .render import OVERLAY_HELP, OVERLAYS, SCENE_EXTENT, PlaceRenderer, kept_fractions, trajectory_points
 from .sources import Frame
 from .store import MapStore
-from .types import LocalFeatures
-from .utility import UtilityView
 
-OVERLAYS = ("image", "es", "ps", "keypoints", "clusters")
 VIEW_MODES = ("vanilla", "es", "ps", "es+ps")
 SELECTED_COLOUR = (255, 40, 40)
 QUERY_COLOUR = (255, 150, 0)
-SCENE_EXTENT = 10.0  # the trajectories are scaled to fit this many scene units
-
-
-# ------------------------------------------------------------------------------------------ rendering
-
-
-class PlaceRenderer:
-    """The overlays of a map's places, from one snapshot of its utility (`UtilityView`)."""
-
-    def __init__(self, store: MapStore, view: UtilityView | None = None) -> None:
-        self.store = store
-        self.view = store.utility_view() if view is None else view
-
-    def image(self, place_id: int) -> np.ndarray:
-        return decode_jpeg(self.store.place_image(place_id))
-
-    def _row(self, place_id: int) -> int:
-        if place_id not in self.view.row:
-            raise VprdbError(f"{self.store.target}: no place with id {place_id}")
-        return self.view.row[place_id]
-
-    def kept_clusters(
-        self, place_id: int, mode: str = "es+ps", top_x: int | None = None, clusters: tuple[int, ...] = ()
-    ) -> np.ndarray:
-        """(K,) bool: the clusters whose keypoints the place keeps under a selection mode."""
-        i = self._row(place_id)
-        return utility.select_clusters(
-            mode,
-            self.view.ranking(i),
-            self.view.presence[i],
-            self.view.es_high,
-            top_x=top_x,
-            clusters=clusters,
-        )
-
-    def keypoints(self, place_id: int) -> tuple[LocalFeatures, np.ndarray]:
-        """All the place's keypoints and their clusters."""
-        return self.store.keypoints([place_id])[place_id]
-
-    def render(
-        self,
-        place_id: int,
-        overlay: str,
-        mode: str = "es+ps",
-        top_x: int | None = None,
-        kept: np.ndarray | None = None,
-    ) -> np.ndarray:
-        """The place's image with one overlay; `kept` (K,) overrides the clusters `mode` keeps."""
-        if overlay not in OVERLAYS:
-            raise VprdbError(f"unknown overlay {overlay!r}; choose one of {', '.join(OVERLAYS)}")
-        image = self.image(place_id)
-        i = self._row(place_id)
-        if overlay == "image":
-            return image
-        if overlay == "keypoints":
-            kept = self.kept_clusters(place_id, mode, top_x) if kept is None else np.asarray(kept, bool)
-            features, clusters = self.keypoints(place_id)
-            return overlays.draw_keypoints(image, features.keypoints, utility.keypoint_mask(kept, clusters))
-        assignment = self.store.place_assignment(place_id)
-        if overlay == "es":
-            return overlays.es_mask(image, assignment, self.view.es_high)
-        if overlay == "ps":
-            return overlays.ps_map(image, assignment, self.view.ranking(i))
-        return overlays.cluster_map(image, assignment, self.store.settings.num_clusters)
-
-
-def render_place(
-    store: MapStore, place_id: int, overlay: str, mode: str = "es+ps", top_x: int | None = None
-) -> np.ndarray:
-    """One place's image with an overlay (es, ps, keypoints, clusters, image), RGB uint8: `vprdb render`."""
-    return PlaceRenderer(store).render(place_id, overlay, mode, top_x)
-
-
-def write_png(path: str | Path, image: np.ndarray) -> Path:
-    """Write an RGB image as PNG (whatever the file's suffix says)."""
-    path = Path(path)
-    ok, buffer = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise VprdbError(f"{path}: cannot encode a {image.shape} image as PNG")
-    try:
-        path.write_bytes(buffer.tobytes())
-    except OSError as e:
-        raise VprdbError(f"{path}: cannot write the PNG ({e.strerror})") from None
-    return path
-
-
-def kept_fractions(counts: np.ndarray, kept: np.ndarray) -> np.ndarray:
-    """(N,) fraction of each place's keypoints that lie in its kept clusters (1 for a place without any)."""
-    total = counts.sum(1)
-    return np.where(total > 0, (counts * kept).sum(1) / np.maximum(total, 1), 1.0)
-
-
-def trajectory_points(view: UtilityView, position_kind: str) -> np.ndarray:
-    """(N, 3) scene points of every place, scaled to fit `SCENE_EXTENT` and centred on the origin.
-
-    Metric maps use the positions; frame maps (and places without a position) put the frame index on x
-    and give each traverse its own lane on y, so traverses of one route do not hide each other.
-    """
-    n = len(view.place_ids)
-    if n == 0:
-        return np.zeros((0, 3), np.float32)
-    lanes = np.unique(view.traverse_ids, return_inverse=True)[1].astype(np.float64)
-    xy = np.asarray(view.positions, np.float64).copy()
-    fallback = np.stack([view.seq_index.astype(np.float64), np.zeros(n)], 1)
-    missing = ~np.isfinite(xy).all(1)
-    xy[missing] = fallback[missing]
-    if position_kind == "frames" or missing.all():
-        lane_width = max(1.0, 0.08 * float(np.ptp(xy[:, 0])))
-        xy[:, 1] = lanes * lane_width
-    lo, hi = xy.min(0), xy.max(0)
-    scale = SCENE_EXTENT / max(float((hi - lo).max()), 1e-9)
-    return np.concatenate([(xy - (lo + hi) / 2) * scale, np.zeros((n, 1))], 1).astype(np.float32)
 
 
 def _md(text: str) -> str:
@@ -164,9 +50,6 @@ def _md(text: str) -> str:
 def _ascii(text: str) -> str:
     """OpenCV draws ASCII only."""
     return str(text).encode("ascii", "replace").decode("ascii")
-
-
-# --------------------------------------------------------------------------------------------- viewer
 
 
 class MapViewer:
@@ -399,7 +282,7 @@ class MapViewer:
                 f"**Place {pid}** · traverse {_md(info.traverse)} · frame {info.seq_index}{where}  \n"
                 f"{kept_n} of {total} keypoints kept under {_md(mode)}{share} · "
                 f"clusters kept: {' '.join(str(k) for k in np.flatnonzero(kept)) or 'none'}  \n"
-                f"overlay: {_md(overlay)} · {_md(_OVERLAY_HELP[overlay])}"
+                f"overlay: {_md(overlay)} · {_md(OVERLAY_HELP[overlay])}"
             )
             self.selected.position = tuple(float(v) for v in self.points[i])
             self.selected.visible = True
@@ -521,15 +404,6 @@ class MapViewer:
         return result
 
 
-_OVERLAY_HELP = {
-    "image": "the stored image",
-    "es": "low-ES (dustbin) clusters red, kept clusters grey",
-    "ps": "PS ranking: blue most useful cluster, red least",
-    "keypoints": "green kept keypoints, red discarded",
-    "clusters": "one colour per cluster of the assignment map",
-}
-
-
 class LiveView:
     """The live view of `vprdb query --view`: a `MapViewer` inside the query process, fed every result.
 
@@ -547,24 +421,14 @@ class LiveView:
 
     def show_query(self, frame: Frame, result: QueryResult, localizer: Localizer) -> None:
         image, _ = prepare_frame(frame, localizer.settings)
-        if result.matches is None:
-            result = best_match(localizer, image, result)
+        if result.matches is None and result.candidates:  # `vprdb query` keeps no matches: redo the best
+            pid = result.best.place_id
+            features, match = localizer.rematch(image, pid)
+            result = dataclasses.replace(result, features=features, matches={pid: match})
         self.viewer.show_query(frame.name, image, result, localizer)
 
     def close(self) -> None:
         self.viewer.stop()
-
-
-def best_match(localizer: Localizer, image: np.ndarray, result: QueryResult) -> QueryResult:
-    """The result with the best candidate's matches, for a result localized without keep_matches."""
-    if not result.candidates:
-        return result
-    pid = result.best.place_id
-    features = localizer.extractor.extract(image)
-    kept = {pid: localizer.kept[localizer.view.row[pid]]}
-    reference = localizer.store.keypoints([pid], kept)[pid][0]
-    match = localizer.matcher.match(features, reference, localizer.size)
-    return dataclasses.replace(result, features=features, matches={pid: match})
 
 
 def serve(
@@ -591,25 +455,3 @@ def serve(
         except KeyboardInterrupt:
             viewer.stop()
     return viewer
-
-
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m vprdb.viewer", description="Serve a map's web view.")
-    parser.add_argument("map")
-    parser.add_argument("--host", default="127.0.0.1")
-    parser.add_argument("--port", type=int, default=8080)
-    args = parser.parse_args(argv)
-    try:
-        viewer = serve(args.map, args.host, args.port, block=False)
-    except VprdbError as exc:
-        raise SystemExit(f"error: {exc}") from None
-    print(viewer.url, flush=True)
-    try:
-        while True:
-            time.sleep(1.0)
-    except KeyboardInterrupt:
-        viewer.stop()
-
-
-if __name__ == "__main__":
-    main()
