@@ -1,0 +1,246 @@
+"""Commands that localize frames against a map: query (a stream) and eval (the paper's table)."""
+
+from __future__ import annotations
+
+import signal
+import threading
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from ..config import (
+    SELECTION_MODES,
+    TABLE_MODES,
+    QuerySettings,
+    SequenceSettings,
+    parse_clusters,
+)
+from .app import (
+    QUERY_DEFAULTS,
+    SEQ_DEFAULTS,
+    EstimatorOpt,
+    JumpOpt,
+    MapArg,
+    MaxSpeedOpt,
+    SourceArg,
+    TrustOpt,
+    app,
+    emit,
+    err,
+    progress_bar,
+    user_errors,
+)
+
+# ----------------------------------------------------------------------------------------------- query
+
+
+@app.command()
+def query(
+    map: MapArg,
+    source: SourceArg,
+    mode: Annotated[
+        str, typer.Option(help=f"Keypoint selection: {', '.join(SELECTION_MODES)}.")
+    ] = QUERY_DEFAULTS.mode,
+    matcher: Annotated[str | None, typer.Option(help="Matcher (default: the map's).")] = None,
+    estimator: EstimatorOpt = None,
+    top_c: Annotated[
+        int, typer.Option(help="Candidates retrieved by the global descriptor.")
+    ] = QUERY_DEFAULTS.top_c,
+    top_x: Annotated[
+        int | None, typer.Option(help="Clusters kept by ps / es+ps (default 10 / X'-1).")
+    ] = None,
+    clusters: Annotated[str, typer.Option(help="Cluster list for --mode clusters, e.g. 0,3,5.")] = "",
+    follow: Annotated[
+        bool, typer.Option(help="Watch the folder and localize new files until Ctrl-C.")
+    ] = False,
+    top: Annotated[bool, typer.Option("--top", help="Include the top-C list with scores.")] = False,
+    every: Annotated[int, typer.Option(help="Keep every N-th frame.")] = 1,
+    threads: Annotated[int, typer.Option(help="Candidates verified in parallel.")] = QUERY_DEFAULTS.threads,
+    view: Annotated[
+        bool, typer.Option(help="Push each result to a live web view (see `vprdb serve`).")
+    ] = False,
+    view_port: Annotated[int, typer.Option(help="Port of the live view.")] = 8080,
+    sequence: Annotated[
+        bool, typer.Option(help="Also filter over the trajectory (a causal Bayes filter over places).")
+    ] = False,
+    reset_every: Annotated[int, typer.Option(help="With --sequence: restart the filter every N frames.")] = 0,
+    max_speed: MaxSpeedOpt = SEQ_DEFAULTS.max_speed,
+    jump_probability: JumpOpt = SEQ_DEFAULTS.jump_probability,
+    trust_mass: TrustOpt = SEQ_DEFAULTS.trust_mass,
+) -> None:
+    """Localize a stream of frames: one JSON line per frame on stdout (a bad frame gives an error line).
+
+    With --sequence each line gains "sequence": the filtered place, its belief mass, and whether the
+    filter trusts the sequence or the single-frame answer ("answer" is the one to use).
+    """
+    from ..pipeline import Localizer, TrajectoryTracker, answer_stream
+    from ..sources import open_source
+    from ..store import MapStore
+
+    stop = threading.Event()
+    with user_errors():
+        settings = QuerySettings(
+            mode=mode,
+            matcher=matcher,
+            estimator=estimator,
+            top_c=top_c,
+            top_x=top_x,
+            clusters=parse_clusters(clusters),
+            threads=threads,
+        )
+        store = MapStore.open(map, readonly=True)
+        localizer = Localizer(store, settings)
+        live = _live_view(store, view_port) if view else None
+        if live is not None:
+            err.print(f"live view: {live.url}")
+        tracker = None
+        if sequence:
+            seq = SequenceSettings(
+                max_speed=max_speed, jump_probability=jump_probability, trust_mass=trust_mass
+            )
+            tracker = TrajectoryTracker(localizer, seq, reset_every=reset_every)
+        frames = open_source(source, every=every, follow=follow, stop=stop)
+        previous = signal.getsignal(signal.SIGINT)
+        if follow:
+            signal.signal(signal.SIGINT, lambda *_: stop.set())
+        done = 0
+        try:
+            for answer in answer_stream(localizer, frames, tracker=tracker, with_top=top, keep_matches=view):
+                emit(answer.line)
+                if answer.result is None:
+                    continue
+                if live is not None:
+                    live.show_query(answer.frame, answer.result, localizer)
+                done += 1
+                total = answer.result.timings_ms["total"]
+                err.print(f"\r{done} frames, last {total:.0f} ms ({1e3 / max(total, 1e-9):.1f} fps)", end="")
+        finally:
+            signal.signal(signal.SIGINT, previous)
+            if live is not None:
+                live.close()
+            localizer.close()
+            store.close()
+        err.print()
+
+
+def _live_view(store, port: int):
+    from ..viewer import LiveView
+
+    return LiveView(store, port=port)
+
+
+# ------------------------------------------------------------------------------------------------ eval
+
+
+@app.command("eval")
+def eval_cmd(
+    map: MapArg,
+    query_source: SourceArg,
+    gt: Annotated[
+        Path,
+        typer.Option(
+            help="Ground truth: CSV (query_image + reference_index | x,y | lat,lon) or a HEAPUtil .mat."
+        ),
+    ],
+    tolerance: Annotated[
+        float | None, typer.Option(help="Frames (reference_index GT) or metres (default P).")
+    ] = None,
+    matchers: Annotated[str, typer.Option(help="Comma-separated matchers, or 'all' compatible ones.")] = "",
+    estimator: EstimatorOpt = None,
+    modes: Annotated[str, typer.Option(help="Comma-separated selection modes.")] = ",".join(TABLE_MODES),
+    clusters: Annotated[
+        str,
+        typer.Option(
+            help="Cluster set for the Cluster Consistency row (default: top 10 by map-mean PS utility)."
+        ),
+    ] = "",
+    top_c: Annotated[int, typer.Option(help="Candidates per query.")] = QUERY_DEFAULTS.top_c,
+    traverse: Annotated[
+        str | None, typer.Option(help="Reference traverse for reference_index GT (default: the first).")
+    ] = None,
+    sweep_csv: Annotated[Path | None, typer.Option(help="Write the top-X sweep (PS, ES+PS) as CSV.")] = None,
+    sweep_png: Annotated[Path | None, typer.Option(help="Plot the top-X sweep as PNG.")] = None,
+    sweep_x: Annotated[
+        str,
+        typer.Option(
+            help="Top-X values to sweep, e.g. 5,6,7 or 4-8 (default with --sweep-csv/--sweep-png: "
+            "1..K). Runs the ps and es+ps modes among --modes at each X."
+        ),
+    ] = "",
+    as_json: Annotated[bool, typer.Option("--json", help="Print the table as JSON on stdout.")] = False,
+    csv_out: Annotated[Path | None, typer.Option("--csv", help="Write the table as CSV.")] = None,
+    every: Annotated[int, typer.Option(help="Keep every N-th query frame.")] = 1,
+    reverse: Annotated[bool, typer.Option(help="Feed the query stream in reverse order.")] = False,
+    sequence: Annotated[
+        bool, typer.Option(help="Add sequence-filtered rows (vanilla, es, ps, es+ps) to the table.")
+    ] = False,
+    max_speed: MaxSpeedOpt = SEQ_DEFAULTS.max_speed,
+    jump_probability: JumpOpt = SEQ_DEFAULTS.jump_probability,
+    trust_mass: TrustOpt = SEQ_DEFAULTS.trust_mass,
+) -> None:
+    """The paper's Table I on your data: Recall@1/5/10/20, storage and time per mode and matcher."""
+    from ..evaluate import evaluate_source, plot_sweep, write_csv
+
+    with user_errors():
+        with progress_bar() as bar:
+            task = bar.add_task("eval", total=None, rate="")
+            report, tol = evaluate_source(
+                map,
+                query_source,
+                gt,
+                tolerance=tolerance,
+                matchers=[m for m in matchers.split(",") if m],
+                every=every,
+                reverse=reverse,
+                sweep=sweep_x,
+                sweep_all=bool(sweep_csv or sweep_png),
+                modes=[m for m in modes.split(",") if m],
+                top_c=top_c,
+                clusters=parse_clusters(clusters),
+                reference_traverse=traverse,
+                estimator=estimator,
+                sequence=SequenceSettings(
+                    max_speed=max_speed, jump_probability=jump_probability, trust_mass=trust_mass
+                )
+                if sequence
+                else None,
+                progress=lambda n, total: bar.update(task, completed=n, total=total, rate=""),
+            )
+        for line in report.skipped:
+            err.print(f"[yellow]skipped[/] {line}", highlight=False)
+        if csv_out:
+            write_csv(report.rows, csv_out)
+        if sweep_csv:
+            write_csv(report.sweep, sweep_csv)
+        if sweep_png:
+            plot_sweep(report.sweep, sweep_png)
+    if as_json:
+        emit(
+            {
+                "rows": [r.as_dict() for r in report.rows],
+                "queries": report.queries,
+                "tolerance": tol,
+                "top_c": top_c,
+                "sweep": [r.as_dict() for r in report.sweep],
+            }
+        )
+    err.print(eval_table(report.rows, f"{report.queries} queries, tolerance {tol:g}, C={top_c}"))
+    if report.sweep:
+        err.print(eval_table(report.sweep, "top-X sweep"))
+
+
+def eval_table(rows, title: str) -> Table:
+    table = Table(title=title)
+    for col in ("mode", "matcher", "R@1", "R@5", "R@10", "R@20", "storage", "time"):
+        table.add_column(col, justify="right" if col not in ("mode", "matcher") else "left")
+    for r in rows:
+        table.add_row(
+            r.mode + ("" if r.top_x is None else f" X={r.top_x}") + (" +seq" if r.sequence else ""),
+            r.matcher,
+            *(f"{100 * r.recall[n]:.1f}" for n in (1, 5, 10, 20)),
+            f"{r.storage:.2f}",
+            "-" if r.mode == "global" else f"{r.time:.2f}",
+        )
+    return table

@@ -1,0 +1,314 @@
+"""Commands that make, fill, inspect and maintain a map: init, ingest, info, utility, copy, compact, db."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from ..config import (
+    UTILITY_MODES,
+    map_settings,
+)
+from ..errors import VprdbError
+from .app import (
+    QUERY_DEFAULTS,
+    MapArg,
+    SourceArg,
+    app,
+    db_app,
+    emit,
+    err,
+    progress_bar,
+    user_errors,
+)
+
+# ------------------------------------------------------------------------------------------------ init
+
+
+@app.command()
+def init(
+    map: MapArg,
+    preset: Annotated[str, typer.Option(help="Named settings: default, fast, accurate, paper.")] = "default",
+    encoder: Annotated[str | None, typer.Option(help="Global encoder (see `vprdb models`).")] = None,
+    encoder_weights: Annotated[str | None, typer.Option(help="Checkpoint for netvlad-vgg16.")] = None,
+    clusters: Annotated[int | None, typer.Option(help="VLAD clusters K: 8, 16, 32, 64 or 128.")] = None,
+    extractor: Annotated[str | None, typer.Option(help="Local feature extractor.")] = None,
+    extractor_weights: Annotated[str | None, typer.Option(help="Weights file for superpoint.")] = None,
+    max_keypoints: Annotated[int | None, typer.Option(help="Keypoints kept per image.")] = None,
+    matcher: Annotated[str | None, typer.Option(help="Default matcher of the map.")] = None,
+    position_kind: Annotated[
+        str | None, typer.Option(help="'frames' (sequence index) or 'metres' (GPS/UTM).")
+    ] = None,
+    radius: Annotated[
+        float | None, typer.Option(help="Positive radius P (frames or metres); negatives lie beyond 2P.")
+    ] = None,
+    utility_distance: Annotated[
+        str | None, typer.Option(help="'official' (final VLAD slices) or 'raw' (residual sums).")
+    ] = None,
+) -> None:
+    """Create an empty map with its settings fixed (they are stored in the map)."""
+    from ..store import MapStore
+
+    with user_errors():
+        settings = map_settings(
+            preset,
+            encoder=encoder,
+            encoder_weights=encoder_weights,
+            num_clusters=clusters,
+            extractor=extractor,
+            extractor_weights=extractor_weights,
+            max_keypoints=max_keypoints,
+            matcher=matcher,
+            position_kind=position_kind,
+            positive_radius=radius,
+            utility_distance=utility_distance,
+        )
+        MapStore.create(map, settings).close()
+    err.print(
+        f"created map [bold]{map}[/] ({settings.encoder} K={settings.num_clusters}, {settings.extractor}, "
+        f"P={settings.positive_radius:g} {settings.position_kind})"
+    )
+
+
+# ---------------------------------------------------------------------------------------------- ingest
+
+
+@app.command()
+def ingest(
+    map: MapArg,
+    source: SourceArg,
+    traverse: Annotated[str, typer.Option(help="Name of this traverse in the map (e.g. 'day-2024-05').")],
+    conditions: Annotated[str, typer.Option(help="Free note: weather, time of day, camera.")] = "",
+    positions: Annotated[
+        Path | None, typer.Option(help="CSV joining positions (x,y or lat,lon) to file names.")
+    ] = None,
+    frame_positions: Annotated[
+        bool,
+        typer.Option("--frame-positions", help="Use the frame index as position (datasets without GPS)."),
+    ] = False,
+    every: Annotated[int, typer.Option(help="Keep every N-th frame.")] = 1,
+    strict: Annotated[bool, typer.Option(help="Stop at the first bad frame instead of skipping it.")] = False,
+    allow_outside: Annotated[
+        bool, typer.Option(help="Let manifest paths leave the manifest's folder.")
+    ] = False,
+    mat_part: Annotated[str, typer.Option(help="For a .mat source: 'db' or 'query' images.")] = "db",
+    batch_size: Annotated[int, typer.Option(help="Places per transaction.")] = 8,
+) -> None:
+    """Add a traverse to a map; creates the map with default settings if it does not exist.
+
+    Re-running the same ingest is idempotent (frames are identified by sha256) and resumes a killed run.
+    """
+    from ..pipeline import Ingestor
+    from ..sources import open_source
+
+    with user_errors():
+        frames = open_source(  # checks the source before a map is created for it
+            source, every=every, positions=positions, allow_outside=allow_outside, mat_part=mat_part
+        )
+        metric_source = positions is not None or Path(source).suffix.lower() in (".csv", ".mat")
+        store = _open_or_create(map, "frames" if frame_positions else ("metres" if metric_source else None))
+        with store, progress_bar() as bar:
+            if frame_positions and store.settings.position_kind != "frames":
+                raise VprdbError(f"{map}: this map uses metric positions; drop --frame-positions")
+            task = bar.add_task(f"ingest {traverse}", total=None, rate="")
+
+            def on_event(kind: str, payload: dict) -> None:
+                if kind == "bad":
+                    bar.console.print(
+                        f"[yellow]skipped[/] {payload['error']}", highlight=False, soft_wrap=True
+                    )
+                elif kind == "vocabulary":
+                    bar.console.print(
+                        f"fitted the map's vocabulary: K={payload['clusters']} on {payload['frames']} frames"
+                    )
+                elif kind == "batch":
+                    elapsed = bar.tasks[task].elapsed or 1e-9
+                    bar.update(
+                        task, completed=payload["ingested"], rate=f"{payload['ingested'] / elapsed:.2f} img/s"
+                    )
+
+            report = Ingestor(store, batch_size=batch_size, strict=strict, events=on_event).run(
+                frames, traverse, conditions
+            )
+    err.print(
+        f"ingested {report.ingested}, skipped {report.bad}, duplicates {report.duplicates} "
+        f"in {report.seconds:.1f} s ({report.rate:.2f} img/s)"
+    )
+
+
+def _open_or_create(map: str, position_kind: str | None):
+    from ..store import MapStore
+
+    if "://" not in map and not Path(map).exists():
+        settings = map_settings(position_kind=position_kind or "frames")
+        err.print(
+            f"creating map [bold]{map}[/] with default settings ({settings.position_kind} positions; "
+            "see `vprdb init --help` to choose)"
+        )
+        return MapStore.create(map, settings)
+    return MapStore.open(map)
+
+
+# ------------------------------------------------------------------------------------------------ info
+
+
+@app.command()
+def info(
+    map: MapArg, as_json: Annotated[bool, typer.Option("--json", help="One JSON object on stdout.")] = False
+) -> None:
+    """Traverses, places, bytes per table, settings and ES bins of a map."""
+    from ..reports import map_info
+
+    with user_errors():
+        data = map_info(map)
+    if as_json:
+        emit(data)
+        return
+    table = Table(title=f"{map}: {data['places']} places")
+    for col in ("traverse", "places", "conditions", "created"):
+        table.add_column(col)
+    for t in data["traverses"]:
+        table.add_row(t["name"], str(t["places"]), t["conditions"], t["created_at"])
+    err.print(table)
+    err.print("settings: " + ", ".join(f"{k}={v}" for k, v in data["settings"].items()))
+    err.print("bytes: " + ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in data["bytes"].items()))
+    if data["es"]["values"]:
+        err.print("ES bins (low-utility clusters): " + str(data["es"]["low_clusters"]))
+        err.print(
+            f"clusters present per place: {data['clusters_per_place']:.2f} "
+            f"of {data['settings']['num_clusters']}"
+        )
+
+
+# --------------------------------------------------------------------------------------------- utility
+
+
+@app.command("utility")
+def utility_cmd(
+    map: MapArg,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object on stdout.")] = False,
+    recompute: Annotated[
+        bool, typer.Option(help="Recompute ES/PS in batch from the stored residuals.")
+    ] = False,
+    check: Annotated[
+        bool,
+        typer.Option(
+            help="With --recompute: compare with the stored incremental state; exit 1 above 1e-6 relative."
+        ),
+    ] = False,
+    places: Annotated[int, typer.Option(help="How many places' rankings to show (all with --json).")] = 10,
+) -> None:
+    """ES utility and bin per cluster, and per place its PS-ranked clusters."""
+    from ..reports import utility_report
+
+    with user_errors():
+        data = utility_report(map, recompute=recompute)
+    if as_json:
+        emit(data)
+    else:
+        table = Table(title=f"ES utility of {map} ({data['places']} places)")
+        table.add_column("cluster")
+        table.add_column("ES")
+        table.add_column("bin")
+        table.add_column("places present")
+        for c in data["clusters"]:
+            table.add_row(str(c["cluster"]), f"{c['es']:.5f}", c["bin"], str(c["places_present"]))
+        err.print(table)
+        for p in data["rankings"][:places]:
+            err.print(f"place {p['place_id']} ({p['traverse']} #{p['seq_index']}): {p['ranking']}")
+    if recompute:
+        diff = data["max_relative_difference"]
+        err.print(f"batch recompute vs stored incremental state: max relative difference {diff:.2e}")
+        if check and diff > 1e-6:
+            raise typer.Exit(1)
+
+
+# ------------------------------------------------------------------------------------------------ copy
+
+
+@app.command()
+def copy(
+    src: Annotated[str, typer.Argument(help="Map to copy: a DuckDB file or an SQLAlchemy URL.")],
+    dst: Annotated[
+        str, typer.Argument(help="New map: a DuckDB path that does not exist, or an empty database.")
+    ],
+) -> None:
+    """Copy a map losslessly between backends (DuckDB file <-> PostgreSQL), ids and utility sums included."""
+    from ..store.transfer import copy_map
+
+    with user_errors():
+        report = copy_map(src, dst)
+    rows = ", ".join(f"{name} {n}" for name, n in report.rows.items())
+    err.print(f"copied {src} -> {dst} at schema {report.revision} in {report.seconds:.1f} s ({rows})")
+
+
+# --------------------------------------------------------------------------------------------- compact
+
+
+@app.command()
+def compact(
+    map: MapArg,
+    mode: Annotated[
+        str, typer.Option(help=f"Selection whose kept clusters stay: {', '.join(UTILITY_MODES)}.")
+    ] = QUERY_DEFAULTS.mode,
+    top_x: Annotated[
+        int | None, typer.Option(help="Clusters kept by ps / es+ps (default 10 / X'-1), as in query.")
+    ] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Count what would go; write nothing.")] = False,
+    batch_size: Annotated[int, typer.Option(help="Places per transaction.")] = 64,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object on stdout.")] = False,
+) -> None:
+    """Delete, for good, each place's keypoints outside the clusters a selection mode keeps.
+
+    The selection is the one `query --mode MODE` makes now; afterwards a vanilla query reads what an
+    ES+PS query read before. A killed run leaves each place whole or compacted; re-running it changes
+    nothing. DuckDB does not shrink a file on delete (later ingests reuse the space): `vprdb copy MAP
+    NEW.vprdb` writes a compact file.
+    """
+    from ..compaction import compact as compact_store
+    from ..store import MapStore
+
+    with user_errors(), MapStore.open(map, readonly=dry_run) as store, progress_bar() as bar:
+        tasks: list = []  # the bar appears with the first batch: none for a dry run or a compacted map
+
+        def on_batch(done: int, total: int) -> None:
+            if not tasks:
+                tasks.append(bar.add_task(f"compact {mode}", total=total, rate=""))
+            task = tasks[0]
+            elapsed = bar.tasks[task].elapsed or 1e-9
+            bar.update(task, completed=done, total=total, rate=f"{done / elapsed:.0f} places/s")
+
+        report = compact_store(store, mode, top_x, dry_run=dry_run, batch_size=batch_size, progress=on_batch)
+    if as_json:
+        emit(report.as_dict())
+    verb = "would drop" if dry_run else "dropped"
+    before, after = report.keypoints_before, report.keypoints_after
+    err.print(
+        f"{map} ({mode}, top X {'default' if top_x is None else top_x}): {report.places} places, "
+        f"{verb} keypoints of {report.places_changed}; keypoints {before} -> {after} ({report.ratio:.3f}x)"
+    )
+    err.print(
+        f"keypoint bytes per place: {report.keypoint_bytes_per_place(before):.0f} -> "
+        f"{report.keypoint_bytes_per_place(after):.0f} ({report.bytes_per_keypoint} B a keypoint)"
+    )
+    if report.file_bytes_after is not None:
+        err.print(
+            f"file: {report.file_bytes_before / 1e6:.1f} MB -> {report.file_bytes_after / 1e6:.1f} MB "
+            f"(DuckDB keeps freed space; `vprdb copy {map} NEW.vprdb` writes a compact file)"
+        )
+
+
+# -------------------------------------------------------------------------------------------------- db
+
+
+@db_app.command("upgrade")
+def db_upgrade(map: MapArg) -> None:
+    """Migrate a map's schema to this vprdb's revision."""
+    from ..store import upgrade_map
+
+    with user_errors():
+        before, after = upgrade_map(map)
+    err.print(f"{map}: schema {before} -> {after}")

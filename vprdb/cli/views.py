@@ -1,0 +1,62 @@
+"""Commands that show a map: serve (the web view) and render (a place's overlay to PNG)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from ..config import (
+    QuerySettings,
+)
+from .app import (
+    QUERY_DEFAULTS,
+    MapArg,
+    app,
+    err,
+    user_errors,
+)
+
+# ------------------------------------------------------------------------------------------------ view
+
+
+@app.command()
+def serve(
+    map: MapArg,
+    host: Annotated[
+        str, typer.Option(help="Address to bind; the default keeps the view on this machine.")
+    ] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port of the web view.")] = 8080,
+    mode: Annotated[
+        str, typer.Option(help="Selection mode used to answer uploaded query images.")
+    ] = QUERY_DEFAULTS.mode,
+) -> None:
+    """Browse a map in the web browser: utility masks, kept keypoints, and matches of queries.
+
+    Shows only images stored in the map. Upload a query image in the page to see why it matched.
+    """
+    from ..viewer import serve as serve_map
+
+    with user_errors():
+        err.print(f"serving {map} on http://{host}:{port} (Ctrl-C stops)")
+        serve_map(map, host=host, port=port, block=True, query=QuerySettings(mode=mode))
+
+
+@app.command()
+def render(
+    map: MapArg,
+    place: Annotated[int, typer.Option(help="Place id (see `vprdb utility` or the web view).")],
+    overlay: Annotated[str, typer.Option(help="es, ps, keypoints, clusters or image.")] = "es",
+    out: Annotated[Path, typer.Option(help="PNG file to write.")] = Path("place.png"),
+    mode: Annotated[
+        str, typer.Option(help="Selection mode for the keypoints overlay.")
+    ] = QUERY_DEFAULTS.mode,
+) -> None:
+    """Write a place's overlay (the same as the web view's) to a PNG, for reports."""
+    from ..render import render_place, write_png
+    from ..store import MapStore
+
+    with user_errors(), MapStore.open(map, readonly=True) as store:
+        written = write_png(out, render_place(store, place, overlay, mode))
+    err.print(f"wrote {written}")
