@@ -1,0 +1,98 @@
+"""Frame sources: where the images of a traverse or a query stream come from.
+
+`open_source(spec)` tells the kind from the spec: `-` (image paths on stdin), a folder (natural order,
+optionally watched with `follow=True`), a glob pattern, a video file, a CSV manifest, a HEAPUtil /
+pytorch-NetVlad `.mat` dbStruct, or a single image. Problems with the source as a whole raise a one-line
+`VprdbError` at once; a frame that cannot be read (missing file, position missing or NaN, path outside the
+manifest folder) is yielded with `error` set, so that the pipeline can report it, count it and go on.
+Decoding is not done here (see `images.decode_image`), except for video frames.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TextIO
+
+from ..errors import VprdbError
+from .files import folder_frames, glob_frames, path_frames, stdin_paths
+from .frame import IMAGE_EXTENSIONS, OUTSIDE, Frame, display_name, is_image_name, natural_key, read_file
+from .manifest import PositionTable, manifest_frames
+from .mat import MatStruct, mat_frames, read_mat_struct
+from .video import VIDEO_EXTENSIONS, video_frames
+
+GLOB_CHARS = frozenset("*?[")
+
+__all__ = [
+    "GLOB_CHARS",
+    "IMAGE_EXTENSIONS",
+    "OUTSIDE",
+    "VIDEO_EXTENSIONS",
+    "Frame",
+    "MatStruct",
+    "PositionTable",
+    "display_name",
+    "is_image_name",
+    "natural_key",
+    "open_source",
+    "read_file",
+    "read_mat_struct",
+]
+
+
+def _joined(frames: Iterator[Frame], table: PositionTable | None) -> Iterator[Frame]:
+    return frames if table is None else (table.join(f) for f in frames)
+
+
+def open_source(
+    spec: str | os.PathLike,
+    *,
+    every: int = 1,
+    positions: str | Path | None = None,
+    follow: bool = False,
+    allow_outside: bool = False,
+    mat_part: str = "db",
+    images_root: str | Path | None = None,
+    stdin: TextIO | None = None,
+    poll_s: float = 0.5,
+    stop: threading.Event | None = None,
+) -> Iterator[Frame]:
+    """Frames of SOURCE in order; source-level problems raise VprdbError here, before any frame.
+
+    `every=N` keeps frames 0, N, 2N, ... of the source; `positions` joins a CSV of positions by file
+    name (folder, glob, stdin, video, image); `follow` keeps watching a folder until `stop` is set or
+    Ctrl-C; `mat_part` picks the reference ("db") or query list of a .mat file, whose image paths are
+    relative to `images_root` (default: the .mat file's folder).
+    """
+    if every < 1:
+        raise VprdbError(f"every must be >= 1 (got {every})")
+    spec = os.fspath(spec)
+    suffix = os.path.splitext(spec)[1].lower()
+    if positions is not None and suffix in (".csv", ".mat"):
+        raise VprdbError(f"{display_name(spec)}: carries its own positions; drop --positions")
+    table = PositionTable(positions) if positions is not None else None
+    if follow and not os.path.isdir(spec):
+        raise VprdbError(f"{display_name(spec)}: --follow needs a folder")
+    if spec == "-":
+        stream = stdin if stdin is not None else sys.stdin
+        return _joined(path_frames(stdin_paths(stream), every), table)
+    if os.path.isdir(spec):
+        return _joined(folder_frames(spec, every, follow, poll_s, stop), table)
+    if os.path.isfile(spec):
+        if suffix == ".csv":
+            return manifest_frames(Path(spec), every, allow_outside)
+        if suffix == ".mat":
+            return mat_frames(Path(spec), mat_part, images_root, every, allow_outside)
+        if suffix in VIDEO_EXTENSIONS:
+            return _joined(video_frames(spec, every), table)
+        if suffix in IMAGE_EXTENSIONS:
+            return _joined(path_frames([spec], every), table)
+        raise VprdbError(
+            f"{display_name(spec)}: unsupported source (a folder, glob, video, .csv, .mat, image or '-')"
+        )
+    if GLOB_CHARS & set(spec):
+        return _joined(glob_frames(spec, every), table)
+    raise VprdbError(f"{display_name(spec)}: no such file or folder")
