@@ -31,7 +31,7 @@ def load_ground_truth(path: str | Path) -> GroundTruth:
     if not path.is_file():
         raise VprdbError(f"{path}: ground-truth file not found")
     if path.suffix.lower() == ".mat":
-        from .sources import open_source
+        from ..sources import open_source
 
         frames = list(open_source(str(path), mat_part="query"))
         return GroundTruth("metric", {Path(f.name).name: np.array([f.x, f.y], float) for f in frames})
@@ -82,7 +82,7 @@ class Correctness:
                 raise VprdbError(f"{store.target}: no traverse named {name!r}")
             self.in_reference = rows.traverse_ids == match[0].id
         if gt.kind == "latlon":
-            from .geo import latlon_to_local
+            from ..geo import latlon_to_local
 
             origin = store.geo_origin()
             if origin is None:
