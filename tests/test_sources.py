@@ -15,6 +15,7 @@ import scipy.io
 from datapaths import NORDLAND
 
 from vprdb.errors import BadFrameError, VprdbError
+from vprdb.evaluate import load_ground_truth
 from vprdb.images import decode_image
 from vprdb.sources import OUTSIDE, display_name, natural_key, open_source, read_mat_struct
 
@@ -297,6 +298,14 @@ def test_a_heaputil_mat_file_gives_reference_and_query_frames_with_utm_positions
     assert frames[2].error == "position is NaN"
     (query,) = open_source(tmp_path / "city.mat", mat_part="query")
     assert (query.name, query.x, query.y, query.error) == ("qry/q1.jpg", 500001.0, 5800001.0, None)
+
+
+def test_a_heaputil_mat_file_is_a_ground_truth_of_metric_query_positions(tmp_path):
+    write(tmp_path / "qry/q1.jpg")
+    heaputil_mat(tmp_path / "city.mat", ["ref/a.jpg"], [[0.0, 0.0]], ["qry/q1.jpg"], [[500001.0, 5800001.0]])
+    truth = load_ground_truth(tmp_path / "city.mat")
+    assert truth.kind == "metric"
+    assert np.array_equal(truth.target("q1.jpg"), [500001.0, 5800001.0])
 
 
 def cell_array(items: list[str]) -> np.ndarray:
