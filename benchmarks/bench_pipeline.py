@@ -31,10 +31,10 @@ import numpy as np
 from vprdb.config import MapSettings, QuerySettings
 from vprdb.evaluate import evaluate, load_ground_truth
 from vprdb.images import encode_jpeg
-from vprdb.models.base import GlobalDescription, LocalFeatures
 from vprdb.pipeline import Ingestor, Localizer, MapUtilityState, localize_frames
 from vprdb.sources import open_source
 from vprdb.store import MapStore, PlaceRecord
+from vprdb.types import GlobalDescription, LocalFeatures
 
 from . import bench_utility
 from .common import (

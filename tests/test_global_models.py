@@ -12,10 +12,12 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from vprdb.clustering import fit_kmeans
 from vprdb.errors import VprdbError
-from vprdb.models import get_encoder, keypoint_clusters, upsample_assignment
+from vprdb.models import get_encoder
 from vprdb.models.netvlad import NetVLADModel
-from vprdb.models.vlad import aggregate, fit_kmeans, nearest_centroid
+from vprdb.models.vlad import aggregate, nearest_centroid
+from vprdb.types import keypoint_clusters, upsample_assignment
 
 REAL_IMAGE = Path(matplotlib.get_data_path()) / "sample_data" / "grace_hopper.jpg"
 

@@ -100,8 +100,8 @@ def test_vectors_that_do_not_match_their_ids_are_a_clear_error():
 
 
 def test_a_map_above_the_threshold_gets_a_compressed_index_with_the_same_answers(tmp_path):
-    from vprdb.models.base import GlobalDescription, LocalFeatures
     from vprdb.store import PlaceRecord
+    from vprdb.types import GlobalDescription, LocalFeatures
 
     k, d, n = 16, 8, 120
     x = routes(n, dim=k * d, seed=5)

@@ -14,8 +14,8 @@ import sqlalchemy as sa
 
 from vprdb.config import MapSettings
 from vprdb.errors import MapBusyError, VprdbError
-from vprdb.models.base import GlobalDescription, LocalFeatures
 from vprdb.store import MapStore, PlaceRecord
+from vprdb.types import GlobalDescription, LocalFeatures
 
 K, D, DL = 16, 8, 64
 SETTINGS = MapSettings(num_clusters=K)

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from .models.vlad import upsample_assignment
+from .types import upsample_assignment
 
 RED = (220, 30, 30)  # low-ES ("dustbin") clusters; discarded keypoints; the low bin in the chart
 GREEN = (40, 220, 70)  # kept keypoints; inlier match lines

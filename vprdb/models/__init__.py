@@ -10,8 +10,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..errors import VprdbError
-from .base import GlobalDescription, LocalFeatures, MatchResult
-from .vlad import keypoint_clusters, upsample_assignment
+from .protocols import Extractor, GlobalEncoder, Matcher
 
 
 @dataclass(frozen=True)
@@ -126,17 +125,17 @@ def _build(name: str, kind: str, conf: dict[str, Any]) -> Any:
     return cls(name=name, **{k: v for k, v in conf.items() if v is not None})
 
 
-def get_encoder(name: str, **conf: Any) -> Any:
+def get_encoder(name: str, **conf: Any) -> GlobalEncoder:
     """A global VLAD encoder by registry name, e.g. get_encoder("effnet-lite0-vlad", num_clusters=16)."""
     return _build(name, "global", conf)
 
 
-def get_extractor(name: str, **conf: Any) -> Any:
+def get_extractor(name: str, **conf: Any) -> Extractor:
     """A local feature extractor by registry name, e.g. get_extractor("xfeat", max_keypoints=2048)."""
     return _build(name, "local", conf)
 
 
-def get_matcher(name: str, **conf: Any) -> Any:
+def get_matcher(name: str, **conf: Any) -> Matcher:
     """A matcher by registry name; `extractor=` tells a learned matcher which descriptors it gets."""
     return _build(name, "matcher", conf)
 
@@ -156,15 +155,13 @@ def compatible_matchers(extractor: str) -> list[str]:
 
 __all__ = [
     "REGISTRY",
-    "compatible_matchers",
-    "GlobalDescription",
-    "LocalFeatures",
-    "MatchResult",
+    "Extractor",
+    "GlobalEncoder",
+    "Matcher",
     "ModelSpec",
+    "compatible_matchers",
     "get_encoder",
     "get_extractor",
     "get_matcher",
-    "keypoint_clusters",
     "list_models",
-    "upsample_assignment",
 ]

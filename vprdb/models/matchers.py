@@ -16,8 +16,9 @@ import numpy as np
 import torch
 
 from ..errors import VprdbError
-from .base import LocalFeatures, MatchResult
-from .extractors import carrier_file, load_weights, merge_conf
+from ..types import LocalFeatures, MatchResult
+from .extractors import merge_conf
+from .weights import carrier_file, load_weights
 
 # cv2.findHomography's own defaults, named: other values changed the verdict on hard pairs.
 RANSAC_THRESHOLD_PX = 3.0

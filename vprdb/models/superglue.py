@@ -14,9 +14,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import VprdbError
-from .base import LocalFeatures
-from .extractors import load_into, load_weights
+from ..types import LocalFeatures
 from .matchers import LearnedMatcher, normalized
+from .weights import load_into, load_weights
 
 
 def mlp(channels: list[int]) -> nn.Sequential:

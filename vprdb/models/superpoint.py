@@ -13,8 +13,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import VprdbError
-from .base import LocalFeatures
-from .extractors import Extractor, load_into, load_weights, to_features
+from ..types import LocalFeatures
+from .extractors import TorchExtractor, to_features
+from .weights import load_into, load_weights
 
 CELL = 8  # the detector head predicts one 8x8 cell (+ a dustbin) per output position
 
@@ -87,7 +88,7 @@ def sample_descriptors(keypoints: torch.Tensor, descriptors: torch.Tensor) -> to
     return F.normalize(sampled[0, :, 0].t(), dim=1)
 
 
-class SuperPointExtractor(Extractor):
+class SuperPointExtractor(TorchExtractor):
     """SuperPoint from a user's MagicLeap `superpoint_v1.pth`; 256-D descriptors."""
 
     default_conf: ClassVar[dict[str, Any]] = {

@@ -1,4 +1,4 @@
-"""VLAD maths shared by every global encoder, and the cluster map that routes keypoints to clusters.
+"""VLAD maths shared by every global encoder, and the encoder base class that fits its vocabulary.
 
 Features are cells of a backbone map (B, D, h, w), each L2-normalised. A cell is hard-assigned to one
 cluster (HEAPUtil replaces NetVLAD's soft assignment by its argmax); V_K is the sum of the residuals
@@ -13,8 +13,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..clustering import fit_kmeans
 from ..errors import VprdbError
-from .base import GlobalDescription
+from ..types import GlobalDescription
 
 
 def nearest_centroid(cells: torch.Tensor, centroids: torch.Tensor) -> torch.Tensor:
@@ -68,88 +69,6 @@ def aggregate(
         )
         for i in range(b)
     ]
-
-
-def kmeans_pp_init(cells: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
-    """k-means++ seeding: each next centre drawn with probability proportional to D(x)^2."""
-    sq = np.einsum("ij,ij->i", cells, cells)
-    centres = [cells[rng.integers(len(cells))]]
-    d2 = np.maximum(sq - 2 * cells @ centres[0] + centres[0] @ centres[0], 0)
-    for _ in range(1, k):
-        total = d2.sum()
-        index = rng.choice(len(cells), p=d2 / total) if total > 0 else rng.integers(len(cells))
-        centres.append(cells[index])
-        d2 = np.minimum(d2, np.maximum(sq - 2 * cells @ centres[-1] + centres[-1] @ centres[-1], 0))
-    return np.stack(centres)
-
-
-def nearest(x: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """Index of the nearest centre of each row (||x||^2 does not change the argmin)."""
-    return (2 * x @ centres.T - np.einsum("ij,ij->i", centres, centres)).argmax(1)
-
-
-def fit_kmeans(
-    cells: np.ndarray, k: int, seed: int = 0, max_cells: int = 100_000, iterations: int = 50
-) -> np.ndarray:
-    """Deterministic Lloyd k-means: (M, D) cells -> (K, D) float32 centroids.
-
-    A seeded subsample of at most `max_cells`, seeded k-means++, at most `iterations` rounds (stops
-    early when no cell moves). An emptied cluster takes the cell farthest from its centre. float64
-    keeps the result independent of the BLAS thread count.
-    """
-    cells = np.asarray(cells)
-    if cells.ndim != 2 or len(cells) < k:
-        raise VprdbError(f"a vocabulary of {k} clusters needs at least {k} feature cells (got {cells.shape})")
-    rng = np.random.default_rng(seed)
-    if len(cells) > max_cells:
-        cells = cells[np.sort(rng.choice(len(cells), max_cells, replace=False))]
-    x = cells.astype(np.float64)
-    columns = np.ascontiguousarray(x.T)
-    centres = kmeans_pp_init(x, k, rng)
-    labels = None
-    for _ in range(iterations):
-        new_labels = nearest(x, centres)
-        if labels is not None and np.array_equal(new_labels, labels):
-            break
-        labels = new_labels
-        counts = np.bincount(labels, minlength=k)
-        sums = np.stack([np.bincount(labels, weights=col, minlength=k) for col in columns], 1)
-        empty = np.flatnonzero(counts == 0)
-        if len(empty):
-            d2 = ((x - centres[labels]) ** 2).sum(1)
-        for j in empty:
-            far = d2.argmax()
-            sums[labels[far]] -= x[far]
-            counts[labels[far]] -= 1
-            sums[j], counts[j] = x[far], 1
-            labels[far] = j
-            d2[far] = 0
-        centres = sums / np.maximum(counts, 1)[:, None]
-    return centres.astype(np.float32)
-
-
-def upsample_assignment(assignment: np.ndarray, size: tuple[int, int] = (640, 480)) -> np.ndarray:
-    """(h, w) cluster map -> (H, W) int16 by nearest neighbour, size = (W, H): the per-pixel cluster."""
-    h, w = assignment.shape
-    width, height = size
-    rows = np.minimum((np.arange(height) * h) // height, h - 1)
-    cols = np.minimum((np.arange(width) * w) // width, w - 1)
-    return np.asarray(assignment, np.int16)[rows[:, None], cols[None, :]]
-
-
-def keypoint_clusters(
-    keypoints: np.ndarray, assignment: np.ndarray, image_size: tuple[int, int] = (640, 480)
-) -> np.ndarray:
-    """The cluster of the feature cell each (x, y) pixel keypoint falls in -> (N,) int16.
-
-    Keypoints on or beyond the border take the nearest border cell.
-    """
-    h, w = assignment.shape
-    width, height = image_size
-    keypoints = np.asarray(keypoints, np.float64).reshape(-1, 2)
-    cols = np.clip(np.floor(keypoints[:, 0] * w / width), 0, w - 1).astype(np.int64)
-    rows = np.clip(np.floor(keypoints[:, 1] * h / height), 0, h - 1).astype(np.int64)
-    return np.asarray(assignment, np.int16)[rows, cols]
 
 
 def as_image_batch(images: Any) -> np.ndarray:

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..config import MapSettings
-from ..models import get_encoder, get_extractor, get_matcher
+from ..models import Extractor, GlobalEncoder, Matcher, get_encoder, get_extractor, get_matcher
 
 
-def build_encoder(settings: MapSettings, vocabulary: np.ndarray | None) -> object:
+def build_encoder(settings: MapSettings, vocabulary: np.ndarray | None) -> GlobalEncoder:
     encoder = get_encoder(
         settings.encoder, num_clusters=settings.num_clusters, weights=settings.encoder_weights
     )
@@ -17,12 +17,12 @@ def build_encoder(settings: MapSettings, vocabulary: np.ndarray | None) -> objec
     return encoder
 
 
-def build_extractor(settings: MapSettings) -> object:
+def build_extractor(settings: MapSettings) -> Extractor:
     return get_extractor(
         settings.extractor, max_keypoints=settings.max_keypoints, weights=settings.extractor_weights
     )
 
 
-def build_matcher(name: str, settings: MapSettings, estimator: str | None = None) -> object:
+def build_matcher(name: str, settings: MapSettings, estimator: str | None = None) -> Matcher:
     """A matcher for the map's descriptors; `estimator` applies to mnn-ransac (others refuse it)."""
     return get_matcher(name, extractor=settings.extractor, estimator=estimator)

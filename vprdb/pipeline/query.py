@@ -17,13 +17,12 @@ from threadpoolctl import threadpool_limits
 
 from ..config import QuerySettings
 from ..errors import BadFrameError, VprdbError
+from ..models import Matcher
 from ..sources import Frame
 from ..store import MapStore
 from ..types import GlobalDescription, LocalFeatures, MatchResult
 from .components import build_encoder, build_extractor, build_matcher
 from .frames import prepare_frame
-
-Matcher = object
 
 
 @dataclass

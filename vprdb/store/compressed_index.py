@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 
+from ..clustering import fit_kmeans, nearest
 from ..errors import VprdbError
 
 default_conf = {
@@ -30,7 +31,7 @@ default_conf = {
     "rerank": 100,  # short list re-ranked with the full vectors, when kept
     "keep_full": False,  # keep the full vectors for the re-rank (memory: N x D float32)
     "train_size": 50_000,  # vectors the coarse k-means is trained on
-    "iterations": 12,
+    "iterations": 12,  # coarse k-means rounds at most (fewer when no vector changes list)
     "seed": 0,
 }
 
@@ -53,34 +54,6 @@ def fit_pca(sample: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
     w, v = w[keep], v[:, keep]
     comps = (v.T @ centred.astype(np.float64)) / np.sqrt(w)[:, None] if gram else v.T
     return mean, np.ascontiguousarray(comps, np.float32)
-
-
-def kmeans(x: np.ndarray, k: int, iterations: int, seed: int) -> np.ndarray:
-    """Lloyd's k-means (k, d) float32; an emptied centroid is re-seeded on a random point."""
-    rng = np.random.default_rng(seed)
-    x = np.asarray(x, np.float32)
-    centroids = x[rng.choice(len(x), k, replace=False)].copy()
-    x_sq = np.einsum("ij,ij->i", x, x)
-    for _ in range(iterations):
-        labels = nearest(x, centroids, x_sq)
-        counts = np.bincount(labels, minlength=k)
-        sums = np.zeros_like(centroids)
-        np.add.at(sums, labels, x)
-        empty = counts == 0
-        centroids[~empty] = sums[~empty] / counts[~empty, None]
-        centroids[empty] = x[rng.choice(len(x), int(empty.sum()), replace=False)]
-    return centroids
-
-
-def nearest(x: np.ndarray, centroids: np.ndarray, x_sq: np.ndarray | None = None, chunk: int = 65536):
-    """Index of the nearest centroid of each row, chunked so the distance matrix stays small."""
-    c_sq = np.einsum("ij,ij->i", centroids, centroids)
-    out = np.empty(len(x), np.int64)
-    for s in range(0, len(x), chunk):
-        block = x[s : s + chunk]
-        d = c_sq[None, :] - 2.0 * (block @ centroids.T)
-        out[s : s + chunk] = d.argmin(1)
-    return out
 
 
 class CompressedIndex:
@@ -108,8 +81,12 @@ class CompressedIndex:
         lists = self.conf["lists"] or int(round(np.sqrt(max(size_hint, 1))))
         lists = int(np.clip(lists, 1, len(reduced)))
         self._coarse_dim = min(int(self.conf["coarse_dim"]), reduced.shape[1])
-        self.centroids = kmeans(
-            reduced[:, : self._coarse_dim], lists, int(self.conf["iterations"]), int(self.conf["seed"])
+        self.centroids = fit_kmeans(
+            reduced[:, : self._coarse_dim],
+            lists,
+            seed=int(self.conf["seed"]),
+            max_cells=None,  # train_size already caps the sample
+            iterations=int(self.conf["iterations"]),
         )
         empty = np.zeros(0, np.int64)
         full = np.zeros((0, self._input_dim), np.float32) if self.conf["keep_full"] else None

@@ -9,7 +9,7 @@ import sqlalchemy as sa
 from sqlalchemy.engine import Connection
 
 from ..errors import VprdbError
-from ..models.base import LocalFeatures
+from ..types import LocalFeatures
 from .blobs import stack_blobs
 from .records import UtilityRows
 from .schema import KEY_STRIDE, keypoints, place_clusters, places

@@ -7,7 +7,7 @@ from datetime import datetime
 
 import numpy as np
 
-from ..models.base import GlobalDescription, LocalFeatures
+from ..types import GlobalDescription, LocalFeatures
 
 
 @dataclass
