@@ -17,6 +17,7 @@ TORCH_FREE_MODULES = (
     "vprdb.sequence",
     "vprdb.types",
     "vprdb.overlays",
+    "vprdb.render",
     "vprdb.models",
 )
 
