@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .config import WORK_SIZE
+
 
 @dataclass
 class GlobalDescription:
@@ -66,7 +68,7 @@ class MatchResult:
         return cls(np.zeros((0, 2), np.int64), np.zeros((0,), bool))
 
 
-def upsample_assignment(assignment: np.ndarray, size: tuple[int, int] = (640, 480)) -> np.ndarray:
+def upsample_assignment(assignment: np.ndarray, size: tuple[int, int] = WORK_SIZE) -> np.ndarray:
     """(h, w) cluster map -> (H, W) int16 by nearest neighbour, size = (W, H): the per-pixel cluster."""
     h, w = assignment.shape
     width, height = size
@@ -76,7 +78,7 @@ def upsample_assignment(assignment: np.ndarray, size: tuple[int, int] = (640, 48
 
 
 def keypoint_clusters(
-    keypoints: np.ndarray, assignment: np.ndarray, image_size: tuple[int, int] = (640, 480)
+    keypoints: np.ndarray, assignment: np.ndarray, image_size: tuple[int, int] = WORK_SIZE
 ) -> np.ndarray:
     """The cluster of the feature cell each (x, y) pixel keypoint falls in -> (N,) int16.
 

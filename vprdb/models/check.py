@@ -13,6 +13,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..config import WORK_SIZE
 from . import REGISTRY, get_encoder, get_extractor, get_matcher
 
 # The viewpoint change between the check's image pair: rotation ~3 deg, scale ~0.92, some perspective.
@@ -20,7 +21,7 @@ CHECK_HOMOGRAPHY = np.array([[0.92, 0.05, 28.0], [-0.04, 0.95, 18.0], [1.0e-4, 5
 MIN_CHECK_INLIERS = 10
 
 
-def synthetic_image(size: tuple[int, int] = (640, 480), seed: int = 0) -> np.ndarray:
+def synthetic_image(size: tuple[int, int] = WORK_SIZE, seed: int = 0) -> np.ndarray:
     """A deterministic RGB image of random filled shapes: corners and blobs at many scales."""
     width, height = size
     rng = np.random.default_rng(seed)

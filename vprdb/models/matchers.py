@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..config import WORK_SIZE
 from ..errors import VprdbError
 from ..types import LocalFeatures, MatchResult
 from .extractors import merge_conf
@@ -111,7 +112,7 @@ class MNNRansacMatcher:
         self.conf = merge_conf(name, self.default_conf, conf)
 
     def match(
-        self, q: LocalFeatures, r: LocalFeatures, image_size: tuple[int, int] = (640, 480)
+        self, q: LocalFeatures, r: LocalFeatures, image_size: tuple[int, int] = WORK_SIZE
     ) -> MatchResult:
         if q.descriptors.shape[1:] != r.descriptors.shape[1:]:
             sizes = f"{q.descriptors.shape[1:]} vs {r.descriptors.shape[1:]}"
@@ -151,7 +152,7 @@ class LearnedMatcher:
         raise NotImplementedError
 
     def match(
-        self, q: LocalFeatures, r: LocalFeatures, image_size: tuple[int, int] = (640, 480)
+        self, q: LocalFeatures, r: LocalFeatures, image_size: tuple[int, int] = WORK_SIZE
     ) -> MatchResult:
         if len(q) == 0 or len(r) == 0:
             return MatchResult.empty()

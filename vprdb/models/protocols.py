@@ -11,6 +11,7 @@ from typing import Protocol
 
 import numpy as np
 
+from ..config import WORK_SIZE
 from ..types import GlobalDescription, LocalFeatures, MatchResult
 
 
@@ -68,7 +69,7 @@ class Matcher(Protocol):
     several candidates at once from different threads."""
 
     def match(
-        self, q: LocalFeatures, r: LocalFeatures, image_size: tuple[int, int] = (640, 480)
+        self, q: LocalFeatures, r: LocalFeatures, image_size: tuple[int, int] = WORK_SIZE
     ) -> MatchResult:
         """q (N0 keypoints) and r (N1 keypoints, same D) of images of `image_size` = (W, H) pixels ->
         matches (M, 2) int64 indices into q's and r's keypoints, inliers (M,) bool.

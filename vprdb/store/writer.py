@@ -19,6 +19,7 @@ from sqlalchemy.engine import Connection
 
 from ..config import MapSettings
 from ..errors import VprdbError
+from ..types import LocalFeatures
 from .blobs import from_blob, to_blob
 from .engine import utf8
 from .reads import utility_rows
@@ -178,20 +179,8 @@ class MapWriter:
 
 def _rows(pid: int, rec: PlaceRecord, k: int) -> tuple[dict, list[dict], list[dict]]:
     """The rows of one place: itself, its K cluster rows, and one keypoint row per non-empty cluster."""
+    residuals, clusters, ps_sum = _checked(rec, k)
     d, f = rec.description, rec.features
-    where = f"place {rec.original_path!r}"
-    residuals = np.asarray(d.residuals, np.float32)
-    if residuals.ndim != 2 or residuals.shape[0] != k or d.presence.shape != (k,):
-        raise VprdbError(
-            f"{where}: residuals must be ({k}, D) and presence ({k},), "
-            f"got {residuals.shape} and {d.presence.shape}"
-        )
-    clusters = np.asarray(rec.keypoint_clusters, np.int64)
-    if clusters.shape != (len(f),) or (clusters.size and (clusters.min() < 0 or clusters.max() >= k)):
-        raise VprdbError(f"{where}: keypoint clusters must be {len(f)} values in [0, {k})")
-    ps_sum = np.asarray(rec.ps_sum, np.float64)
-    if ps_sum.shape != (k,):
-        raise VprdbError(f"{where}: ps_sum must be ({k},), got {ps_sum.shape}")
     assignment = np.asarray(d.assignment, np.int16)
     place = {
         "id": pid,
@@ -212,9 +201,7 @@ def _rows(pid: int, rec: PlaceRecord, k: int) -> tuple[dict, list[dict], list[di
         "neg_count": int(rec.neg_count),
         "num_keypoints": len(f),
     }
-    order = np.argsort(clusters, kind="stable")
     counts = np.bincount(clusters, minlength=k)
-    starts = np.concatenate([[0], np.cumsum(counts)])
     presence = np.asarray(d.presence, bool)
     cluster_rows = [
         {
@@ -227,11 +214,37 @@ def _rows(pid: int, rec: PlaceRecord, k: int) -> tuple[dict, list[dict], list[di
         }
         for c in range(k)
     ]
+    return place, cluster_rows, _keypoint_rows(pid, f, clusters, counts)
+
+
+def _checked(rec: PlaceRecord, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A record's residuals (K, D) f32, keypoint clusters (N,) i64 and PS sums (K,) f64, shapes checked."""
+    d, f = rec.description, rec.features
+    where = f"place {rec.original_path!r}"
+    residuals = np.asarray(d.residuals, np.float32)
+    if residuals.ndim != 2 or residuals.shape[0] != k or d.presence.shape != (k,):
+        raise VprdbError(
+            f"{where}: residuals must be ({k}, D) and presence ({k},), "
+            f"got {residuals.shape} and {d.presence.shape}"
+        )
+    clusters = np.asarray(rec.keypoint_clusters, np.int64)
+    if clusters.shape != (len(f),) or (clusters.size and (clusters.min() < 0 or clusters.max() >= k)):
+        raise VprdbError(f"{where}: keypoint clusters must be {len(f)} values in [0, {k})")
+    ps_sum = np.asarray(rec.ps_sum, np.float64)
+    if ps_sum.shape != (k,):
+        raise VprdbError(f"{where}: ps_sum must be ({k},), got {ps_sum.shape}")
+    return residuals, clusters, ps_sum
+
+
+def _keypoint_rows(pid: int, f: LocalFeatures, clusters: np.ndarray, counts: np.ndarray) -> list[dict]:
+    """One row per non-empty cluster: its keypoints, float16 descriptors and scores, in keypoint order."""
+    order = np.argsort(clusters, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(counts)])
     dim = int(f.descriptors.shape[1]) if f.descriptors.ndim == 2 else 0
-    keypoint_rows = []
+    rows = []
     for c in np.flatnonzero(counts):
         sel = order[starts[c] : starts[c + 1]]
-        keypoint_rows.append(
+        rows.append(
             {
                 "key": pid * KEY_STRIDE + int(c),
                 "place_id": pid,
@@ -243,7 +256,7 @@ def _rows(pid: int, rec: PlaceRecord, k: int) -> tuple[dict, list[dict], list[di
                 "scores": to_blob(f.scores[sel], "f2"),
             }
         )
-    return place, cluster_rows, keypoint_rows
+    return rows
 
 
 def _opt(value: float | None) -> float | None:
