@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import re
+import select
 import shutil
 import signal
 import socket
@@ -129,6 +131,22 @@ def wait_for_page(proc: subprocess.Popen, url: str, seconds: float = 60) -> byte
             time.sleep(0.5)
 
 
+def wait_for_stderr(proc: subprocess.Popen, text: str, seconds: float = 60) -> str:
+    """What the process wrote on stderr up to the line holding `text`; fails if it never comes."""
+    deadline = time.monotonic() + seconds
+    seen = b""
+    while text.encode() not in seen:  # raw reads: a buffered readline would hide data from select
+        remaining = deadline - time.monotonic()
+        ready, _, _ = select.select([proc.stderr], [], [], max(remaining, 0))
+        if not ready:
+            pytest.fail(f"no {text!r} on stderr within {seconds} s:\n{seen.decode(errors='replace')}")
+        chunk = os.read(proc.stderr.fileno(), 65536)
+        if not chunk:
+            pytest.fail(f"the process closed stderr before {text!r}:\n{seen.decode(errors='replace')}")
+        seen += chunk
+    return seen.decode()
+
+
 def test_vprdb_serve_binds_loopback_and_stops_on_ctrl_c(small_map):
     port = free_port()
     url = f"http://127.0.0.1:{port}"
@@ -143,6 +161,9 @@ def test_vprdb_serve_binds_loopback_and_stops_on_ctrl_c(small_map):
     )
     try:
         assert b"<html" in wait_for_page(proc, url).lower()
+        # The page answers while the view still builds its panels; Ctrl-C then would be an interrupted
+        # start (exit 130). The ready line comes once the view is whole.
+        announced = wait_for_stderr(proc, "(Ctrl-C stops)")
         listening = subprocess.run(["ss", "-ltnH", f"sport = :{port}"], capture_output=True, text=True)
         if listening.returncode == 0:
             addresses = {line.split()[3] for line in listening.stdout.splitlines()}
@@ -153,7 +174,7 @@ def test_vprdb_serve_binds_loopback_and_stops_on_ctrl_c(small_map):
         except subprocess.TimeoutExpired:
             proc.send_signal(signal.SIGABRT)  # -X faulthandler: every thread's traceback on stderr
             pytest.fail(f"the server did not stop within 60 s of Ctrl-C:\n{proc.communicate()[1]}")
-        stderr = proc.stderr.read()
+        stderr = announced + proc.stderr.read()
         assert code == 0, stderr
         assert url in stderr, stderr
         assert proc.stdout.read() == "", "stdout carries JSON lines only; the server wrote on it"

@@ -108,6 +108,14 @@ class MapViewer:
     def url(self) -> str:
         return f"http://{self.server.get_host()}:{self.server.get_port()}"
 
+    def wait_for_ctrl_c(self) -> None:
+        """Serve until Ctrl-C, then stop: the end of a `vprdb serve` run, not an error."""
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            self.stop()
+
     def stop(self) -> None:
         """Stop the server (idempotent; also run at exit). viser prints "Server stopped" from its event
         loop thread as it ends, so the thread is awaited while stdout points at stderr."""
@@ -449,9 +457,5 @@ def serve(
         store.close()
         raise
     if block:
-        try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            viewer.stop()
+        viewer.wait_for_ctrl_c()
     return viewer

@@ -12,10 +12,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from ..config import (
-    QuerySettings,
-    SequenceSettings,
-)
+from ..config import QuerySettings, SequenceSettings
 from ..errors import VprdbError
 
 app = typer.Typer(

@@ -8,12 +8,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from .app import (
-    app,
-    err,
-    progress_bar,
-    user_errors,
-)
+from .app import app, err, progress_bar, user_errors
 from .localize import eval_table
 
 # ---------------------------------------------------------------------------------------------- models

@@ -10,13 +10,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from ..config import (
-    SELECTION_MODES,
-    TABLE_MODES,
-    QuerySettings,
-    SequenceSettings,
-    parse_clusters,
-)
+from ..config import SELECTION_MODES, TABLE_MODES, QuerySettings, SequenceSettings, parse_clusters
 from .app import (
     QUERY_DEFAULTS,
     SEQ_DEFAULTS,

@@ -8,22 +8,9 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from ..config import (
-    UTILITY_MODES,
-    map_settings,
-)
+from ..config import UTILITY_MODES, map_settings
 from ..errors import VprdbError
-from .app import (
-    QUERY_DEFAULTS,
-    MapArg,
-    SourceArg,
-    app,
-    db_app,
-    emit,
-    err,
-    progress_bar,
-    user_errors,
-)
+from .app import QUERY_DEFAULTS, MapArg, SourceArg, app, db_app, emit, err, progress_bar, user_errors
 
 # ------------------------------------------------------------------------------------------------ init
 

@@ -7,16 +7,8 @@ from typing import Annotated
 
 import typer
 
-from ..config import (
-    QuerySettings,
-)
-from .app import (
-    QUERY_DEFAULTS,
-    MapArg,
-    app,
-    err,
-    user_errors,
-)
+from ..config import QuerySettings
+from .app import QUERY_DEFAULTS, MapArg, app, err, user_errors
 
 # ------------------------------------------------------------------------------------------------ view
 
@@ -39,8 +31,9 @@ def serve(
     from ..viewer import serve as serve_map
 
     with user_errors():
-        err.print(f"serving {map} on http://{host}:{port} (Ctrl-C stops)")
-        serve_map(map, host=host, port=port, block=True, query=QuerySettings(mode=mode))
+        viewer = serve_map(map, host=host, port=port, block=False, query=QuerySettings(mode=mode))
+        err.print(f"serving {map} on {viewer.url} (Ctrl-C stops)", soft_wrap=True, highlight=False)
+        viewer.wait_for_ctrl_c()
 
 
 @app.command()
