@@ -24,7 +24,7 @@ NEXT_REVISION = '''
 import sqlalchemy as sa
 from alembic import op
 
-revision = "0002"
+revision = "next"
 down_revision = "{head}"
 branch_labels = None
 depends_on = None
@@ -76,7 +76,7 @@ def releases(tmp_path):
     shipped = migrate.SCRIPT_LOCATION
     newer = tmp_path / "migrations"
     shutil.copytree(shipped, newer, ignore=shutil.ignore_patterns("__pycache__"))
-    (newer / "versions" / "0002_traverse_note.py").write_text(NEXT_REVISION.format(head=migrate.head()))
+    (newer / "versions" / "next_traverse_note.py").write_text(NEXT_REVISION.format(head=migrate.head()))
     return shipped, newer
 
 
@@ -110,18 +110,36 @@ def test_a_map_at_an_older_revision_is_refused_until_upgraded(target, releases, 
     with store.writer() as w:
         w.ensure_traverse("day")
     store.close()
+    current = migrate.head()
     run_as(monkeypatch, newer)
     for readonly in (True, False):
         with pytest.raises(VprdbError) as err:
             MapStore.open(path, readonly=readonly)
         assert str(err.value) == (
-            f"{path} is at schema revision 0001, older than this vprdb (0002): run `vprdb db upgrade {path}`"
+            f"{path} is at schema revision {current}, older than this vprdb (next): "
+            f"run `vprdb db upgrade {path}`"
         )
-    assert upgrade_map(path) == ("0001", "0002")
+    assert upgrade_map(path) == (current, "next")
     with MapStore.open(path, readonly=True) as store:
         assert [t.name for t in store.traverses()] == ["day"]
     assert "note" in columns(path)["traverses"]
-    assert upgrade_map(path) == ("0002", "0002")  # upgrading a current map changes nothing
+    assert upgrade_map(path) == ("next", "next")  # upgrading a current map changes nothing
+
+
+def test_a_map_of_the_first_release_upgrades_with_its_places_and_gains_a_calibration(target):
+    store = MapStore.create(target, SETTINGS)
+    with store.writer() as w:
+        w.ensure_traverse("day")
+    store.close()
+    downgrade_map(target, "0001")
+    assert "calibration" not in columns(target)["map_meta"]
+    assert upgrade_map(target) == ("0001", migrate.head())
+    with MapStore.open(target) as store:
+        assert [t.name for t in store.traverses()] == ["day"]
+        assert store.calibration() is None
+        with store.writer() as w:
+            w.set_calibration({"noise_inliers": 12.0})
+        assert store.calibration() == {"noise_inliers": 12.0}
 
 
 def test_a_map_from_a_newer_vprdb_is_refused(target, releases, monkeypatch):
@@ -135,7 +153,7 @@ def test_a_map_from_a_newer_vprdb_is_refused(target, releases, monkeypatch):
         lambda: MapStore.open(path, readonly=True),
         lambda: upgrade_map(path),
     ):
-        with pytest.raises(VprdbError, match=r"at schema revision 0002, made by a newer vprdb"):
+        with pytest.raises(VprdbError, match=r"at schema revision next, made by a newer vprdb"):
             opener()
 
 

@@ -185,6 +185,11 @@ class MapStore:
     def model_versions(self) -> dict[str, str]:
         return json.loads(self._meta(map_meta.c.model_versions)[0])
 
+    def calibration(self) -> dict[str, float] | None:
+        """The scoring's calibration stored with the map; None until one is measured."""
+        text = self._meta(map_meta.c.calibration)[0]
+        return None if text is None else json.loads(text)
+
     def es_state(self) -> tuple[np.ndarray, int]:
         blob, n = self._meta(map_meta.c.es_sum, map_meta.c.es_places)
         return from_blob(blob, "f8"), int(n)

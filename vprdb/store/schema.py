@@ -47,6 +47,7 @@ map_meta = sa.Table(
     sa.Column("geo_lon", sa.Double),
     sa.Column("es_sum", sa.LargeBinary, nullable=False),  # (K,) float64
     sa.Column("es_places", sa.BigInteger, nullable=False),  # places the ES sums cover
+    sa.Column("calibration", sa.Text),  # JSON: the scoring's calibration on the map's own places
 )
 
 traverses = sa.Table(

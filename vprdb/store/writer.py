@@ -54,6 +54,10 @@ class MapWriter:
         old = json.loads(self._conn.execute(sa.select(map_meta.c.model_versions)).scalar_one())
         self._meta(model_versions=json.dumps({**old, **versions}, sort_keys=True))
 
+    def set_calibration(self, record: Mapping[str, float] | None) -> None:
+        """Store the scoring's calibration (a small JSON record; None forgets it)."""
+        self._meta(calibration=None if record is None else json.dumps(dict(record), sort_keys=True))
+
     def set_es(self, es_sum: np.ndarray, n_places: int) -> None:
         es_sum = np.asarray(es_sum, np.float64)
         if es_sum.shape != (self._k,):
