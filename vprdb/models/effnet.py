@@ -15,6 +15,7 @@ from efficientnet_lite_pytorch import EfficientNet
 from torch import nn
 
 from ..errors import VprdbError
+from .runtime import CompiledNetwork
 from .vlad import VLADEncoder
 
 # name -> (architecture, carrier module, carrier class, stride-16 channels)
@@ -83,8 +84,12 @@ class EffNetVLAD(VLADEncoder):
 
     Inputs are scaled as the TF Lite models were trained, (x - 127) / 128, not with ImageNet mean/std:
     on GardensPoint (VLAD-16, day_left -> night_right) that is R@1 45.5 against 27.0.
+
+    `runtime` ("auto" | "openvino" | "onnxruntime" | "torch") runs the stride-16 network compiled, see
+    `runtime.CompiledNetwork`: OpenVINO f32 is ~4x faster than eager PyTorch on a 2-core CPU.
     """
 
+    default_conf: dict[str, Any] = {**VLADEncoder.default_conf, "runtime": "auto"}
     mean = (127 / 255,) * 3
     std = (128 / 255,) * 3
 
@@ -96,6 +101,8 @@ class EffNetVLAD(VLADEncoder):
         path = Path(self.conf["weights"]) if self.conf["weights"] else carrier_weights(name)
         self.weights = path
         self.net = Stride16(load_efficientnet(arch, path)).eval().to(self.device)
+        runtime = self.conf["runtime"] if self.device.type == "cpu" else "torch"
+        self.compiled = CompiledNetwork(self.net, name, path, runtime)
 
     def _backbone(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        return self.compiled(x)[0]
