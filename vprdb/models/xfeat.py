@@ -1,0 +1,74 @@
+"""XFeat's sparse keypoints from its dense maps: kornia's `XFeat.detectAndCompute` rules, fewer dense passes.
+
+kornia finds the keypoints with a dense 5x5 NMS over the full-resolution heatmap (307k positions at
+640x480) and then a threshold; here the threshold comes first and only the few thousand positions above
+it are compared with their 24 neighbours, which gives the same set in the same (row-major) order. The
+rest is kornia's: the detection threshold, strict maxima with the 2-pixel border strip excluded, scores
+= heatmap x bilinear reliability, top-k, bicubic descriptors from the L2-normalised map, L2-normalised,
+and keypoints at the pixel centre of the resize to multiples of 32.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from kornia.feature.xfeat import InterpolateSparse2d, XFeat
+
+NMS_RADIUS = 2  # kornia's 5x5 window
+_SPAN = range(-NMS_RADIUS, NMS_RADIUS + 1)
+_OFFSETS = [(dy, dx) for dy in _SPAN for dx in _SPAN if (dy, dx) != (0, 0)]
+
+_bilinear = InterpolateSparse2d("bilinear")
+_bicubic = InterpolateSparse2d("bicubic")
+
+
+def resize_to_32(image: torch.Tensor) -> tuple[torch.Tensor, float, float]:
+    """kornia's input resize to multiples of 32 and the (rh, rw) ratios; no copy when already a multiple."""
+    h, w = image.shape[-2:]
+    h32, w32 = XFeat._resized_size(h, w)
+    if (h32, w32) != (h, w):
+        image = F.interpolate(image, (h32, w32), mode="bilinear", align_corners=False)
+    return image, h / h32, w / w32
+
+
+def strict_maxima(heat: torch.Tensor, threshold: float) -> torch.Tensor:
+    """(H, W) heatmap -> (N, 2) int64 (x, y), row-major: above `threshold` and above all 24 neighbours.
+
+    The same positions as kornia's `nms2d(heat, (5, 5), mask_only=True) & (heat > threshold)`: the
+    2-pixel border strip, whose window runs off the map, never qualifies, nor does a tied maximum.
+    """
+    height, width = heat.shape
+    r = NMS_RADIUS
+    ys, xs = torch.nonzero(heat[r : height - r, r : width - r] > threshold, as_tuple=True)
+    index = (ys + r) * width + (xs + r)
+    flat = heat.reshape(-1)
+    shifts = torch.tensor([dy * width + dx for dy, dx in _OFFSETS])
+    strict = (flat[index][:, None] > flat[index[:, None] + shifts]).all(-1)
+    return torch.stack([xs[strict] + r, ys[strict] + r], -1)
+
+
+def select(
+    feats: torch.Tensor,
+    logits: torch.Tensor,
+    reliability: torch.Tensor,
+    top_k: int,
+    threshold: float,
+    ratio: tuple[float, float],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One image's XFeatModel maps -> keypoints (N, 2) in input pixels, descriptors (N, 64), scores (N,).
+
+    `ratio` is (rh, rw) of `resize_to_32`; the N <= top_k keypoints come best first, scores above 0.
+    """
+    heat = XFeat._get_kpts_heatmap(logits)  # (1, 1, H, W): softmax over 65 bins, dustbin dropped
+    height, width = heat.shape[-2:]
+    pos = strict_maxima(heat[0, 0], threshold)[None]  # (1, N, 2)
+    peak = heat[0, 0, pos[0, :, 1], pos[0, :, 0]]  # kornia's nearest sampling at an integer pixel
+    scores = (peak * _bilinear(reliability, pos, height, width).squeeze(-1)).float()
+    scores, order = torch.topk(scores, k=min(top_k, scores.shape[-1]), dim=-1, largest=True, sorted=True)
+    pos = pos[:, order[0]]
+    dense = F.normalize(feats, dim=1)
+    descriptors = F.normalize(_bicubic(dense, pos, height, width), dim=-1)
+    rh, rw = ratio
+    keypoints = (pos + 0.5) * torch.tensor([rw, rh]) - 0.5
+    rows = torch.nonzero(scores[0] > 0).squeeze(-1)
+    return keypoints[0][rows], descriptors[0][rows], scores[0][rows]
