@@ -34,6 +34,8 @@ EXPORTER = f"torch-{torch.__version__}-opset{OPSET}-v1"
 AGREEMENT = 1e-3
 
 Run = Callable[[np.ndarray], list[np.ndarray]]
+# torch's exporter keeps global state: two threads exporting at once make one of them fail.
+_EXPORT_LOCK = threading.Lock()
 
 
 def cache_dir() -> Path:
@@ -73,12 +75,15 @@ def _importable(module: str) -> bool:
 
 
 def export_onnx(module: torch.nn.Module, example: torch.Tensor, path: Path) -> None:
-    """Trace `module` at the example's size into an ONNX file, atomically: temp file, then rename."""
+    """Trace `module` at the example's size into an ONNX file, atomically: temp file, then rename.
+
+    Processes exporting the same file at once each rename a complete file of their own over it.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-", suffix=".tmp")
     os.close(fd)
     try:
-        with warnings.catch_warnings():
+        with _EXPORT_LOCK, warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer notes
             torch.onnx.export(module, (example,), tmp, opset_version=OPSET, dynamo=False)
         os.replace(tmp, path)
@@ -130,8 +135,9 @@ class CompiledNetwork:
         self.name = name
         self.requested = runtime
         self.runtime = resolve_runtime(runtime)
-        if runtime not in ("auto", "torch") and self.runtime != runtime:
-            self._fall_back(f"{runtime} (with onnx) is not installed")
+        if runtime != "torch" and self.runtime == "torch":
+            wanted = "openvino or onnxruntime" if runtime == "auto" else runtime
+            self._fall_back(f"{wanted} (with onnx) is not installed")
         self._weights = weights
         self._digest: str | None = None
         self._runs: dict[tuple[int, ...], Run] = {}

@@ -10,6 +10,7 @@ and keypoints at the pixel centre of the resize to multiples of 32.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from kornia.feature.xfeat import InterpolateSparse2d, XFeat
@@ -36,15 +37,20 @@ def strict_maxima(heat: torch.Tensor, threshold: float) -> torch.Tensor:
 
     The same positions as kornia's `nms2d(heat, (5, 5), mask_only=True) & (heat > threshold)`: the
     2-pixel border strip, whose window runs off the map, never qualifies, nor does a tied maximum.
+    In numpy, one neighbour at a time over the shrinking candidate set: small single-threaded steps,
+    which on a busy 2-core CPU do not wait on a second torch thread.
     """
     height, width = heat.shape
     r = NMS_RADIUS
-    ys, xs = torch.nonzero(heat[r : height - r, r : width - r] > threshold, as_tuple=True)
+    values = heat.numpy()
+    ys, xs = np.nonzero(values[r : height - r, r : width - r] > threshold)
     index = (ys + r) * width + (xs + r)
-    flat = heat.reshape(-1)
-    shifts = torch.tensor([dy * width + dx for dy, dx in _OFFSETS])
-    strict = (flat[index][:, None] > flat[index[:, None] + shifts]).all(-1)
-    return torch.stack([xs[strict] + r, ys[strict] + r], -1)
+    flat = values.reshape(-1)
+    peak = flat[index]
+    for dy, dx in _OFFSETS:
+        strict = peak > flat[index + (dy * width + dx)]
+        index, peak = index[strict], peak[strict]
+    return torch.from_numpy(np.stack([index % width, index // width], -1).astype(np.int64))
 
 
 def select(
