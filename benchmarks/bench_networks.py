@@ -26,8 +26,9 @@ from scipy.spatial import cKDTree
 
 from vprdb.images import decode_image, to_working
 from vprdb.models import get_encoder, get_extractor
-from vprdb.models.extractors import carrier_file, image_to_tensor, to_features
+from vprdb.models.extractors import image_to_tensor, to_features
 from vprdb.models.runtime import CompiledNetwork, resolve_runtime
+from vprdb.models.weights import carrier_file
 from vprdb.models.xfeat import resize_to_32, select
 
 from .common import GARDENS, gardens_available, machine, parser, print_targets, target, write_json

@@ -28,7 +28,8 @@ from ..errors import VprdbError
 
 RUNTIMES = ("auto", "openvino", "onnxruntime", "torch")
 OPSET = 17
-# Part of every cache key: a new torch, opset or graph convention invalidates the exported files.
+# Part of every cache key: a new torch, opset or graph convention invalidates the exported files. A changed
+# network behind the same weights (a new kornia) is caught by the check against PyTorch at every load.
 EXPORTER = f"torch-{torch.__version__}-opset{OPSET}-v1"
 # The compiled network must reproduce PyTorch on a probe input within this share of the output's range.
 AGREEMENT = 1e-3
@@ -133,7 +134,6 @@ class CompiledNetwork:
     def __init__(self, module: torch.nn.Module, name: str, weights: Path, runtime: str = "auto") -> None:
         self.module = module.eval()
         self.name = name
-        self.requested = runtime
         self.runtime = resolve_runtime(runtime)
         if runtime != "torch" and self.runtime == "torch":
             wanted = "openvino or onnxruntime" if runtime == "auto" else runtime
