@@ -5,9 +5,9 @@
 On GardensPoint day_right frames at working size (textures without the real data), after two warm-up
 calls, one call of every variant per round, in turn, so a change in the machine's load hits all of them:
 (a) EfficientNet-Lite0 to stride 16: torch, OpenVINO f32, ONNX Runtime, and OpenVINO's bf16 for reference;
-(b) the XFeat backbone, the same runtimes;
-(c) XFeat's keypoint selection on the backbone's maps: kornia's `detectAndCompute` after the network
-    against `vprdb.models.xfeat.select`;
+(b) the XFeat backbone with its dense maps (`XFeatMaps`: normalised descriptors, heatmap), same runtimes;
+(c) XFeat's keypoint selection: kornia's `detectAndCompute` after the network (dense steps included)
+    against `vprdb.models.xfeat.select` on `XFeatMaps`' outputs (its dense steps counted in (b));
 (d) one frame end to end (encoder features + `extract`): the old path (eager torch, kornia) against the
     default one. Max differences are against eager torch on the same frame.
 """
@@ -29,7 +29,7 @@ from vprdb.models import get_encoder, get_extractor
 from vprdb.models.extractors import image_to_tensor, to_features
 from vprdb.models.runtime import CompiledNetwork, resolve_runtime
 from vprdb.models.weights import carrier_file
-from vprdb.models.xfeat import resize_to_32, select
+from vprdb.models.xfeat import XFeatMaps, resize_to_32, select
 
 from .common import GARDENS, gardens_available, machine, parser, print_targets, target, write_json
 
@@ -107,6 +107,7 @@ def keypoint_selection(xfeat: Any, image: np.ndarray, repeats: int) -> dict:
     tensor = image_to_tensor(image)
     with torch.inference_mode():
         maps = xfeat.model.net(tensor)
+        dense_maps = XFeatMaps(xfeat.model.net)(tensor)
 
     class Maps(torch.nn.Module):  # kornia's XFeat with its network answered from the maps above
         def __init__(self) -> None:
@@ -130,7 +131,7 @@ def keypoint_selection(xfeat: Any, image: np.ndarray, repeats: int) -> dict:
     def fast_post() -> Any:
         with torch.inference_mode():
             x, rh, rw = resize_to_32(tensor)
-            return to_features(*select(*maps, k, threshold, (rh, rw)))
+            return to_features(*select(*dense_maps, k, threshold, (rh, rw)))
 
     old, new = kornia_post(), fast_post()
     same = np.array_equal(old.keypoints, new.keypoints) and np.array_equal(old.descriptors, new.descriptors)
@@ -197,8 +198,8 @@ def main() -> None:
         "threads": args.threads,
         "repeats": repeats,
         "effnet-lite0 stride 16": network("effnet-lite0-vlad", enc.net, enc.weights, x, repeats),
-        "xfeat backbone": network(
-            "xfeat", ext.model.net, Path(xfeat_weights), image_to_tensor(images[0]), repeats
+        "xfeat backbone + dense maps": network(
+            "xfeat", XFeatMaps(ext.model.net), Path(xfeat_weights), image_to_tensor(images[0]), repeats
         ),
         "xfeat keypoint selection": keypoint_selection(ext, images[0], repeats),
         "end to end": end_to_end(images, repeats),

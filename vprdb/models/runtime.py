@@ -147,7 +147,8 @@ class CompiledNetwork:
         """The cached ONNX file of this network at input `shape`."""
         if self._digest is None:
             self._digest = file_digest(self._weights)
-        key = hashlib.sha256(f"{self.name}|{self._digest}|{shape}|{EXPORTER}".encode()).hexdigest()[:20]
+        graph = f"{self.name}|{type(self.module).__qualname__}|{self._digest}|{shape}|{EXPORTER}"
+        key = hashlib.sha256(graph.encode()).hexdigest()[:20]
         return cache_dir() / "onnx" / f"{self.name}-{'x'.join(map(str, shape))}-{key}.onnx"
 
     def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:

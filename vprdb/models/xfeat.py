@@ -1,5 +1,7 @@
 """XFeat's sparse keypoints from its dense maps: kornia's `XFeat.detectAndCompute` rules, fewer dense passes.
 
+The dense steps (descriptor normalisation, heatmap) join the backbone in `XFeatMaps`, compiled as one.
+
 kornia finds the keypoints with a dense 5x5 NMS over the full-resolution heatmap (307k positions at
 640x480) and then a threshold; here the threshold comes first and only the few thousand positions above
 it are compared with their 24 neighbours, which gives the same set in the same (row-major) order. The
@@ -14,6 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from kornia.feature.xfeat import InterpolateSparse2d, XFeat
+from torch import nn
 
 NMS_RADIUS = 2  # kornia's 5x5 window
 _SPAN = range(-NMS_RADIUS, NMS_RADIUS + 1)
@@ -53,26 +56,42 @@ def strict_maxima(heat: torch.Tensor, threshold: float) -> torch.Tensor:
     return torch.from_numpy(np.stack([index % width, index // width], -1).astype(np.int64))
 
 
+class XFeatMaps(nn.Module):
+    """XFeatModel and the dense half of kornia's post-processing, one graph for the runtime to compile.
+
+    Outputs the L2-normalised descriptor map (B, 64, H/8, W/8), the full-resolution keypoint heatmap
+    (B, 1, H, W) and the reliability map (B, 1, H/8, W/8), with kornia's own functions. In the runtime
+    these dense steps run on its threads; in torch, on a busy 2-core CPU, they stalled on the second
+    torch thread (keypoint selection 43 ms on 2 threads against 11 on 1).
+    """
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        feats, logits, reliability = self.net(x)
+        return F.normalize(feats, dim=1), XFeat._get_kpts_heatmap(logits), reliability
+
+
 def select(
-    feats: torch.Tensor,
-    logits: torch.Tensor,
+    dense: torch.Tensor,
+    heat: torch.Tensor,
     reliability: torch.Tensor,
     top_k: int,
     threshold: float,
     ratio: tuple[float, float],
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One image's XFeatModel maps -> keypoints (N, 2) in input pixels, descriptors (N, 64), scores (N,).
+    """One image's `XFeatMaps` -> keypoints (N, 2) in input pixels, descriptors (N, 64), scores (N,).
 
     `ratio` is (rh, rw) of `resize_to_32`; the N <= top_k keypoints come best first, scores above 0.
     """
-    heat = XFeat._get_kpts_heatmap(logits)  # (1, 1, H, W): softmax over 65 bins, dustbin dropped
     height, width = heat.shape[-2:]
     pos = strict_maxima(heat[0, 0], threshold)[None]  # (1, N, 2)
     peak = heat[0, 0, pos[0, :, 1], pos[0, :, 0]]  # kornia's nearest sampling at an integer pixel
     scores = (peak * _bilinear(reliability, pos, height, width).squeeze(-1)).float()
     scores, order = torch.topk(scores, k=min(top_k, scores.shape[-1]), dim=-1, largest=True, sorted=True)
     pos = pos[:, order[0]]
-    dense = F.normalize(feats, dim=1)
     descriptors = F.normalize(_bicubic(dense, pos, height, width), dim=-1)
     rh, rw = ratio
     keypoints = (pos + 0.5) * torch.tensor([rw, rh]) - 0.5
