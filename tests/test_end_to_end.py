@@ -39,7 +39,7 @@ def test_query_from_a_pipe_gives_one_json_line_per_frame_and_survives_a_bad_one(
         assert set(line["timings_ms"]) == STAGES
         assert set(line["place"]) == {"id", "traverse", "seq_index", "x", "y"}
         assert line["place"]["traverse"] == "reference"
-        assert 0 <= line["score"] <= 1 and line["inliers"] >= 0
+        assert 0 <= line["paper_score"] <= 1 and line["inliers"] >= 0
         assert len(line["top"]) == 20
         assert [c["score"] for c in line["top"]] == sorted((c["score"] for c in line["top"]), reverse=True)
 

@@ -15,6 +15,7 @@ TORCH_FREE_MODULES = (
     "vprdb.store",
     "vprdb.utility",
     "vprdb.sequence",
+    "vprdb.scoring",
     "vprdb.types",
     "vprdb.overlays",
     "vprdb.render",

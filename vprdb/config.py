@@ -20,6 +20,7 @@ SELECTION_MODES: tuple[str, ...] = ("vanilla", "es", "ps", "es+ps", "clusters")
 PER_PLACE_MODES: tuple[str, ...] = SELECTION_MODES[:4]  # each place keeps its own clusters
 UTILITY_MODES: tuple[str, ...] = PER_PLACE_MODES[1:]  # decided by ES/PS utility (what compaction drops)
 TABLE_MODES: tuple[str, ...] = ("vanilla", "clusters", "es", "ps", "es+ps")  # the paper's Table I order
+SCORINGS: tuple[str, ...] = ("fused", "paper")  # how a verified shortlist is ranked
 
 WORK_WIDTH = 640
 WORK_HEIGHT = 480
@@ -76,12 +77,15 @@ class QuerySettings:
     clusters: tuple[int, ...] = ()  # for mode "clusters" (the Cluster Consistency baseline)
     threads: int = 2  # candidates verified in parallel (OpenCV releases the GIL)
     cache_places: int = 256  # kept keypoints of recent candidates held in memory (a stream revisits them)
+    scoring: str = "fused"  # "fused": global and local evidence (vprdb/scoring.py); "paper": inliers only
 
     def __post_init__(self) -> None:
         if self.mode not in SELECTION_MODES:
             raise VprdbError(f"mode must be one of {', '.join(SELECTION_MODES)} (got {self.mode!r})")
         if self.top_c < 1:
             raise VprdbError(f"top_c must be >= 1 (got {self.top_c})")
+        if self.scoring not in SCORINGS:
+            raise VprdbError(f"scoring must be one of {', '.join(SCORINGS)} (got {self.scoring!r})")
         if self.mode == "clusters" and not self.clusters:
             raise VprdbError("mode 'clusters' needs a cluster list (--clusters 0,3,5)")
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from .config import SequenceSettings, map_settings
 from .evaluate import EvalReport, evaluate, load_ground_truth
-from .pipeline import Ingestor
+from .pipeline import Ingestor, calibrate_map
 from .sources import open_source
 from .store import MapStore
 from .synthetic import StreetConfig, write_demo
@@ -48,6 +48,7 @@ def run_demo(
             open_source(str(paths.reference)), "reference", "synthetic, daylight"
         )
         log(f"ingested {report.ingested} places at {report.rate:.2f} img/s")
+        calibrate_map(store)
     with MapStore.open(map_path, readonly=True) as store:
         evaluation = evaluate(
             store,

@@ -62,6 +62,13 @@ EstimatorOpt = Annotated[
         "(~20x faster verification; -3 R@1 on GardensPoint's hardest pair)."
     ),
 ]
+ScoringOpt = Annotated[
+    str,
+    typer.Option(
+        help="How the verified candidates are ranked: fused (global and local evidence, weighed by the "
+        "map's own calibration) or paper (HEAPUtil's inliers / (query + candidate keypoints))."
+    ),
+]
 TrustOpt = Annotated[
     float, typer.Option(help="Sequence filter: belief mass above which the sequence answer is trusted.")
 ]

@@ -18,6 +18,7 @@ from .app import (
     JumpOpt,
     MapArg,
     MaxSpeedOpt,
+    ScoringOpt,
     SourceArg,
     TrustOpt,
     app,
@@ -39,6 +40,7 @@ def query(
     ] = QUERY_DEFAULTS.mode,
     matcher: Annotated[str | None, typer.Option(help="Matcher (default: the map's).")] = None,
     estimator: EstimatorOpt = None,
+    scoring: ScoringOpt = QUERY_DEFAULTS.scoring,
     top_c: Annotated[
         int, typer.Option(help="Candidates retrieved by the global descriptor.")
     ] = QUERY_DEFAULTS.top_c,
@@ -83,6 +85,7 @@ def query(
             top_x=top_x,
             clusters=parse_clusters(clusters),
             threads=threads,
+            scoring=scoring,
         )
         store = MapStore.open(map, readonly=True)
         localizer = Localizer(store, settings)
@@ -143,6 +146,7 @@ def eval_cmd(
     ] = None,
     matchers: Annotated[str, typer.Option(help="Comma-separated matchers, or 'all' compatible ones.")] = "",
     estimator: EstimatorOpt = None,
+    scoring: ScoringOpt = QUERY_DEFAULTS.scoring,
     modes: Annotated[str, typer.Option(help="Comma-separated selection modes.")] = ",".join(TABLE_MODES),
     clusters: Annotated[
         str,
@@ -195,6 +199,7 @@ def eval_cmd(
                 clusters=parse_clusters(clusters),
                 reference_traverse=traverse,
                 estimator=estimator,
+                scoring=scoring,
                 sequence=SequenceSettings(
                     max_speed=max_speed, jump_probability=jump_probability, trust_mass=trust_mass
                 )

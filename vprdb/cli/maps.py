@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -88,7 +89,7 @@ def ingest(
 
     Re-running the same ingest is idempotent (frames are identified by sha256) and resumes a killed run.
     """
-    from ..pipeline import Ingestor
+    from ..pipeline import Ingestor, calibrate_map
     from ..sources import open_source
 
     with user_errors():
@@ -120,10 +121,38 @@ def ingest(
             report = Ingestor(store, batch_size=batch_size, strict=strict, events=on_event).run(
                 frames, traverse, conditions
             )
+            if report.ingested or (store.place_count() and store.calibration() is None):
+                bar.console.print(calibration_line(calibrate_map(store)))
     err.print(
         f"ingested {report.ingested}, skipped {report.bad}, duplicates {report.duplicates} "
         f"in {report.seconds:.1f} s ({report.rate:.2f} img/s)"
     )
+
+
+def calibration_line(calibration) -> str:
+    if not calibration.pairs:
+        return "scoring calibration: the map is too small for wrong pairs (the shortlist alone is the null)"
+    return (
+        f"scoring calibration: {calibration.pairs} wrong place pairs of the map verify with up to "
+        f"{math.expm1(calibration.floor):.0f} inliers (95%)"
+    )
+
+
+@app.command()
+def calibrate(map: MapArg) -> None:
+    """Measure how the map's own wrong place pairs verify, for the fused score (`ingest` does this too).
+
+    The fused score weighs a candidate's inliers against this noise: on a map whose wrong places verify
+    well (repetitive texture), verification must be decisive to override the global order. Label-free:
+    wrong pairs are random places far apart on the map. Needed once for maps made before calibration.
+    """
+    from ..pipeline import calibrate_map
+    from ..store import MapStore
+
+    with user_errors(), MapStore.open(map) as store:
+        if store.place_count() == 0:
+            raise VprdbError(f"{map}: the map has no places yet (ingest a traverse first)")
+        err.print(calibration_line(calibrate_map(store)))
 
 
 def _open_or_create(map: str, position_kind: str | None):

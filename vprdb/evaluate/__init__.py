@@ -49,6 +49,7 @@ def evaluate(
     sequence: SequenceSettings | None = None,
     estimator: str | None = None,
     threads: int = QuerySettings.threads,
+    scoring: str = QuerySettings.scoring,
     progress: Callable[[int], None] | None = None,
 ) -> EvalReport:
     """Run every query once through retrieval and every (matcher, mode) through verification.
@@ -56,7 +57,8 @@ def evaluate(
     `sweep` lists top-X values to run the PS and ES+PS modes among `modes` with (the paper's Fig. 4).
     """
     start = time.perf_counter()
-    localizer = Localizer(store, QuerySettings(mode="vanilla", top_c=top_c, threads=threads))
+    query = QuerySettings(mode="vanilla", top_c=top_c, threads=threads, scoring=scoring)
+    localizer = Localizer(store, query)
     try:
         judge = Correctness(store, gt, tolerance, reference_traverse)
         names = list(matchers or [store.settings.matcher])

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import VprdbError
-from ..pipeline import Localizer, prepare_frame, rerank
+from ..pipeline import Localizer, prepare_frame
 from ..sources import Frame
 from ..types import LocalFeatures
 from ..utility import DEFAULT_TOP_X, UtilityView, keypoint_mask
@@ -18,7 +18,7 @@ from .ground_truth import Correctness, GroundTruth
 
 @dataclass
 class QueryTrace:
-    """One query's reranked shortlist under one (matcher, mode): what the sequence filter consumes."""
+    """One query's ranked shortlist under one (matcher, mode), with the paper scores the filter consumes."""
 
     name: str
     place_ids: np.ndarray
@@ -132,11 +132,11 @@ def collect(
             t0 = time.perf_counter()
             candidates, _ = localizer.verify(features, ids, dists, kept_refs, matchers[cfg.matcher])
             cfg.match_s += time.perf_counter() - t0
-            ranked = rerank(candidates)
+            ranked = localizer.rank(candidates)
             ranked_ids = [c.place_id for c in ranked]
             cfg.correct.append(judge.flags(target, ranked_ids))
             cfg.traces.append(
-                QueryTrace(frame.name, np.array(ranked_ids), np.array([c.score for c in ranked]))
+                QueryTrace(frame.name, np.array(ranked_ids), np.array([c.paper_score for c in ranked]))
             )
         out.queries += 1
         if progress:

@@ -7,10 +7,11 @@ tracking (`tracking.py`): the causal place filter over a query stream's shortlis
 stream (`stream.py`): a query stream's answers as JSON-ready lines (`vprdb query`)
 """
 
+from .calibration import calibrate_map, measure_calibration
 from .components import build_encoder, build_extractor, build_matcher
 from .frames import prepare_frame
 from .ingest import Ingestor, IngestReport, MapUtilityState, PreparedFrame
-from .query import Candidate, KeptKeypointCache, Localizer, QueryResult, localize_frames, rerank
+from .query import Candidate, KeptKeypointCache, Localizer, QueryResult, localize_frames
 from .stream import StreamAnswer, answer_stream, result_json
 from .tracking import TrajectoryTracker
 
@@ -27,10 +28,11 @@ __all__ = [
     "TrajectoryTracker",
     "answer_stream",
     "build_encoder",
+    "calibrate_map",
     "build_extractor",
     "build_matcher",
     "localize_frames",
+    "measure_calibration",
     "prepare_frame",
-    "rerank",
     "result_json",
 ]

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from .. import scoring
 from ..config import QuerySettings
 from ..errors import BadFrameError, VprdbError
 from ..models import Matcher
@@ -27,11 +28,18 @@ from .frames import prepare_frame
 
 @dataclass
 class Candidate:
+    """One shortlisted place after verification.
+
+    score: what the ranking sorts by (the query's `scoring`); paper_score: inliers / (n_q + n_ref), the
+    scale-free evidence the sequence filter consumes whatever the ranking.
+    """
+
     place_id: int
     global_distance: float
     score: float = 0.0
     inliers: int = 0
     kept_keypoints: int = 0
+    paper_score: float = 0.0
 
 
 @dataclass
@@ -61,6 +69,8 @@ class Localizer:
         self.matcher = build_matcher(query.matcher or self.settings.matcher, self.settings, query.estimator)
         self.index = store.global_index()
         self.view = store.utility_view()
+        stored = store.calibration()  # measured at ingest; a map from before calibration has none
+        self.calibration = scoring.Calibration.from_dict(stored) if stored else scoring.NEUTRAL
         self.kept = self.view.kept_masks(query.mode, query.top_x, query.clusters)
         self.size = (self.settings.width, self.settings.height)
         self.traverse_names = {t.id: t.name for t in store.traverses()}
@@ -118,16 +128,30 @@ class Localizer:
         """
         matcher = matcher or self.matcher
         results = list(self._pool.map(lambda i: matcher.match(features, refs[int(i)], self.size), ids))
-        candidates = []
-        for i, dist, res in zip(ids, dists, results, strict=True):
-            n_ref = len(refs[int(i)])
-            total = len(features) + n_ref
-            candidates.append(
-                Candidate(
-                    int(i), float(dist), res.num_inliers / total if total else 0.0, res.num_inliers, n_ref
-                )
-            )
+        inliers = np.array([r.num_inliers for r in results], np.int64)
+        n_ref = np.array([len(refs[int(i)]) for i in ids], np.int64)
+        paper = scoring.paper_score(inliers, len(features), n_ref)
+        candidates = [
+            Candidate(int(i), float(d), float(p), int(k), int(n), float(p))
+            for i, d, p, k, n in zip(ids, dists, paper, inliers, n_ref, strict=True)
+        ]
         return candidates, results
+
+    def rank(self, candidates: list[Candidate]) -> list[Candidate]:
+        """Score a verified shortlist (in retrieval order) by the query's scoring; best first.
+
+        Ties keep the global retrieval order.
+        """
+        if self.query.scoring == "fused" and candidates:
+            fused = scoring.fused_score(
+                np.array([c.inliers for c in candidates]),
+                np.array([c.global_distance for c in candidates]),
+                self.calibration,
+            )
+            for c, value in zip(candidates, fused, strict=True):
+                c.score = float(value)
+        order = scoring.rank_order(np.array([c.score for c in candidates]))
+        return [candidates[j] for j in order]
 
     def rematch(self, image: np.ndarray, place_id: int) -> tuple[LocalFeatures, MatchResult]:
         """The query's keypoints and their matches with one place's kept keypoints (what the view draws)."""
@@ -147,7 +171,7 @@ class Localizer:
         t3 = time.perf_counter()
         candidates, results = self.verify(features, ids, dists, refs)
         t4 = time.perf_counter()
-        ranked = rerank(candidates)
+        ranked = self.rank(candidates)
         t5 = time.perf_counter()
         timings = {
             "decode": decode_ms,
@@ -192,12 +216,6 @@ class KeptKeypointCache:
         while len(self._items) > self.capacity:
             self._items.popitem(last=False)
         return out
-
-
-def rerank(candidates: list[Candidate]) -> list[Candidate]:
-    """Best score first; ties keep the global retrieval order."""
-    order = sorted(range(len(candidates)), key=lambda j: (-candidates[j].score, j))
-    return [candidates[j] for j in order]
 
 
 def localize_frames(

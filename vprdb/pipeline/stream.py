@@ -20,13 +20,18 @@ class StreamAnswer:
 
 
 def result_json(localizer: Localizer, frame: Frame, result: QueryResult, with_top: bool) -> dict:
-    """One query's JSON line: the frame, the best place, its score, and per-stage timings."""
+    """One query's JSON line: the frame, the best place, its scores, and per-stage timings.
+
+    "score" is what the ranking sorted by (fused: robust z units, higher is better; paper: equal to
+    "paper_score", inliers / (query + candidate keypoints), in [0, 1]).
+    """
     meta = localizer.place_meta
     best = result.best
     out = {
         "frame": frame.name,
         "place": meta(best.place_id),
         "score": round(best.score, 5),
+        "paper_score": round(best.paper_score, 5),
         "inliers": best.inliers,
         "query_keypoints": result.query_keypoints,
         "timings_ms": {k: round(v, 2) for k, v in result.timings_ms.items()},
@@ -36,6 +41,7 @@ def result_json(localizer: Localizer, frame: Frame, result: QueryResult, with_to
             {
                 "place_id": c.place_id,
                 "score": round(c.score, 5),
+                "paper_score": round(c.paper_score, 5),
                 "inliers": c.inliers,
                 "kept_keypoints": c.kept_keypoints,
                 "global_distance": round(c.global_distance, 5),

@@ -44,7 +44,7 @@ class TrajectoryTracker:
         self.last_time = now
         view = self.localizer.view
         rows = np.array([view.row[c.place_id] for c in result.candidates], int)
-        out = self.filter.update(rows, np.array([c.score for c in result.candidates]))
+        out = self.filter.update(rows, np.array([c.paper_score for c in result.candidates]))
         meta = self.localizer.place_meta
         return {
             "place": meta(int(view.place_ids[out.place])),

@@ -1,0 +1,133 @@
+"""Ranking a verified shortlist: the paper's score, the fused score, and the map's own calibration."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import run_cli
+
+from vprdb import scoring
+from vprdb.config import QuerySettings
+from vprdb.errors import VprdbError
+from vprdb.images import decode_image, to_working
+from vprdb.pipeline import Localizer, measure_calibration
+from vprdb.pipeline.components import build_matcher
+from vprdb.store import MapStore
+
+C = 20
+
+
+def noisy_shortlist(rng: np.random.Generator, chance_inliers: float) -> tuple[np.ndarray, np.ndarray]:
+    """A shortlist whose right place is first by global distance and whose inliers are all chance.
+
+    The repetitive-corridor case: every place verifies about as well as the right one, so the inliers
+    carry no information and only the global order does.
+    """
+    distances = np.sort(rng.uniform(0.9, 1.3, C))
+    distances[0] -= 0.15  # the right place stands out globally
+    return rng.poisson(chance_inliers, C), distances
+
+
+def test_the_paper_score_is_inliers_over_both_keypoint_counts():
+    assert np.allclose(scoring.paper_score([10, 0, 5], 100, [100, 0, 0]), [10 / 200, 0.0, 5 / 100])
+    assert scoring.paper_score([0], 0, [0])[0] == 0.0
+
+
+def test_verification_no_better_than_the_maps_wrong_pairs_leaves_the_global_order_standing():
+    rng = np.random.default_rng(0)
+    # The map's wrong pairs (same condition) verify with ~100 inliers; a night query's candidates, all
+    # by chance, with ~60: nothing in the shortlist verifies better than a wrong place of the map does.
+    calibration = scoring.calibrate(rng.poisson(100.0, 300))
+    paper_right = fused_right = 0
+    for _ in range(200):
+        inliers, distances = noisy_shortlist(rng, chance_inliers=60.0)
+        paper = scoring.paper_score(inliers, 2048, np.full(C, 2048))
+        paper_right += scoring.rank_order(paper)[0] == 0
+        fused_right += scoring.rank_order(scoring.fused_score(inliers, distances, calibration))[0] == 0
+    assert paper_right < 40  # the paper picks whichever wrong place verified best by chance
+    assert fused_right == 200
+    assert scoring.verification_gate(inliers, calibration) == 0.0
+
+
+def test_without_a_calibration_the_gate_is_open_for_any_verified_inlier():
+    assert scoring.verification_gate(np.array([0, 3, 1]), scoring.NEUTRAL) == 1.0
+    assert scoring.verification_gate(np.zeros(5), scoring.NEUTRAL) == 0.0
+
+
+def test_decisive_verification_overrides_the_global_order():
+    rng = np.random.default_rng(1)
+    calibration = scoring.calibrate(rng.poisson(10.0, 300))
+    for _ in range(100):
+        inliers, distances = rng.poisson(10.0, C), np.sort(rng.uniform(0.9, 1.3, C))
+        right = int(rng.integers(1, C))
+        inliers[right] = 150
+        assert scoring.rank_order(scoring.fused_score(inliers, distances, calibration))[0] == right
+
+
+def test_a_map_whose_wrong_pairs_verify_well_needs_more_inliers_to_be_convinced():
+    inliers = np.full(C, 60)
+    inliers[7] = 120
+    quiet = scoring.calibrate(np.random.default_rng(2).poisson(10.0, 300))
+    noisy = scoring.Calibration(
+        level=float(np.log1p(80.0)), spread=1.0, floor=float(np.log1p(150.0)), pairs=300
+    )
+    assert scoring.local_evidence(inliers, noisy)[7] < scoring.local_evidence(inliers, quiet)[7] / 2
+    assert scoring.verification_gate(inliers, noisy) < 1.0 == scoring.verification_gate(inliers, quiet)
+
+
+def test_flat_shortlists_and_tiny_ones_give_finite_scores_in_retrieval_order():
+    distances = np.linspace(1.0, 1.4, C)
+    assert list(scoring.rank_order(scoring.fused_score(np.full(C, 10), distances))) == list(range(C))
+    two = scoring.fused_score(np.array([3, 9]), np.array([1.0, 1.1]))
+    assert np.all(np.isfinite(two)) and list(scoring.rank_order(two)) == [0, 1]
+    assert scoring.calibrate(np.array([])) == scoring.NEUTRAL
+
+
+def test_a_calibration_round_trips_through_json():
+    calibration = scoring.calibrate(np.array([5, 9, 11, 300, 7]))
+    again = scoring.Calibration.from_dict(json.loads(json.dumps(calibration.as_dict())))
+    assert again == calibration and calibration.pairs == 5 and calibration.spread >= 0.15
+
+
+def test_an_unknown_scoring_is_refused_by_name():
+    with pytest.raises(VprdbError, match="scoring must be one of fused, paper"):
+        QuerySettings(scoring="nosuch")
+
+
+def test_ingest_stores_a_reproducible_calibration_of_far_wrong_pairs(street_map):
+    with MapStore.open(street_map, readonly=True) as store:
+        stored = store.calibration()
+        again = measure_calibration(store, build_matcher(store.settings.matcher, store.settings))
+    assert stored is not None and stored["pairs"] > 0
+    assert again.as_dict() == stored  # seeded sample, deterministic matcher
+
+
+def test_vprdb_calibrate_measures_a_map_that_has_none(street_map, tmp_path):
+    copy = tmp_path / "copy.vprdb"
+    run_cli("copy", str(street_map), str(copy))
+    with MapStore.open(copy) as store:
+        expected = store.calibration()
+        with store.writer() as w:
+            w.set_calibration(None)
+    proc = run_cli("calibrate", str(copy))
+    assert "wrong place pairs of the map verify with up to" in proc.stderr
+    with MapStore.open(copy, readonly=True) as store:
+        assert store.calibration() == expected
+
+
+def test_the_paper_option_ranks_by_the_paper_score_alone(street_map, street):
+    image = to_working(decode_image(sorted(street.query.glob("*.jpg"))[5].read_bytes(), "q"))
+    with MapStore.open(street_map, readonly=True) as store:
+        localizer = Localizer(store, QuerySettings(scoring="paper"))
+        try:
+            result = localizer.localize(image)
+        finally:
+            localizer.close()
+    scores = [c.score for c in result.candidates]
+    assert scores == [c.paper_score for c in result.candidates]
+    for c in result.candidates:
+        assert c.paper_score == pytest.approx(c.inliers / (result.query_keypoints + c.kept_keypoints))
+    order = sorted(result.candidates, key=lambda c: -c.score)  # stable: ties keep retrieval order
+    assert [c.place_id for c in order] == [c.place_id for c in result.candidates]

@@ -1,0 +1,76 @@
+"""The map's own evidence for the fused score: how well its wrong place pairs verify by chance.
+
+Wrong pairs are random places far apart (beyond `FAR_RADII` positive radii, or beyond 2P on a map too
+small for that): on a densely sampled traverse the places just beyond 2P still share much of their view
+and verify like the same place. Each pair is matched over all stored keypoints with the map's matcher.
+The sample is seeded, so the same map always gives the same calibration.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from .. import scoring
+from ..models import Matcher
+from ..store import MapStore
+from .components import build_matcher
+
+FAR_RADII = 10.0
+ANCHORS = 40
+PAIRS_PER_ANCHOR = 3
+
+
+def wrong_pairs(
+    positions: np.ndarray, radius: float, rng: np.random.Generator, anchors: int, per_anchor: int
+) -> list[tuple[int, int]]:
+    """(row, row) pairs: anchors spread evenly over the map, each with random places far from it."""
+    n = len(positions)
+    pairs: list[tuple[int, int]] = []
+    for a in np.unique(np.linspace(0, n - 1, min(anchors, n)).round().astype(int)):
+        gap = np.linalg.norm(positions - positions[a], axis=1)
+        far = np.flatnonzero(gap > FAR_RADII * radius)
+        if far.size == 0:
+            far = np.flatnonzero(gap > 2 * radius)
+        for b in rng.choice(far, size=min(per_anchor, far.size), replace=False):
+            pairs.append((int(a), int(b)))
+    return pairs
+
+
+def measure_calibration(
+    store: MapStore,
+    matcher: Matcher,
+    *,
+    anchors: int = ANCHORS,
+    per_anchor: int = PAIRS_PER_ANCHOR,
+    threads: int = 2,
+) -> scoring.Calibration:
+    """Verify a seeded sample of the map's wrong pairs; `NEUTRAL` when the map has none."""
+    view = store.utility_view()
+    settings = store.settings
+    rng = np.random.default_rng(settings.seed)
+    pairs = wrong_pairs(view.positions, settings.positive_radius, rng, anchors, per_anchor)
+    if not pairs:
+        return scoring.NEUTRAL
+    ids = view.place_ids
+    needed = sorted({int(ids[r]) for pair in pairs for r in pair})
+    features = {pid: feats for pid, (feats, _) in store.keypoints(needed).items()}
+    size = (settings.width, settings.height)
+
+    def inliers(pair: tuple[int, int]) -> int:
+        a, b = (features[int(ids[r])] for r in pair)
+        return matcher.match(a, b, size).num_inliers
+
+    with threadpool_limits(1, user_api="blas"), ThreadPoolExecutor(max(1, threads)) as pool:
+        counts = np.array(list(pool.map(inliers, pairs)))
+    return scoring.calibrate(counts)
+
+
+def calibrate_map(store: MapStore) -> scoring.Calibration:
+    """Measure the map's calibration with its own matcher and store it (after the map changed)."""
+    calibration = measure_calibration(store, build_matcher(store.settings.matcher, store.settings))
+    with store.writer() as w:
+        w.set_calibration(calibration.as_dict())
+    return calibration
