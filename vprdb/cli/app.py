@@ -69,6 +69,11 @@ ScoringOpt = Annotated[
         "map's own calibration) or paper (HEAPUtil's inliers / (query + candidate keypoints))."
     ),
 ]
+FormatOpt = typer.Option(
+    "--format",
+    help="Dataset layout: auto (detected), plain, vpr-methods (VPR-methods-evaluation: positions in "
+    "@east@north@...@.jpg file names) or vpr-bench (ref/, query/, ground_truth_new.npy).",
+)
 TrustOpt = Annotated[
     float, typer.Option(help="Sequence filter: belief mass above which the sequence answer is trusted.")
 ]

@@ -15,6 +15,7 @@ from .app import (
     QUERY_DEFAULTS,
     SEQ_DEFAULTS,
     EstimatorOpt,
+    FormatOpt,
     JumpOpt,
     MapArg,
     MaxSpeedOpt,
@@ -136,13 +137,20 @@ def eval_cmd(
     map: MapArg,
     query_source: SourceArg,
     gt: Annotated[
-        Path,
+        Path | None,
         typer.Option(
-            help="Ground truth: CSV (query_image + reference_index | x,y | lat,lon) or a HEAPUtil .mat."
+            help="Ground truth: CSV (query_image + reference_index | reference_indices | x,y | lat,lon), "
+            "a HEAPUtil .mat or a VPR-Bench ground_truth_new.npy. Not needed for vpr-methods queries "
+            "(positions in the file names) or a VPR-Bench query/ folder."
         ),
-    ],
+    ] = None,
+    fmt: Annotated[str, FormatOpt] = "auto",
     tolerance: Annotated[
-        float | None, typer.Option(help="Frames (reference_index GT) or metres (default P).")
+        float | None,
+        typer.Option(
+            help="Frames (index GT; default 2 for reference_index, 0 for lists of positives) or metres "
+            "(default: 25 for vpr-methods names, else the map's P)."
+        ),
     ] = None,
     matchers: Annotated[str, typer.Option(help="Comma-separated matchers, or 'all' compatible ones.")] = "",
     estimator: EstimatorOpt = None,
@@ -188,6 +196,7 @@ def eval_cmd(
                 map,
                 query_source,
                 gt,
+                fmt=fmt,
                 tolerance=tolerance,
                 matchers=[m for m in matchers.split(",") if m],
                 every=every,
@@ -205,7 +214,9 @@ def eval_cmd(
                 )
                 if sequence
                 else None,
-                progress=lambda n, total: bar.update(task, completed=n, total=total, rate=""),
+                progress=lambda n, total: bar.update(
+                    task, completed=n, total=total, rate=_rate(bar, task, n)
+                ),
             )
         for line in report.skipped:
             err.print(f"[yellow]skipped[/] {line}", highlight=False)
@@ -228,6 +239,11 @@ def eval_cmd(
     err.print(eval_table(report.rows, f"{report.queries} queries, tolerance {tol:g}, C={top_c}"))
     if report.sweep:
         err.print(eval_table(report.sweep, "top-X sweep"))
+
+
+def _rate(bar, task, done: int) -> str:
+    elapsed = bar.tasks[task].elapsed or 1e-9
+    return f"{done / elapsed:.2f} frames/s"
 
 
 def eval_table(rows, title: str) -> Table:

@@ -11,7 +11,18 @@ from rich.table import Table
 
 from ..config import UTILITY_MODES, map_settings
 from ..errors import VprdbError
-from .app import QUERY_DEFAULTS, MapArg, SourceArg, app, db_app, emit, err, progress_bar, user_errors
+from .app import (
+    QUERY_DEFAULTS,
+    FormatOpt,
+    MapArg,
+    SourceArg,
+    app,
+    db_app,
+    emit,
+    err,
+    progress_bar,
+    user_errors,
+)
 
 # ------------------------------------------------------------------------------------------------ init
 
@@ -84,20 +95,34 @@ def ingest(
     ] = False,
     mat_part: Annotated[str, typer.Option(help="For a .mat source: 'db' or 'query' images.")] = "db",
     batch_size: Annotated[int, typer.Option(help="Places per transaction.")] = 8,
+    fmt: Annotated[str, FormatOpt] = "auto",
 ) -> None:
     """Add a traverse to a map; creates the map with default settings if it does not exist.
 
     Re-running the same ingest is idempotent (frames are identified by sha256) and resumes a killed run.
+    A VPR-methods `database/` folder (`@east@north@...@.jpg` names) gives metric positions by itself.
     """
     from ..pipeline import Ingestor, calibrate_map
-    from ..sources import open_source
+    from ..sources import VPR_METHODS_TOLERANCE, detect_format, open_source
 
     with user_errors():
+        layout = detect_format(source, fmt) if positions is None else "plain"
         frames = open_source(  # checks the source before a map is created for it
-            source, every=every, positions=positions, allow_outside=allow_outside, mat_part=mat_part
+            source,
+            every=every,
+            positions=positions,
+            allow_outside=allow_outside,
+            mat_part=mat_part,
+            layout=layout,
         )
-        metric_source = positions is not None or Path(source).suffix.lower() in (".csv", ".mat")
-        store = _open_or_create(map, "frames" if frame_positions else ("metres" if metric_source else None))
+        named = layout == "vpr-methods"
+        metric_source = named or positions is not None or Path(source).suffix.lower() in (".csv", ".mat")
+        store = _open_or_create(
+            map,
+            "frames" if frame_positions else ("metres" if metric_source else None),
+            # the layout's own idea of a positive place, so that the utility's negatives agree with it
+            VPR_METHODS_TOLERANCE if named and not frame_positions else None,
+        )
         with store, progress_bar() as bar:
             if frame_positions and store.settings.position_kind != "frames":
                 raise VprdbError(f"{map}: this map uses metric positions; drop --frame-positions")
@@ -155,11 +180,11 @@ def calibrate(map: MapArg) -> None:
         err.print(calibration_line(calibrate_map(store)))
 
 
-def _open_or_create(map: str, position_kind: str | None):
+def _open_or_create(map: str, position_kind: str | None, radius: float | None = None):
     from ..store import MapStore
 
     if "://" not in map and not Path(map).exists():
-        settings = map_settings(position_kind=position_kind or "frames")
+        settings = map_settings(position_kind=position_kind or "frames", positive_radius=radius)
         err.print(
             f"creating map [bold]{map}[/] with default settings ({settings.position_kind} positions; "
             "see `vprdb init --help` to choose)"

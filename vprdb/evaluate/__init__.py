@@ -93,8 +93,9 @@ def evaluate(
 def evaluate_source(
     target: str,
     query_source: str,
-    gt_path: str | Path,
+    gt_path: str | Path | None,
     *,
+    fmt: str = "auto",
     tolerance: float | None = None,
     matchers: Sequence[str] = (),
     every: int = 1,
@@ -106,12 +107,13 @@ def evaluate_source(
 ) -> tuple[EvalReport, float]:
     """`vprdb eval`: open the map read-only, read the ground truth and the queries, evaluate.
 
+    `gt_path` None reads the ground truth from the query layout (`fmt`, see `load_ground_truth`);
     `tolerance` None takes the ground truth's default; `matchers` ['all'] means every shipped matcher
     that accepts the map's descriptors; `sweep` is the --sweep-x text (all of 1..K when `sweep_all` and
     empty); `options` go to `evaluate`. Returns the report and the tolerance used.
     """
     with MapStore.open(target, readonly=True) as store:
-        truth = load_ground_truth(gt_path)
+        truth = load_ground_truth(gt_path, query_source, fmt)
         tol = tolerance if tolerance is not None else default_tolerance(truth, store.settings)
         names = list(matchers)
         if names == ["all"]:

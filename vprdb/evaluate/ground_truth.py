@@ -11,25 +11,54 @@ import numpy as np
 
 from ..config import MapSettings
 from ..errors import VprdbError
+from ..sources import VPR_METHODS_TOLERANCE, detect_format, list_images, utm_position, vpr_bench_ground_truth
 from ..store import MapStore
 
 
 @dataclass(frozen=True)
 class GroundTruth:
-    """Per query file name: the correct reference sequence index ('index') or position ('metric')."""
+    """Per query file name: the correct reference sequence indices ('index') or position ('metric').
+
+    An index target is one index (within the tolerance) or the array of every positive index;
+    `tolerance` is what the source says a positive is, when it says (None: the map's convention).
+    """
 
     kind: str
     targets: dict[str, np.ndarray]
+    tolerance: float | None = None
 
     def target(self, name: str) -> np.ndarray | None:
         return self.targets.get(name) if name in self.targets else self.targets.get(Path(name).name)
 
 
-def load_ground_truth(path: str | Path) -> GroundTruth:
-    """Read a GT CSV (query_image + reference_index | x,y | lat,lon) or a HEAPUtil .mat dbStruct."""
+def load_ground_truth(
+    path: str | Path | None, queries: str | Path | None = None, fmt: str = "auto"
+) -> GroundTruth:
+    """Read the ground truth of a query source.
+
+    `path`: a GT CSV (query_image + reference_index | reference_indices | x,y | lat,lon), a HEAPUtil .mat
+    dbStruct or a VPR-Bench ground_truth_new.npy (its query indices count the `queries` folder's images).
+    None reads it from the query layout (`fmt`, detected when 'auto'): positions in vpr-methods file
+    names, or the ground_truth_new.npy beside a VPR-Bench query folder.
+    """
+    layout = detect_format(queries, fmt) if queries is not None else fmt
+    if path is None:
+        if layout == "vpr-methods":
+            return _utm_names_truth(queries)
+        found = vpr_bench_ground_truth(queries) if layout == "vpr-bench" and queries is not None else None
+        if found is None:
+            raise VprdbError(
+                f"{queries}: no ground truth (give --gt: a CSV, a .mat or a ground_truth_new.npy; or name "
+                "the queries @east@north@...@.jpg as the vpr-methods layout does)"
+            )
+        path = found
     path = Path(path)
     if not path.is_file():
         raise VprdbError(f"{path}: ground-truth file not found")
+    if path.suffix.lower() == ".npy":
+        if queries is None or not Path(queries).is_dir():
+            raise VprdbError(f"{path}: VPR-Bench ground truth needs the query folder its indices count")
+        return _vpr_bench_truth(path, Path(queries))
     if path.suffix.lower() == ".mat":
         from ..sources import open_source
 
@@ -43,6 +72,12 @@ def load_ground_truth(path: str | Path) -> GroundTruth:
                 f"{path}: ground truth needs a 'query_image' column (has: {', '.join(sorted(cols))})"
             )
         rows = list(reader)
+    if "reference_indices" in cols:
+        return GroundTruth(
+            "index",
+            {Path(r["query_image"]).name: _index_list(path, r["reference_indices"]) for r in rows},
+            tolerance=0.0,
+        )
     if "reference_index" in cols:
         return GroundTruth(
             "index", {Path(r["query_image"]).name: np.array(int(r["reference_index"])) for r in rows}
@@ -56,11 +91,64 @@ def load_ground_truth(path: str | Path) -> GroundTruth:
             "latlon",
             {Path(r["query_image"]).name: np.array([float(r["lat"]), float(r["lon"])]) for r in rows},
         )
-    raise VprdbError(f"{path}: ground truth needs 'reference_index', 'x,y' or 'lat,lon' columns")
+    raise VprdbError(
+        f"{path}: ground truth needs 'reference_index', 'reference_indices', 'x,y' or 'lat,lon' columns"
+    )
+
+
+def _index_list(path: Path, text: str | None) -> np.ndarray:
+    """A cell of space-separated reference indices; an empty cell is a query with no positive."""
+    try:
+        return np.array([int(t) for t in (text or "").split()], int)
+    except ValueError:
+        raise VprdbError(
+            f"{path}: reference_indices must be integers separated by spaces (got {text!r})"
+        ) from None
+
+
+def _utm_names_truth(queries: str | Path | None) -> GroundTruth:
+    """Each query's UTM position from its vpr-methods file name; positives within 25 m by convention."""
+    if queries is None or not Path(queries).is_dir():
+        raise VprdbError(f"{queries}: the vpr-methods ground truth is read from a folder of query images")
+    targets = {}
+    for name in list_images(queries):
+        position = utm_position(name)
+        if position is not None:
+            targets[name] = np.array(position, float)
+    if not targets:
+        raise VprdbError(f"{queries}: no image file name carries a UTM position (@east@north@...@.jpg)")
+    return GroundTruth("metric", targets, tolerance=VPR_METHODS_TOLERANCE)
+
+
+def _vpr_bench_truth(path: Path, queries: Path) -> GroundTruth:
+    """ground_truth_new.npy: one row per query, [query index, list of positive reference indices]."""
+    try:
+        table = np.load(path, allow_pickle=True)  # the format is a pickled object array
+    except (OSError, ValueError, EOFError) as exc:
+        raise VprdbError(f"{path}: not a readable .npy file ({exc})") from None
+    names = list_images(queries)
+    targets = {}
+    for row_number, row in enumerate(table):
+        try:
+            query_index = int(row[0])
+            positives = np.atleast_1d(np.asarray(row[1], dtype=int)).ravel()
+        except (TypeError, ValueError, IndexError):
+            raise VprdbError(
+                f"{path}: row {row_number} is not [query index, list of reference indices]"
+            ) from None
+        if not 0 <= query_index < len(names):
+            raise VprdbError(
+                f"{path}: row {row_number} names query {query_index}, but {queries} has {len(names)} images"
+            )
+        targets[names[query_index]] = positives
+    return GroundTruth("index", targets, tolerance=0.0)
 
 
 def default_tolerance(truth: GroundTruth, settings: MapSettings) -> float:
-    """Frames for index ground truth (the GardensPoint convention, +-2), else the map's positive radius."""
+    """The source's own convention if it has one; else frames for a single reference index (the
+    GardensPoint convention, +-2), or the map's positive radius for positions."""
+    if truth.tolerance is not None:
+        return truth.tolerance
     return 2.0 if truth.kind == "index" else settings.positive_radius
 
 
@@ -94,5 +182,9 @@ class Correctness:
     def flags(self, target: np.ndarray, place_ids: Sequence[int]) -> np.ndarray:
         idx = np.array([self.row[int(p)] for p in place_ids], int)
         if self.gt.kind == "index":
-            return self.in_reference[idx] & (np.abs(self.seq[idx] - int(target)) <= self.tolerance)
+            targets = np.atleast_1d(target)
+            if targets.size == 0:  # a query whose place the reference never saw: every answer is wrong
+                return np.zeros(len(idx), bool)
+            near = np.abs(self.seq[idx][:, None] - targets[None, :]).min(axis=1) <= self.tolerance
+            return self.in_reference[idx] & near
         return np.linalg.norm(self.positions[idx] - target, axis=1) <= self.tolerance

@@ -17,7 +17,7 @@ def _file_frame(index: int, path: str) -> Frame:
     return Frame(index=index, name=display_name(os.path.basename(path)), path=path, data=data, error=error)
 
 
-def _list_images(folder: str) -> list[str]:
+def list_images(folder: str) -> list[str]:
     try:
         with os.scandir(folder) as entries:
             names = [e.name for e in entries if is_image_name(e.name) and e.is_file()]
@@ -43,7 +43,7 @@ def _follow(folder: str, seen: set[str], start: int, every: int, poll_s: float, 
         except KeyboardInterrupt:
             return
         ready = []
-        for name in _list_images(folder):
+        for name in list_images(folder):
             if name in seen:
                 continue
             try:
@@ -65,7 +65,7 @@ def _follow(folder: str, seen: set[str], start: int, every: int, poll_s: float, 
 
 
 def folder_frames(folder: str, every: int, follow: bool, poll_s: float, stop) -> Iterator[Frame]:
-    names = _list_images(folder)
+    names = list_images(folder)
     if not names and not follow:
         exts = ", ".join(sorted(e[1:] for e in IMAGE_EXTENSIONS))
         raise VprdbError(f"{display_name(folder)}: no image files ({exts})")
