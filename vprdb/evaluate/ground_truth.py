@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import pickle
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -124,8 +125,8 @@ def _vpr_bench_truth(path: Path, queries: Path) -> GroundTruth:
     """ground_truth_new.npy: one row per query, [query index, list of positive reference indices]."""
     try:
         table = np.load(path, allow_pickle=True)  # the format is a pickled object array
-    except (OSError, ValueError, EOFError) as exc:
-        raise VprdbError(f"{path}: not a readable .npy file ({exc})") from None
+    except (OSError, ValueError, EOFError, pickle.UnpicklingError):
+        raise VprdbError(f"{path}: not a readable .npy file (VPR-Bench's ground_truth_new.npy)") from None
     names = list_images(queries)
     targets = {}
     for row_number, row in enumerate(table):
