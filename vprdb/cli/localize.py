@@ -177,6 +177,14 @@ def eval_cmd(
     ] = "",
     as_json: Annotated[bool, typer.Option("--json", help="Print the table as JSON on stdout.")] = False,
     csv_out: Annotated[Path | None, typer.Option("--csv", help="Write the table as CSV.")] = None,
+    pr_png: Annotated[
+        Path | None, typer.Option(help="Plot precision-recall of trusting the top-1 by its score, as PNG.")
+    ] = None,
+    recall_png: Annotated[Path | None, typer.Option(help="Plot Recall@N for N = 1..C as PNG.")] = None,
+    per_query_csv: Annotated[
+        Path | None,
+        typer.Option(help="Write one line per query and row: answer, correct, score, first correct rank."),
+    ] = None,
     every: Annotated[int, typer.Option(help="Keep every N-th query frame.")] = 1,
     reverse: Annotated[bool, typer.Option(help="Feed the query stream in reverse order.")] = False,
     sequence: Annotated[
@@ -186,8 +194,12 @@ def eval_cmd(
     jump_probability: JumpOpt = SEQ_DEFAULTS.jump_probability,
     trust_mass: TrustOpt = SEQ_DEFAULTS.trust_mass,
 ) -> None:
-    """The paper's Table I on your data: Recall@1/5/10/20, storage and time per mode and matcher."""
-    from ..evaluate import evaluate_source, plot_sweep, write_csv
+    """The paper's Table I on your data: Recall@1/5/10/20, storage and time per mode and matcher.
+
+    And when to trust an answer: over each query's top-1 score, the precision-recall AUC (average
+    precision), the recall at 100% precision and the score above which 99% of top-1 answers were right.
+    """
+    from ..evaluate import evaluate_source, plot_pr, plot_recall, plot_sweep, write_csv, write_per_query
 
     with user_errors():
         with progress_bar() as bar:
@@ -226,6 +238,12 @@ def eval_cmd(
             write_csv(report.sweep, sweep_csv)
         if sweep_png:
             plot_sweep(report.sweep, sweep_png)
+        if pr_png:
+            plot_pr(report.rows, pr_png)
+        if recall_png:
+            plot_recall(report.rows, report.correct, recall_png)
+        if per_query_csv:
+            write_per_query(report.rows, report.traces, report.correct, report.places, per_query_csv)
     if as_json:
         emit(
             {
@@ -239,6 +257,7 @@ def eval_cmd(
     err.print(eval_table(report.rows, f"{report.queries} queries, tolerance {tol:g}, C={top_c}"))
     if report.sweep:
         err.print(eval_table(report.sweep, "top-X sweep"))
+    err.print(trust_table(report.rows))
 
 
 def _rate(bar, task, done: int) -> str:
@@ -252,10 +271,33 @@ def eval_table(rows, title: str) -> Table:
         table.add_column(col, justify="right" if col not in ("mode", "matcher") else "left")
     for r in rows:
         table.add_row(
-            r.mode + ("" if r.top_x is None else f" X={r.top_x}") + (" +seq" if r.sequence else ""),
+            _row_name(r),
             r.matcher,
             *(f"{100 * r.recall[n]:.1f}" for n in (1, 5, 10, 20)),
             f"{r.storage:.2f}",
             "-" if r.mode == "global" else f"{r.time:.2f}",
+        )
+    return table
+
+
+def _row_name(r) -> str:
+    return r.mode + ("" if r.top_x is None else f" X={r.top_x}") + (" +seq" if r.sequence else "")
+
+
+def trust_table(rows) -> Table:
+    """Per row: how far its top-1 score can be trusted (precision-recall over the top-1 scores)."""
+    table = Table(title="when to trust the top-1 (precision-recall over its score)")
+    for col in ("mode", "matcher", "PR AUC", "R@100%P", "score for 99%P"):
+        table.add_column(col, justify="right" if col not in ("mode", "matcher") else "left")
+    for r in rows:
+        if r.pr is None:
+            continue
+        threshold = r.trust_threshold
+        table.add_row(
+            _row_name(r),
+            r.matcher,
+            f"{100 * r.pr.average_precision:.1f}",
+            f"{100 * r.pr.recall_at_full_precision:.1f}",
+            "not reached" if threshold is None else f">= {threshold:.4g}",
         )
     return table

@@ -12,6 +12,8 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from ..config import TABLE_MODES, QuerySettings, SequenceSettings, parse_top_x_values
 from ..errors import VprdbError
 from ..models import compatible_matchers
@@ -20,7 +22,8 @@ from ..sources import Frame, open_source
 from ..store import MapStore
 from .collect import QueryTrace, collect, plan_configs, sweep_modes
 from .ground_truth import Correctness, GroundTruth, default_tolerance, load_ground_truth
-from .outputs import plot_sweep, write_csv
+from .outputs import plot_pr, plot_recall, plot_sweep, write_csv, write_per_query
+from .precision import PrecisionRecall, first_correct_rank, precision_recall, recall_curve
 from .table import RECALL_AT, EvalRow, SequenceRows, filter_traces, recall_at, storage_of, table_rows
 
 
@@ -32,6 +35,9 @@ class EvalReport:
     queries: int = 0
     skipped: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    # per (matcher, mode, top X), ("-", "global", None) included: each query's flags down its ranked list
+    correct: dict[tuple[str, str, int | None], list[np.ndarray]] = field(default_factory=dict)
+    places: dict[int, tuple[str, int]] = field(default_factory=dict)  # answered place -> (traverse, index)
 
 
 def evaluate(
@@ -79,15 +85,31 @@ def evaluate(
         collected.queries,
         [storage_of(c.kept, view, place_ids, counts) for c in configs],
         SequenceRows(view, judge, gt, sequence) if sequence is not None else None,
+        collected.global_traces,
     )
+    traces = {(c.matcher, c.mode, c.top_x): c.traces for c in configs}
+    correct = {(c.matcher, c.mode, c.top_x): c.correct for c in configs}
+    traces[("-", "global", None)] = collected.global_traces
+    correct[("-", "global", None)] = collected.global_correct
     return EvalReport(
         rows,
         sweep_rows,
-        {(c.matcher, c.mode, c.top_x): c.traces for c in configs},
+        traces,
         collected.queries,
         collected.skipped,
         time.perf_counter() - start,
+        correct,
+        _answer_places(store, traces),
     )
+
+
+def _answer_places(store: MapStore, traces) -> dict[int, tuple[str, int]]:
+    """(traverse, sequence index) of every place some query's top-1 names, for the per-query CSV."""
+    rows = store.utility_rows(slices=False)
+    names = {t.id: t.name for t in store.traverses()}
+    row = {int(p): i for i, p in enumerate(rows.place_ids)}
+    answered = {int(t.place_ids[0]) for ts in traces.values() for t in ts if len(t.place_ids)}
+    return {p: (names[int(rows.traverse_ids[row[p]])], int(rows.seq_index[row[p]])) for p in answered}
 
 
 def evaluate_source(
@@ -139,15 +161,22 @@ __all__ = [
     "Correctness",
     "EvalReport",
     "EvalRow",
+    "PrecisionRecall",
     "GroundTruth",
     "QueryTrace",
     "default_tolerance",
     "evaluate",
     "evaluate_source",
     "filter_traces",
+    "first_correct_rank",
     "load_ground_truth",
+    "plot_pr",
+    "plot_recall",
     "plot_sweep",
+    "precision_recall",
+    "recall_curve",
     "recall_at",
     "sweep_modes",
     "write_csv",
+    "write_per_query",
 ]

@@ -18,11 +18,18 @@ from .ground_truth import Correctness, GroundTruth
 
 @dataclass
 class QueryTrace:
-    """One query's ranked shortlist under one (matcher, mode), with the paper scores the filter consumes."""
+    """One query's ranked shortlist under one (matcher, mode), with the paper scores the filter consumes
+    and the ranking scores it was sorted by (what says how sure the top-1 is)."""
 
     name: str
     place_ids: np.ndarray
     scores: np.ndarray
+    rank_scores: np.ndarray | None = None
+
+    @property
+    def top_score(self) -> float:
+        source = self.rank_scores if self.rank_scores is not None else self.scores
+        return float(source[0]) if len(source) else float("nan")
 
 
 @dataclass
@@ -97,6 +104,7 @@ class Collected:
     """What the query pass gives besides the configs' own traces."""
 
     global_correct: list[np.ndarray] = field(default_factory=list)
+    global_traces: list[QueryTrace] = field(default_factory=list)  # rank score: minus the global distance
     queries: int = 0
     skipped: list[str] = field(default_factory=list)
 
@@ -126,6 +134,9 @@ def collect(
         description, features, _ = localizer.observe(image)
         ids, dists = localizer.shortlist(description)
         out.global_correct.append(judge.flags(target, ids))
+        out.global_traces.append(
+            QueryTrace(frame.name, np.asarray(ids), -np.asarray(dists), -np.asarray(dists))
+        )
         refs = store.keypoints([int(i) for i in ids], None)
         for cfg in configs:
             kept_refs = _kept(refs, cfg.kept, view.row)
@@ -136,7 +147,12 @@ def collect(
             ranked_ids = [c.place_id for c in ranked]
             cfg.correct.append(judge.flags(target, ranked_ids))
             cfg.traces.append(
-                QueryTrace(frame.name, np.array(ranked_ids), np.array([c.paper_score for c in ranked]))
+                QueryTrace(
+                    frame.name,
+                    np.array(ranked_ids),
+                    np.array([c.paper_score for c in ranked]),
+                    np.array([c.score for c in ranked]),
+                )
             )
         out.queries += 1
         if progress:

@@ -13,6 +13,9 @@ from ..sequence import PlaceFilter
 from ..utility import UtilityView
 from .collect import EvalConfig, QueryTrace
 from .ground_truth import Correctness, GroundTruth
+from .precision import PrecisionRecall, precision_recall
+
+TRUST_PRECISION = 0.99  # the precision whose score threshold eval prints
 
 RECALL_AT = (1, 5, 10, 20)
 SEQUENCE_MODES = PER_PLACE_MODES  # the fixed cluster list of 'clusters' has no per-place meaning to filter
@@ -28,6 +31,11 @@ class EvalRow:
     match_ms: float
     sequence: bool = False
     top_x: int | None = None
+    pr: PrecisionRecall | None = None  # over the top-1 scores; none for the sequence rows
+
+    @property
+    def trust_threshold(self) -> float | None:
+        return self.pr.threshold_for(TRUST_PRECISION) if self.pr is not None else None
 
     def as_dict(self) -> dict:
         out = {
@@ -38,9 +46,21 @@ class EvalRow:
             "time": round(self.time, 4),
             "sequence": self.sequence,
         }
+        if self.pr is not None:
+            threshold = self.trust_threshold
+            out["pr_auc"] = round(self.pr.average_precision, 4)
+            out["recall@100p"] = round(self.pr.recall_at_full_precision, 4)
+            out["threshold@99p"] = None if threshold is None else round(threshold, 6)
         if self.top_x is not None:
             out["top_x"] = self.top_x
         return out
+
+
+def top1_pr(traces: Sequence[QueryTrace], correct: Sequence[np.ndarray]) -> PrecisionRecall:
+    """Precision-recall of trusting each query's top-1 by its ranking score."""
+    return precision_recall(
+        np.array([t.top_score for t in traces], float), np.array([bool(c[:1].any()) for c in correct])
+    )
 
 
 def recall_at(correct: list[np.ndarray]) -> dict[int, float]:
@@ -83,9 +103,11 @@ def table_rows(
     queries: int,
     storage: Sequence[float],
     sequence: SequenceRows | None = None,
+    global_traces: Sequence[QueryTrace] = (),
 ) -> tuple[list[EvalRow], list[EvalRow]]:
     """(table rows, sweep rows): the global row, then each config's row and, if asked, its +seq row."""
-    rows = [EvalRow("global", "-", recall_at(global_correct), 1.0, 0.0, 0.0)]
+    global_pr = top1_pr(global_traces, global_correct) if global_traces else None
+    rows = [EvalRow("global", "-", recall_at(global_correct), 1.0, 0.0, 0.0, pr=global_pr)]
     sweep: list[EvalRow] = []
     vanilla_s = {c.matcher: c.match_s for c in configs if c.mode == "vanilla" and c.top_x is None}
     for cfg, kept_share in zip(configs, storage, strict=True):
@@ -98,11 +120,12 @@ def table_rows(
             cfg.match_s / base,
             cfg.match_s * 1e3 / queries,
             top_x=cfg.top_x,
+            pr=top1_pr(cfg.traces, cfg.correct),
         )
         out = sweep if cfg.top_x is not None else rows
         out.append(row)
         if sequence is not None and cfg.mode in SEQUENCE_MODES:
-            out.append(dataclasses.replace(row, recall=sequence.recall(cfg.traces), sequence=True))
+            out.append(dataclasses.replace(row, recall=sequence.recall(cfg.traces), sequence=True, pr=None))
     return rows, sweep
 
 
