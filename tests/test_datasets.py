@@ -3,6 +3,7 @@ GT CSVs that list several positives per query."""
 
 from __future__ import annotations
 
+import csv
 import json
 
 import numpy as np
@@ -131,11 +132,27 @@ def test_a_vpr_methods_dataset_ingests_and_evaluates_with_no_hand_written_file(t
         assert store.settings.position_kind == "metres" and store.settings.positive_radius == 25.0
         positions = store.utility_rows(slices=False).positions
     assert np.allclose(positions, [(UTM_EAST + STEP_M * i, UTM_NORTH) for i in range(6)])
-    out = run_cli("eval", str(path), str(data.query), "--json", "--modes", "vanilla", "--top-c", "3")
+    files = {k: tmp_path / f"{k}" for k in ("pr.png", "recall.png", "per_query.csv")}
+    out = run_cli(
+        "eval", str(path), str(data.query), "--json", "--modes", "vanilla", "--top-c", "3",
+        "--pr-png", str(files["pr.png"]), "--recall-png", str(files["recall.png"]),
+        "--per-query-csv", str(files["per_query.csv"]),
+    )  # fmt: skip
     report = json.loads(out.stdout)
     assert report["queries"] == 6 and report["tolerance"] == 25.0
-    assert report["rows"][1]["recall@1"] >= 0.8
-    assert "frames/s" in out.stderr
+    vanilla = report["rows"][1]
+    assert vanilla["recall@1"] >= 0.8
+    assert 0 < vanilla["pr_auc"] <= 1 and 0 <= vanilla["recall@100p"] <= vanilla["recall@1"]
+    assert "frames/s" in out.stderr and "score for 99%P" in out.stderr
+    for name in ("pr.png", "recall.png"):
+        assert files[name].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    lines = list(csv.DictReader(files["per_query.csv"].open()))
+    assert len(lines) == 12 and {r["mode"] for r in lines} == {"global", "vanilla"}
+    for r in lines:
+        east = float(r["query"].split("@")[1])  # the query's place in the synthetic street
+        if r["correct"] == "1":
+            assert r["first_correct_rank"] == "1" and r["answer_traverse"] == "db"
+            assert abs(int(r["answer_index"]) * STEP_M - (east - UTM_EAST)) <= 25
 
 
 @pytest.mark.slow  # builds a map and loads the networks
