@@ -2,20 +2,120 @@
 
 from __future__ import annotations
 
+import errno
 import json
+import os
+import re
 import sys
+import threading
 from collections.abc import Iterator
-from contextlib import contextmanager
-from typing import Annotated
+from contextlib import contextmanager, suppress
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.text import Text
+from typer.core import TyperGroup
 
 from ..config import QuerySettings, SequenceSettings
 from ..errors import VprdbError
 
+# Characters that would act on the terminal instead of showing (ESC sequences, carriage returns, bidi
+# overrides that reorder what follows, line breaks inside a one-line message) and lone surrogates, which
+# stand for bytes of a file name that are not UTF-8.
+_INVISIBLE = re.compile(
+    "[\x00-\x1f\x7f-\x9f\u061c\u200e\u200f\u2028\u2029\u202a-\u202e\u2066-\u2069\ud800-\udfff]"
+)
+
+
+def _code(char: str) -> str:
+    o = ord(char)
+    if 0xDC80 <= o <= 0xDCFF:  # surrogateescape: the byte it stands for
+        return f"\\x{o - 0xDC00:02x}"
+    return f"\\x{o:02x}" if o < 0x100 else f"\\u{o:04x}"
+
+
+def visible(text: object, keep: str = "") -> str:
+    """`text` with every control character shown as an escape (\\x1b), except those in `keep`."""
+    return _INVISIBLE.sub(lambda m: m.group() if m.group() in keep else _code(m.group()), str(text))
+
+
+class Terminal(Console):
+    """The console of every message: no markup, no emoji codes, control characters made visible.
+
+    File names, traverse names and options are printed as given; with markup on, `[/x]` in one of them
+    would raise and `[red]x.jpg` would print as `x.jpg`. Styles come from `styled` instead.
+    """
+
+    def __init__(self, **kw: Any) -> None:
+        super().__init__(markup=False, emoji=False, **kw)
+
+    def render_str(self, text: str, **kw: Any) -> Text:
+        return super().render_str(visible(text, keep="\n\t"), **{**kw, "markup": False, "emoji": False})
+
+
+def styled(label: str, style: str, rest: object) -> Text:
+    """A message line: `label` in `style`, then `rest` shown as it is (on one line)."""
+    return Text.assemble((label, style), " ", visible(rest))
+
+
+class VprdbGroup(TyperGroup):
+    """The top-level command: whatever goes wrong ends as one line on stderr and an exit code of
+    0 (done), 1 (an error), 2 (a command line that does not parse) or 130 (interrupted)."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        threading.excepthook = _thread_failed
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except (typer.Abort, KeyboardInterrupt):
+            code = _say("interrupted", 130)
+        except Exception as exc:  # the last line of defence: never a traceback
+            code = _failed(exc)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+def _say(line: str, code: int) -> int:
+    with suppress(OSError):  # stderr may be gone too
+        err.print(visible(line), soft_wrap=True, highlight=False)
+    return code
+
+
+def _failed(exc: BaseException) -> int:
+    from typer._click.exceptions import ClickException, NoArgsIsHelpError
+
+    if isinstance(exc, NoArgsIsHelpError):
+        return exc.exit_code  # the help was printed
+    if isinstance(exc, ClickException):
+        ctx = getattr(exc, "ctx", None)
+        hint = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+        return _say(f"error: {exc.format_message()}{hint}", exc.exit_code)
+    if isinstance(exc, OSError) and exc.errno == errno.EPIPE:
+        return stdout_gone()
+    reason = (str(exc).strip().splitlines() or [""])[0]
+    return _say(f"error: internal error ({type(exc).__name__}: {reason}); please report it", 1)
+
+
+def stdout_gone() -> int:
+    """The reader of stdout went away (`vprdb query ... | head -1`): stop quietly, exit 1.
+
+    What is still buffered for it goes to /dev/null, so the interpreter's last flush raises nothing."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+    return 1
+
+
+def _thread_failed(args: threading.ExceptHookArgs) -> None:
+    if args.exc_type is not SystemExit:
+        reason = (str(args.exc_value).strip().splitlines() or [""])[0]
+        _say(f"error: internal error in a background thread ({args.exc_type.__name__}: {reason})", 1)
+
+
 app = typer.Typer(
+    cls=VprdbGroup,
     name="vprdb",
     help="A streaming map database for visual place recognition (HEAPUtil: utility-filtered matching).\n\n"
     "Typical use: `vprdb ingest city.vprdb day/ --traverse day --frame-positions`, then "
@@ -29,7 +129,7 @@ app = typer.Typer(
 db_app = typer.Typer(help="Schema maintenance: upgrade a map made by an older vprdb.", no_args_is_help=True)
 app.add_typer(db_app, name="db")
 
-err = Console(stderr=True)
+err = Terminal(stderr=True)
 
 MapArg = Annotated[
     str,
@@ -80,7 +180,7 @@ TrustOpt = Annotated[
 
 
 def fail(message: str, code: int = 1) -> None:
-    err.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    err.print(styled("error:", "bold red", message), highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -94,14 +194,16 @@ def user_errors() -> Iterator[None]:
     except KeyboardInterrupt:
         err.print("interrupted")
         raise typer.Exit(130) from None
+    except BrokenPipeError:
+        raise typer.Exit(stdout_gone()) from None
 
 
 def progress_bar() -> Progress:
     return Progress(
-        TextColumn("[bold]{task.description}"),
+        TextColumn("{task.description}", style="bold", markup=False),
         BarColumn(),
         MofNCompleteColumn(),
-        TextColumn("{task.fields[rate]}"),
+        TextColumn("{task.fields[rate]}", markup=False),
         TimeElapsedColumn(),
         console=err,
         transient=False,

@@ -7,8 +7,9 @@ from typing import Annotated
 
 import typer
 from rich.table import Table
+from rich.text import Text
 
-from .app import app, err, progress_bar, user_errors
+from .app import app, err, progress_bar, user_errors, visible
 from .localize import eval_table
 
 # ---------------------------------------------------------------------------------------------- models
@@ -46,8 +47,10 @@ def models(
     failed = 0
     for name, ok, ms, message in results:
         failed += not ok
-        status = "[green]ok[/]" if ok else "[red]FAILED[/]"
-        err.print(f"{name:20s} {status} {ms:8.1f} ms  {message}", highlight=False)
+        status = Text.assemble(
+            f"{name:20s} ", ("ok", "green") if ok else ("FAILED", "red"), f" {ms:8.1f} ms  {visible(message)}"
+        )
+        err.print(status, highlight=False)
     if failed:
         raise typer.Exit(1)
 

@@ -26,6 +26,7 @@ from .app import (
     emit,
     err,
     progress_bar,
+    styled,
     user_errors,
 )
 
@@ -231,7 +232,7 @@ def eval_cmd(
                 ),
             )
         for line in report.skipped:
-            err.print(f"[yellow]skipped[/] {line}", highlight=False)
+            err.print(styled("skipped", "yellow", line), highlight=False, soft_wrap=True)
         if csv_out:
             write_csv(report.rows, csv_out)
         if sweep_csv:

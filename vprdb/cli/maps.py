@@ -21,6 +21,7 @@ from .app import (
     emit,
     err,
     progress_bar,
+    styled,
     user_errors,
 )
 
@@ -67,7 +68,7 @@ def init(
         )
         MapStore.create(map, settings).close()
     err.print(
-        f"created map [bold]{map}[/] ({settings.encoder} K={settings.num_clusters}, {settings.extractor}, "
+        f"created map {map} ({settings.encoder} K={settings.num_clusters}, {settings.extractor}, "
         f"P={settings.positive_radius:g} {settings.position_kind})"
     )
 
@@ -131,7 +132,7 @@ def ingest(
             def on_event(kind: str, payload: dict) -> None:
                 if kind == "bad":
                     bar.console.print(
-                        f"[yellow]skipped[/] {payload['error']}", highlight=False, soft_wrap=True
+                        styled("skipped", "yellow", payload["error"]), highlight=False, soft_wrap=True
                     )
                 elif kind == "vocabulary":
                     bar.console.print(
@@ -186,7 +187,7 @@ def _open_or_create(map: str, position_kind: str | None, radius: float | None = 
     if "://" not in map and not Path(map).exists():
         settings = map_settings(position_kind=position_kind or "frames", positive_radius=radius)
         err.print(
-            f"creating map [bold]{map}[/] with default settings ({settings.position_kind} positions; "
+            f"creating map {map} with default settings ({settings.position_kind} positions; "
             "see `vprdb init --help` to choose)"
         )
         return MapStore.create(map, settings)
