@@ -6,6 +6,7 @@ those that resolve outside it unless they are allowed.
 
 from __future__ import annotations
 
+import errno
 import os
 import re
 from collections.abc import Iterable, Iterator
@@ -50,18 +51,27 @@ def is_image_name(name: str) -> bool:
     return not base.startswith(".") and os.path.splitext(base)[1].lower() in IMAGE_EXTENSIONS
 
 
+NUL_IN_PATH = "the path holds a NUL byte (no file can have that name)"
+
+
 def read_file(path: str) -> tuple[bytes | None, str | None]:
     """(bytes, None) or (None, one-line reason)."""
+    if "\0" in path:  # a line of stdin or a manifest can hold one; open() would raise ValueError
+        return None, NUL_IN_PATH
     try:
         with open(path, "rb") as f:
             return f.read(), None
     except FileNotFoundError:
+        if os.path.islink(path):
+            return None, "dangling symbolic link (its target is missing)"
         return None, "file not found"
     except IsADirectoryError:
         return None, "is a folder, not an image file"
     except PermissionError:
         return None, "permission denied"
     except OSError as e:
+        if e.errno == errno.ELOOP:
+            return None, "symbolic link loop (the link leads back to itself)"
         return None, f"cannot read ({e.strerror or e})"
 
 
@@ -80,6 +90,9 @@ def entry_frames(
         frame = Frame(index=index, name=display_name(entry) or f"entry {index}", **fields)
         if not entry:
             yield replace(frame, error="empty path")
+            continue
+        if "\0" in entry:
+            yield replace(frame, error=NUL_IN_PATH)
             continue
         frame.path = os.path.normpath(os.path.join(root, entry))
         resolved = os.path.realpath(frame.path)
