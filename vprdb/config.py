@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -25,6 +26,10 @@ SCORINGS: tuple[str, ...] = ("fused", "paper")  # how a verified shortlist is ra
 WORK_WIDTH = 640
 WORK_HEIGHT = 480
 WORK_SIZE = (WORK_WIDTH, WORK_HEIGHT)  # (width, height) the paper works at
+# Images declaring more pixels than this are refused from their header, before any decoding: a 1 MB
+# PNG can declare 20000 x 20000 (1.2 GB of pixels). 64 MP lets through the 50 MP phone sensors
+# (8160 x 6144) and 61 MP full-frame cameras; the map keeps 640 x 480 anyway.
+MAX_IMAGE_PIXELS = 64_000_000
 
 
 @dataclass(frozen=True)
@@ -50,8 +55,20 @@ class MapSettings:
     def __post_init__(self) -> None:
         if self.num_clusters not in (8, 16, 32, 64, 128):
             raise VprdbError(f"num_clusters must be one of 8, 16, 32, 64, 128 (got {self.num_clusters})")
-        if self.positive_radius <= 0:
-            raise VprdbError(f"positive_radius must be > 0 (got {self.positive_radius})")
+        # nan compares false with everything: `radius <= 0` let it through, and every ES came out 0
+        if not _is_number(self.positive_radius) or not (0 < self.positive_radius < math.inf):
+            raise VprdbError(f"positive_radius must be a finite number > 0 (got {self.positive_radius!r})")
+        for name, low, high in (
+            ("max_keypoints", 1, 1_000_000),
+            ("width", 16, 8192),
+            ("height", 16, 8192),
+            ("jpeg_quality", 1, 100),
+            ("vocabulary_frames", 1, 1_000_000),
+        ):
+            _check_int(name, getattr(self, name), low, high)
+        for name in ("encoder", "extractor", "matcher"):
+            if not isinstance(getattr(self, name), str) or not getattr(self, name):
+                raise VprdbError(f"{name} must be a model name (got {getattr(self, name)!r})")
         if self.position_kind not in ("frames", "metres"):
             raise VprdbError(f"position_kind must be 'frames' or 'metres' (got {self.position_kind!r})")
         if self.utility_distance not in ("official", "raw"):
@@ -82,8 +99,11 @@ class QuerySettings:
     def __post_init__(self) -> None:
         if self.mode not in SELECTION_MODES:
             raise VprdbError(f"mode must be one of {', '.join(SELECTION_MODES)} (got {self.mode!r})")
-        if self.top_c < 1:
-            raise VprdbError(f"top_c must be >= 1 (got {self.top_c})")
+        _check_int("top_c", self.top_c, 1, 10_000)
+        if self.top_x is not None:
+            _check_int("top_x", self.top_x, 1, 128)  # 0 would keep no keypoint: every answer a guess
+        _check_int("threads", self.threads, 1, 256)
+        _check_int("cache_places", self.cache_places, 0, 1_000_000)
         if self.scoring not in SCORINGS:
             raise VprdbError(f"scoring must be one of {', '.join(SCORINGS)} (got {self.scoring!r})")
         if self.mode == "clusters" and not self.clusters:
@@ -101,6 +121,15 @@ class SequenceSettings:
     score_power: float = 1.0  # evidence exponent on a candidate's score over the shortlist's median
     unlisted_likelihood: float = 1.0  # a place outside the shortlist, against a below-median candidate
     trust_mass: float = 0.3  # belief mass above which the sequence answer is trusted
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _check_int(name: str, value: Any, low: int, high: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
+        raise VprdbError(f"{name} must be an integer in {low}..{high} (got {value!r})")
 
 
 PRESETS: dict[str, dict[str, Any]] = {

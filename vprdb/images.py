@@ -4,7 +4,8 @@ OpenCV does the decoding (EXIF orientation applied, grey/RGBA/16-bit/CMYK folded
 things it does not do well are done here: it does not say *why* a file fails, and older builds decode a
 truncated JPEG silently into a half-grey image, so the JPEG and PNG structure is checked first. A large
 JPEG is decoded at 1/2, 1/4 or 1/8 scale by libjpeg itself (never below `min_size`), which bounds both
-memory and time for 48-megapixel photos.
+memory and time for 48-megapixel photos. An image whose header declares more than `MAX_IMAGE_PIXELS`
+(64 MP) is refused before decoding, and so is content in no format we can read the size of first.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import struct
 import cv2
 import numpy as np
 
-from .config import WORK_SIZE
+from .config import MAX_IMAGE_PIXELS, WORK_SIZE
 from .errors import BadFrameError, VprdbError
 
 _SIGNATURES = (
@@ -86,14 +87,74 @@ def _png_problem(data: bytes) -> str | None:
 
 
 def image_size(data: bytes, fmt: str | None) -> tuple[int, int] | None:
-    """(width, height) from the JPEG or PNG header without decoding; None for other formats."""
-    if fmt == "PNG" and len(data) >= 24:
+    """(width, height) from the file's header without decoding; None when the header does not say."""
+    try:
+        return _header_size(data, fmt)
+    except struct.error:  # a header cut short
+        return None
+
+
+def _header_size(data: bytes, fmt: str | None) -> tuple[int, int] | None:
+    if fmt == "PNG":
         return struct.unpack_from(">II", data, 16)
     if fmt == "JPEG":
         for marker, start, length in _jpeg_segments(data):
             if marker in _SOF_MARKERS and length >= 5 and start + 5 <= len(data):
                 height, width = struct.unpack_from(">HH", data, start + 1)
                 return width, height
+        return None
+    if fmt == "BMP":
+        if struct.unpack_from("<I", data, 14)[0] == 12:  # the old OS/2 header: 16-bit sizes
+            return struct.unpack_from("<HH", data, 18)
+        width, height = struct.unpack_from("<ii", data, 18)  # a negative height means top-down rows
+        return abs(width), abs(height)
+    if fmt == "GIF":
+        return struct.unpack_from("<HH", data, 6)
+    if fmt == "WebP":
+        return _webp_size(data)
+    if fmt == "TIFF":
+        return _tiff_size(data)
+    return None
+
+
+def _webp_size(data: bytes) -> tuple[int, int] | None:
+    chunk = data[12:16]
+    if chunk == b"VP8X":  # extended: the canvas, 24-bit sizes minus one
+        w = int.from_bytes(data[24:27], "little") + 1
+        h = int.from_bytes(data[27:30], "little") + 1
+        return w, h
+    if chunk == b"VP8L":  # lossless: 14-bit sizes minus one, after a signature byte
+        bits = struct.unpack_from("<I", data, 21)[0]
+        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+    if chunk == b"VP8 ":  # lossy: after the frame tag and its start code
+        w, h = struct.unpack_from("<HH", data, 26)
+        return w & 0x3FFF, h & 0x3FFF
+    return None
+
+
+def _tiff_size(data: bytes) -> tuple[int, int] | None:
+    """ImageWidth and ImageLength of the first image (the one a decoder reads)."""
+    order = "<" if data[:2] == b"II" else ">"
+    (ifd,) = struct.unpack_from(order + "I", data, 4)
+    (entries,) = struct.unpack_from(order + "H", data, ifd)
+    found = {}
+    for i in range(min(entries, 512)):
+        tag, kind, _, value = struct.unpack_from(order + "HHI4s", data, ifd + 2 + 12 * i)
+        if tag in (256, 257):
+            found[tag] = struct.unpack_from(order + ("H" if kind == 3 else "I"), value)[0]
+    return (found[256], found[257]) if len(found) == 2 else None
+
+
+def pixel_problem(size: tuple[int, int] | None, limit: int = MAX_IMAGE_PIXELS) -> str | None:
+    """Why an image of this declared size is not decoded, or None."""
+    if size is None:
+        return None
+    width, height = size
+    if width * height > limit:
+        return (
+            f"{width}x{height} pixels ({width * height / 1e6:.0f} MP) is above the "
+            f"{limit / 1e6:.0f} MP limit (resize it first)"
+        )
     return None
 
 
@@ -131,19 +192,22 @@ def decode_image(data: bytes, name: str, *, min_size: tuple[int, int] | None = W
     if not data:
         raise BadFrameError(f"{name}: empty file")
     fmt = sniff_format(data)
+    if fmt is None:  # nothing we can read the size of before decoding
+        kind = "looks like text" if _looks_like_text(data) else "unrecognised content"
+        raise BadFrameError(f"{name}: not an image ({kind})")
     problem = jpeg_problem(data) if fmt == "JPEG" else _png_problem(data) if fmt == "PNG" else None
+    if problem:
+        raise BadFrameError(f"{name}: {problem}")
+    problem = pixel_problem(image_size(data, fmt))
     if problem:
         raise BadFrameError(f"{name}: {problem}")
     try:
         image = cv2.imdecode(np.frombuffer(data, np.uint8), _read_flag(data, fmt, min_size))
     except cv2.error as e:
         reason = str(e).strip().splitlines()[-1]
-        raise BadFrameError(f"{name}: cannot decode {fmt or 'file'} ({reason})") from None
+        raise BadFrameError(f"{name}: cannot decode {fmt} ({reason})") from None
     if image is None:
-        if fmt is not None:
-            raise BadFrameError(f"{name}: cannot decode {fmt} data (corrupt or unsupported variant)")
-        kind = "looks like text" if _looks_like_text(data) else "unrecognised content"
-        raise BadFrameError(f"{name}: not an image ({kind})")
+        raise BadFrameError(f"{name}: cannot decode {fmt} data (corrupt or unsupported variant)")
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise BadFrameError(f"{name}: unsupported pixel layout {image.dtype} {image.shape}")
     if min(image.shape[:2]) < 1:

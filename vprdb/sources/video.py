@@ -8,6 +8,7 @@ from collections.abc import Iterator
 import cv2
 
 from ..errors import VprdbError
+from ..images import pixel_problem
 from .frame import Frame, display_name
 
 VIDEO_EXTENSIONS = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm"})
@@ -18,6 +19,11 @@ def video_frames(path: str, every: int) -> Iterator[Frame]:
     if not capture.isOpened():
         capture.release()
         raise VprdbError(f"{display_name(path)}: cannot open video (corrupt, truncated or unsupported)")
+    size = (int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+    problem = pixel_problem(size)
+    if problem:
+        capture.release()
+        raise VprdbError(f"{display_name(path)}: its frames are {problem}")
     base = display_name(os.path.basename(path))
 
     def frames():
