@@ -152,10 +152,15 @@ def likelihood(
     return like
 
 
+MAX_SPEED = 1000  # places per frame; the filter holds (2 max_speed + 1) x places beliefs
+
+
 def check_settings(settings: SequenceSettings) -> None:
     """Refuse settings that make the filter meaningless, naming the setting."""
     problems = {
-        "max_speed": not (isinstance(settings.max_speed, int | np.integer) and settings.max_speed >= 0),
+        "max_speed": not (
+            isinstance(settings.max_speed, int | np.integer) and 0 <= settings.max_speed <= MAX_SPEED
+        ),
         "speed_change": not 0.0 <= settings.speed_change <= 1.0,
         "slip": not 0.0 <= settings.slip <= 1.0,
         "jump_probability": not 0.0 <= settings.jump_probability <= 1.0,
@@ -168,7 +173,8 @@ def check_settings(settings: SequenceSettings) -> None:
         name = bad[0]
         raise VprdbError(
             f"sequence setting {name}={getattr(settings, name)!r} is out of range "
-            "(max_speed >= 0 integer; speed_change, slip, jump_probability and trust_mass in [0, 1]; "
+            f"(max_speed an integer in 0..{MAX_SPEED}; speed_change, slip, jump_probability and trust_mass "
+            "in [0, 1]; "
             "score_power and unlisted_likelihood > 0)"
         )
 

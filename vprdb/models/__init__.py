@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from ..errors import VprdbError
@@ -140,6 +141,32 @@ def get_matcher(name: str, **conf: Any) -> Matcher:
     return _build(name, "matcher", conf)
 
 
+def check_map_models(
+    encoder: str, extractor: str, matcher: str, encoder_weights: str | None, extractor_weights: str | None
+) -> None:
+    """Refuse, when a map is made, the models it could not be built with later (no torch is loaded)."""
+    for name, kind, option in (
+        (encoder, "global", "--encoder"),
+        (extractor, "local", "--extractor"),
+        (matcher, "matcher", "--matcher"),
+    ):
+        spec = REGISTRY.get(name)
+        if spec is None or spec.kind != kind:
+            known = ", ".join(n for n, s in REGISTRY.items() if s.kind == kind)
+            raise VprdbError(f"{option}: unknown {kind} model {name!r}; known: {known}")
+    for name, weights, option in (
+        (encoder, encoder_weights, "--encoder-weights"),
+        (extractor, extractor_weights, "--extractor-weights"),
+    ):
+        if not REGISTRY[name].shipped and weights is None:
+            raise VprdbError(f"{name} ships without weights: give the file with {option}")
+        if weights is not None and not Path(weights).is_file():
+            raise VprdbError(f"{option} {weights}: no such file")
+    accepted = REGISTRY[matcher].extractors
+    if accepted and extractor not in accepted:
+        raise VprdbError(f"matcher {matcher} takes the descriptors of {', '.join(accepted)}, not {extractor}")
+
+
 def list_models() -> list[ModelSpec]:
     return list(REGISTRY.values())
 
@@ -159,6 +186,7 @@ __all__ = [
     "GlobalEncoder",
     "Matcher",
     "ModelSpec",
+    "check_map_models",
     "compatible_matchers",
     "get_encoder",
     "get_extractor",

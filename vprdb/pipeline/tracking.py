@@ -7,6 +7,7 @@ import time
 import numpy as np
 
 from ..config import SequenceSettings
+from ..errors import VprdbError
 from ..sequence import PlaceFilter
 from .query import Localizer, QueryResult
 
@@ -25,6 +26,8 @@ class TrajectoryTracker:
         reset_every: int = 0,
         reset_gap_s: float = 30.0,
     ) -> None:
+        if not isinstance(reset_every, int) or reset_every < 0:
+            raise VprdbError(f"reset_every must be an integer >= 0, 0 for never (got {reset_every!r})")
         self.localizer = localizer
         view = localizer.view
         self.filter = PlaceFilter(view.traverse_ids, view.seq_index, settings)
