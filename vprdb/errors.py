@@ -11,3 +11,10 @@ class MapBusyError(VprdbError):
 
 class BadFrameError(VprdbError):
     """One input frame cannot be used; the run may skip it and go on."""
+
+
+class MapDamagedError(VprdbError):
+    """A map whose file or records no longer read as a map (truncated, overwritten, edited by hand)."""
+
+    def __init__(self, name: str, reason: str) -> None:
+        super().__init__(f"{name} is damaged: {reason} (restore from a copy; `vprdb copy` what can be read)")

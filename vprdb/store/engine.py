@@ -7,6 +7,8 @@ writer transaction), and other processes get in between. PostgreSQL keeps an ord
 
 from __future__ import annotations
 
+import os
+import secrets
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -16,20 +18,49 @@ import sqlalchemy as sa
 from sqlalchemy.engine import URL, Connection, Engine
 from sqlalchemy.pool import NullPool
 
-from ..errors import MapBusyError, VprdbError
+from ..errors import MapBusyError, MapDamagedError, VprdbError
+from .blobs import BlobError
 
 BUSY_WAIT_S = 2.0  # how long an opener waits for another process's transaction before giving up
 _DUCKDB_MAGIC = b"DUCK"  # bytes 8..12 of every DuckDB database file
+# What DuckDB says of a file whose bytes are not what it wrote (cut short, overwritten, flipped).
+_DAMAGE_SIGNS = (
+    "Corrupt database file",
+    "checksum",
+    "Could not read enough bytes",
+    "Serialization Error",
+    "INTERNAL Error",
+    "not a valid DuckDB database file",
+    "Catalog Error",  # a table or column of the schema is gone
+)
+# What says the disk or the file's permissions failed, not the map.
+_IO_SIGNS = ("No space left", "Permission denied", "Read-only file system", "Disk quota")
+_PG_DRIVER = "postgresql+psycopg"  # the PostgreSQL driver vprdb installs (psycopg 3)
 
 
 def resolve(target: str | Path) -> tuple[str, URL]:
-    """(display name, URL) of a map target: a path means a DuckDB file."""
+    """(display name, URL) of a map target: a path means a DuckDB file.
+
+    URLs name DuckDB or PostgreSQL: `postgres://` and `postgresql://` mean psycopg 3, the driver vprdb
+    installs. Anything else is refused here, before a driver could make a file of it (sqlite:// would).
+    """
     text = str(target)
     if "://" in text:
         try:
-            return text, sa.make_url(text)
+            url = sa.make_url(text)
         except sa.exc.ArgumentError as e:
             raise VprdbError(f"{text}: not a database URL ({e})") from None
+        shown = url.render_as_string(hide_password=True)
+        if url.drivername in ("postgres", "postgresql", "postgres+psycopg"):
+            url = url.set(drivername=_PG_DRIVER)
+        if url.drivername == "duckdb" and url.database in (None, "", ":memory:"):
+            raise VprdbError(f"{shown}: an in-memory database keeps nothing; give a file path")
+        if url.drivername not in (_PG_DRIVER, "duckdb"):
+            raise VprdbError(
+                f"{shown}: {url.drivername} is not supported "
+                f"(a map is a DuckDB file path, or a {_PG_DRIVER}:// or postgres:// URL)"
+            )
+        return shown, url
     path = Path(text).expanduser().resolve()
     return text, URL.create("duckdb", database=str(path))
 
@@ -56,9 +87,55 @@ def claim_new_file(name: str, url: URL, hint: str) -> None:
     """A new DuckDB map must not overwrite a file; its folder is made. Other backends: nothing to do."""
     path = duckdb_path(url)
     if path is not None:
-        if path.exists():
+        if path.exists() or path.is_symlink():
             raise VprdbError(f"{name} already exists; {hint}")
-        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise VprdbError(f"{name}: cannot make its folder ({e.strerror or e})") from None
+
+
+@contextmanager
+def new_duckdb_file(name: str, path: Path, hint: str) -> Iterator[Path]:
+    """A new DuckDB file appears whole or not at all: it is built under a hidden name in the same
+    folder, and linked to `path` only once the caller's block is done (a hard link refuses to overwrite
+    a file someone made meanwhile). A run killed midway leaves only the hidden file, removed by the
+    next creation in that folder."""
+    _remove_abandoned(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.creating")
+    try:
+        yield tmp
+        if tmp.with_name(tmp.name + ".wal").exists():
+            raise VprdbError(f"{name}: the new map was not checkpointed; nothing was made")
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            raise VprdbError(f"{name} already exists (made meanwhile by another process); {hint}") from None
+        except OSError:  # a file system without hard links: a rename, after one more look
+            if path.exists():
+                raise VprdbError(f"{name} already exists; {hint}") from None
+            os.rename(tmp, path)
+    finally:
+        for p in (tmp, tmp.with_name(tmp.name + ".wal")):
+            p.unlink(missing_ok=True)
+
+
+def _remove_abandoned(path: Path) -> None:
+    """Hidden files of creations whose process is gone (killed before it could clean up)."""
+    for old in path.parent.glob(f".{path.name}.*.creating*"):
+        pid = old.name[len(path.name) + 2 :].split("-", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            old.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # alive, owned by someone else
+        return True
+    return True
 
 
 def make_engine(url: URL, readonly: bool) -> Engine:
@@ -72,6 +149,11 @@ def _is_lock_conflict(error: BaseException) -> bool:
     return "Could not set lock" in text or "Conflicting lock" in text
 
 
+def _reason(error: BaseException) -> str:
+    orig = getattr(error, "orig", None) or error
+    return (str(orig).strip().splitlines() or [type(orig).__name__])[0]
+
+
 def connect(engine: Engine, name: str, readonly: bool, wait_s: float = BUSY_WAIT_S) -> Connection:
     """A connection, waiting up to `wait_s` while another process holds a DuckDB file."""
     deadline = time.monotonic() + wait_s
@@ -82,7 +164,10 @@ def connect(engine: Engine, name: str, readonly: bool, wait_s: float = BUSY_WAIT
             break
         except sa.exc.DBAPIError as e:
             if not _is_lock_conflict(e.orig if e.orig is not None else e):
-                raise VprdbError(f"{name}: cannot open the map ({str(e.orig).splitlines()[0]})") from None
+                reason = _reason(e)
+                if engine.dialect.name == "duckdb" and _damaged(reason):
+                    raise MapDamagedError(name, reason) from None
+                raise VprdbError(f"{name}: cannot open the map ({reason})") from None
             if time.monotonic() >= deadline:
                 raise MapBusyError(f"map {name} is in use by another writer") from None
             time.sleep(delay)
@@ -92,21 +177,38 @@ def connect(engine: Engine, name: str, readonly: bool, wait_s: float = BUSY_WAIT
     return conn
 
 
+def _damaged(reason: str) -> bool:
+    if any(sign in reason for sign in _IO_SIGNS):
+        return False
+    gone = reason.startswith(("relation ", "column ")) and "does not exist" in reason  # PostgreSQL
+    return gone or any(sign in reason for sign in _DAMAGE_SIGNS)
+
+
 @contextmanager
 def database_errors(name: str) -> Iterator[None]:
-    """A connection that breaks mid-work (server stopped, network gone, disk error) as one line.
+    """What goes wrong inside a map's connection, as one line.
 
-    The open transaction is rolled back by the database, so what was committed before is whole and
-    a re-run picks up from there.
+    A connection that breaks mid-work (server stopped, network gone, disk error) rolls the open
+    transaction back, so what was committed before is whole and a re-run picks up from there. Bytes
+    that no longer read as a map (a cut or overwritten file, a table gone, an array of the wrong size)
+    say the map is damaged.
     """
     try:
         yield
-    except (sa.exc.OperationalError, sa.exc.InterfaceError) as e:
-        reason = str(e.orig if e.orig is not None else e).strip().splitlines()[0]
-        raise VprdbError(
-            f"map {name}: the database connection failed ({reason}); "
-            "the open transaction was rolled back, committed places are kept"
-        ) from None
+    except BlobError as e:
+        raise MapDamagedError(name, str(e)) from None
+    except sa.exc.DBAPIError as e:
+        reason = _reason(e)
+        if _is_lock_conflict(reason):
+            raise MapBusyError(f"map {name} is in use by another writer") from None
+        if _damaged(reason):
+            raise MapDamagedError(name, reason) from None
+        if isinstance(e, sa.exc.OperationalError | sa.exc.InterfaceError):
+            raise VprdbError(
+                f"map {name}: the database connection failed ({reason}); "
+                "the open transaction was rolled back, committed places are kept"
+            ) from None
+        raise
 
 
 def utf8(text: str) -> str:

@@ -18,7 +18,7 @@ from sqlalchemy.engine import Connection
 
 from .. import __version__
 from ..config import MapSettings
-from ..errors import VprdbError
+from ..errors import MapDamagedError, VprdbError
 from ..types import LocalFeatures
 from ..utility import UtilityState, UtilityView
 from . import engine as eng
@@ -55,38 +55,25 @@ class MapStore:
         self._readonly = readonly
         self._engine = eng.make_engine(url, readonly)
         self._held: Connection | None = None
+        self._path = eng.duckdb_path(url)
+        self._file = _identity(self._path)
 
     # ------------------------------------------------------------------------------ lifecycle
     @classmethod
     def create(cls, target: str | Path, settings: MapSettings) -> MapStore:
-        """A new, empty map at `target`, its schema built by the migrations; refuses an existing map."""
+        """A new, empty map at `target`, its schema built by the migrations; refuses an existing map.
+
+        A DuckDB map is built in a hidden file beside `target` and appears under its name only once
+        whole, so a killed creation leaves nothing a re-run would trip over.
+        """
         name, url = eng.resolve(target)
         eng.claim_new_file(name, url, "choose another path or remove it")
         path = eng.duckdb_path(url)
-        engine = eng.make_engine(url, readonly=False)
-        try:
-            with eng.connect(engine, name, readonly=False) as conn, conn.begin():
-                inspector = sa.inspect(conn)
-                if any(inspector.has_table(t) for t in (migrate.VERSION_TABLE, *MAP_TABLES)):
-                    raise VprdbError(f"{name} already holds a vprdb map (or tables of the same names)")
-                migrate.run_upgrade(conn)
-                conn.execute(
-                    sa.insert(map_meta).values(
-                        id=1,
-                        settings=settings.to_json(),
-                        model_versions=json.dumps({"vprdb": __version__}),
-                        created_at=utc_now(),
-                        es_sum=to_blob(np.zeros(settings.num_clusters), "f8"),
-                        es_places=0,
-                    )
-                )
-        except BaseException:
-            engine.dispose()
-            if path is not None:
-                for p in (path, path.with_name(path.name + ".wal")):
-                    p.unlink(missing_ok=True)
-            raise
-        engine.dispose()
+        if path is None:
+            _build(name, url, settings)
+        else:
+            with eng.new_duckdb_file(name, path, "choose another path or remove it") as tmp:
+                _build(name, url.set(database=str(tmp)), settings)
         return cls(name, url, settings, readonly=False)
 
     @classmethod
@@ -101,13 +88,17 @@ class MapStore:
         engine = eng.make_engine(url, readonly)
         try:
             with eng.database_errors(name), eng.connect(engine, name, readonly) as conn, conn.begin():
-                migrate.check_revision(name, migrate.current_revision(conn))
-                text = conn.execute(sa.select(map_meta.c.settings).where(map_meta.c.id == 1)).scalar()
+                revision = migrate.current_revision(conn)
+                if revision is None and not sa.inspect(conn).get_table_names():
+                    raise VprdbError(
+                        f"{name} is not a vprdb map (it holds no tables: a creation that was cut short?); "
+                        "remove it and run again"
+                    )
+                migrate.check_revision(name, revision)
+                settings = _checked_settings(name, conn)
         finally:
             engine.dispose()
-        if text is None:
-            raise VprdbError(f"{name} is not a vprdb map (it has no map record)")
-        return cls(name, url, MapSettings.from_json(text), readonly)
+        return cls(name, url, settings, readonly)
 
     def close(self) -> None:
         self._engine.dispose()
@@ -137,7 +128,7 @@ class MapStore:
         if self._held is not None:
             yield self
             return
-        with eng.database_errors(self._name), eng.connect(self._engine, self._name, self._readonly) as conn:
+        with eng.database_errors(self._name), self._connect(self._readonly) as conn:
             self._held = conn
             try:
                 yield self
@@ -151,8 +142,18 @@ class MapStore:
                 with self._held.begin():
                     yield self._held
                 return
-            with eng.connect(self._engine, self._name, self._readonly) as conn, conn.begin():
+            with self._connect(self._readonly) as conn, conn.begin():
                 yield conn
+
+    def _connect(self, readonly: bool) -> Connection:
+        """A connection to the map that was opened: DuckDB would make a new, empty file in place of
+        one deleted meanwhile (and a writer would fill it), so the file is checked first."""
+        if self._file is not None and _identity(self._path) != self._file:
+            raise VprdbError(
+                f"map {self._name} was deleted or replaced while in use; stopped without writing to it "
+                "(what this run committed before went with the old file)"
+            )
+        return eng.connect(self._engine, self._name, readonly)
 
     # ---------------------------------------------------------------------------------- writes
     @contextmanager
@@ -162,7 +163,7 @@ class MapStore:
             raise VprdbError(f"map {self._name} is open read-only")
         with (
             eng.database_errors(self._name),
-            eng.connect(self._engine, self._name, readonly=False) as conn,
+            self._connect(readonly=False) as conn,
             conn.begin(),
         ):
             if conn.dialect.name == "postgresql":
@@ -358,3 +359,70 @@ class MapStore:
                 row = conn.execute(sa.select(sa.func.count(), *parts).select_from(table)).one()
                 out[table.name] = int(row[0]) * 8 * others + sum(int(v) for v in row[1:])
         return out
+
+
+def _identity(path: Path | None) -> tuple[int, int] | None:
+    """(device, inode) of a DuckDB map's file; None for a server database or a file that is gone."""
+    if path is None:
+        return None
+    try:
+        st = path.stat()
+    except OSError:
+        return (-1, -1)
+    return st.st_dev, st.st_ino
+
+
+def _build(name: str, url: sa.URL, settings: MapSettings) -> None:
+    """The schema and the map record of a new map, in one transaction (nothing at all on failure)."""
+    engine = eng.make_engine(url, readonly=False)
+    try:
+        with eng.database_errors(name), eng.connect(engine, name, readonly=False) as conn:
+            with conn.begin():
+                inspector = sa.inspect(conn)
+                if any(inspector.has_table(t) for t in (migrate.VERSION_TABLE, *MAP_TABLES)):
+                    raise VprdbError(f"{name} already holds a vprdb map (or tables of the same names)")
+                migrate.run_upgrade(conn)
+                conn.execute(
+                    sa.insert(map_meta).values(
+                        id=1,
+                        settings=settings.to_json(),
+                        model_versions=json.dumps({"vprdb": __version__}),
+                        created_at=utc_now(),
+                        es_sum=to_blob(np.zeros(settings.num_clusters), "f8"),
+                        es_places=0,
+                    )
+                )
+            if conn.dialect.name == "duckdb":  # everything into the file itself, none left in a WAL
+                conn.exec_driver_sql("CHECKPOINT")
+    finally:
+        engine.dispose()
+
+
+def _checked_settings(name: str, conn: Connection) -> MapSettings:
+    """The map's settings, and a look at whether its stored arrays agree with them (a changed K, a
+    settings row edited by hand or overwritten): cheap, one row each."""
+    row = conn.execute(
+        sa.select(map_meta.c.settings, map_meta.c.es_sum, map_meta.c.vocabulary, map_meta.c.vocab_dim).where(
+            map_meta.c.id == 1
+        )
+    ).one_or_none()
+    if row is None:
+        raise VprdbError(f"{name} is not a vprdb map (it has no map record)")
+    text, es_sum, vocabulary, vocab_dim = row
+    try:
+        settings = MapSettings.from_json(text)
+    except (ValueError, TypeError, AttributeError, VprdbError) as e:
+        raise MapDamagedError(name, f"its settings record does not read ({str(e).splitlines()[0]})") from None
+    k = settings.num_clusters
+    if not isinstance(es_sum, bytes) or len(es_sum) != 8 * k:
+        size = len(es_sum) // 8 if isinstance(es_sum, bytes) else 0
+        raise MapDamagedError(name, f"its settings say K={k} but its ES sums hold {size} clusters")
+    if vocabulary is not None and (not vocab_dim or len(vocabulary) != 4 * k * vocab_dim):
+        raise MapDamagedError(name, f"its vocabulary is not {k} x {vocab_dim} values (K={k})")
+    first = sa.select(sa.func.min(places.c.id)).scalar_subquery()
+    rows = conn.execute(
+        sa.select(sa.func.count()).select_from(place_clusters).where(place_clusters.c.place_id == first)
+    ).scalar_one()
+    if rows and rows != k:
+        raise MapDamagedError(name, f"its settings say K={k} but its places have {rows} cluster rows")
+    return settings

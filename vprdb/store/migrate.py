@@ -97,7 +97,7 @@ def _existing_map(target: str | Path):
         raise VprdbError(f"{name} is not a vprdb map")
     engine = eng.make_engine(url, readonly=False)
     try:
-        with eng.connect(engine, name, readonly=False) as conn, conn.begin():
+        with eng.database_errors(name), eng.connect(engine, name, readonly=False) as conn, conn.begin():
             yield name, conn
     finally:
         engine.dispose()

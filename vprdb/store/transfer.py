@@ -58,45 +58,63 @@ def copy_map(src: str | Path, dst: str | Path, progress: Progress | None = None)
     start = time.perf_counter()
     src_engine = eng.make_engine(src_url, readonly=True)
     try:
-        with eng.connect(src_engine, src_name, readonly=True) as src_conn, src_conn.begin():
+        with (
+            eng.database_errors(src_name),
+            eng.connect(src_engine, src_name, readonly=True) as src_conn,
+            src_conn.begin(),
+        ):
             revision = migrate.current_revision(src_conn)
-            rows = _into_new(dst_name, dst_url, lambda conn: _copy_all(src_conn, conn, progress))
+            rows = _into_new(dst_name, dst_url, lambda conn: _copy_all(src_conn, conn, progress, src_name))
     finally:
         src_engine.dispose()
     return CopyReport(src_name, dst_name, revision, rows, time.perf_counter() - start)
 
 
 def _into_new(name: str, url: sa.URL, fill: Callable[[Connection], dict[str, int]]) -> dict[str, int]:
-    """Build the schema at a new destination and `fill` it, all in one transaction (or nothing)."""
+    """Build the schema at a new destination and `fill` it, all in one transaction (or nothing); a new
+    DuckDB file appears under its name only once whole."""
     eng.claim_new_file(name, url, "copy to a new path")
     path = eng.duckdb_path(url)
+    if path is None:
+        return _fill_new(name, url, fill)
+    with eng.new_duckdb_file(name, path, "copy to a new path") as tmp:
+        return _fill_new(name, url.set(database=str(tmp)), fill)
+
+
+def _fill_new(name: str, url: sa.URL, fill: Callable[[Connection], dict[str, int]]) -> dict[str, int]:
     engine = eng.make_engine(url, readonly=False)
     try:
-        with eng.connect(engine, name, readonly=False) as conn, conn.begin():
-            present = set(sa.inspect(conn).get_table_names())
-            if present:
-                raise VprdbError(
-                    f"{name} is not empty (it holds {', '.join(sorted(present))}); "
-                    "copy into an empty database"
-                )
-            migrate.run_upgrade(conn)
-            return fill(conn)
-    except BaseException:
-        engine.dispose()
-        if path is not None:
-            for p in (path, path.with_name(path.name + ".wal")):
-                p.unlink(missing_ok=True)
-        raise
+        with eng.database_errors(name), eng.connect(engine, name, readonly=False) as conn:
+            with conn.begin():
+                present = set(sa.inspect(conn).get_table_names())
+                if present:
+                    raise VprdbError(
+                        f"{name} is not empty (it holds {', '.join(sorted(present))}); "
+                        "copy into an empty database"
+                    )
+                migrate.run_upgrade(conn)
+                rows = fill(conn)
+            if conn.dialect.name == "duckdb":  # everything into the file itself, none left in a WAL
+                conn.exec_driver_sql("CHECKPOINT")
+            return rows
     finally:
         engine.dispose()
 
 
-def _copy_all(src: Connection, dst: Connection, progress: Progress | None) -> dict[str, int]:
+def _copy_all(src: Connection, dst: Connection, progress: Progress | None, src_name: str) -> dict[str, int]:
+    """Every table in order; what fails to read is the source's fault, what fails to write the
+    destination's (each says so under its own name)."""
     counts = {}
     for table, key in _ORDER:
-        total = src.execute(sa.select(sa.func.count()).select_from(table)).scalar_one()
+        with eng.database_errors(src_name):
+            total = src.execute(sa.select(sa.func.count()).select_from(table)).scalar_one()
+            chunks = _chunks(src, table, key)
         done = 0
-        for chunk in _chunks(src, table, key):
+        while True:
+            with eng.database_errors(src_name):
+                chunk = next(chunks, None)
+            if chunk is None:
+                break
             insert_rows(dst, table, chunk)
             done += len(chunk)
             if progress is not None:

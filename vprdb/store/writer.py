@@ -46,6 +46,11 @@ class MapWriter:
             raise VprdbError(f"vocabulary must be ({self._k}, D) centroids, got shape {centroids.shape}")
         self._meta(vocabulary=to_blob(centroids, "f4"), vocab_dim=int(centroids.shape[1]))
 
+    def geo_origin(self) -> tuple[float, float] | None:
+        """The origin of the map's local metric frame as this transaction sees it (None: not set)."""
+        lat, lon = self._conn.execute(sa.select(map_meta.c.geo_lat, map_meta.c.geo_lon)).one()
+        return None if lat is None else (float(lat), float(lon))
+
     def set_geo_origin(self, lat: float, lon: float) -> None:
         self._meta(geo_lat=float(lat), geo_lon=float(lon))
 
