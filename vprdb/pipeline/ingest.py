@@ -60,6 +60,8 @@ class Ingestor:
     def __init__(
         self, store: MapStore, *, batch_size: int = 8, strict: bool = False, events: EventSink = _no_events
     ) -> None:
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise VprdbError(f"batch size must be an integer >= 1 (got {batch_size!r})")
         self.store = store
         self.settings = store.settings
         self.batch_size = batch_size
@@ -70,31 +72,42 @@ class Ingestor:
 
     # -- helpers -----------------------------------------------------------------------------------
 
-    def _position(self, frame: Frame, origin: tuple[float, float] | None) -> tuple[float, float]:
+    def _position(self, frame: Frame) -> tuple[float, float]:
         if self.settings.position_kind == "frames":
             return float(frame.index), 0.0
         if frame.x is not None and frame.y is not None:
+            self._frame_kind(frame, "xy")
             return float(frame.x), float(frame.y)
-        if frame.lat is not None and frame.lon is not None and origin is not None:
-            return geo.latlon_to_local(frame.lat, frame.lon, origin)
+        if frame.lat is not None and frame.lon is not None:
+            self._frame_kind(frame, "latlon")
+            if self.origin is None:  # the first GPS position is the origin of the map's metric frame
+                self.origin = self.pending_origin = (float(frame.lat), float(frame.lon))
+            return geo.latlon_to_local(frame.lat, frame.lon, self.origin)
         raise BadFrameError(
             f"{frame.name}: no position (this map uses metric positions: "
             "give x,y or lat,lon in the manifest or --positions)"
         )
 
+    def _frame_kind(self, frame: Frame, kind: str) -> None:
+        """Refuse positions of the other kind than the map's: x,y metres of some local frame and
+        lat/lon (made metres about the map's GPS origin) cannot be compared, so utility would be wrong."""
+        if self.coordinates is None:
+            self.coordinates = kind
+        elif self.coordinates != kind:
+            have, got = ("x,y", "lat/lon") if kind == "latlon" else ("lat/lon", "x,y")
+            raise VprdbError(
+                f"{frame.name}: {got} positions, but the map {self.store.target} holds {have} positions; "
+                f"the two frames cannot be compared (give {have}, or ingest into another map)"
+            )
+
     def _prepared(
         self, frames: Iterable[Frame], known: set[str], report: IngestReport
     ) -> Iterator[PreparedFrame]:
-        origin = self.store.geo_origin()
         for frame in frames:
             try:
                 if frame.error:
                     raise BadFrameError(f"{frame.name}: {frame.error}")
-                if origin is None and frame.lat is not None and frame.lon is not None:
-                    origin = (float(frame.lat), float(frame.lon))
-                    with self.store.writer() as w:
-                        w.set_geo_origin(*origin)
-                position = self._position(frame, origin)
+                position = self._position(frame)
                 if not np.all(np.isfinite(position)):
                     raise BadFrameError(f"{frame.name}: position is NaN")
                 image, digest = prepare_frame(frame, self.settings)
@@ -140,14 +153,20 @@ class Ingestor:
     # -- the flow ----------------------------------------------------------------------------------
 
     def run(self, frames: Iterable[Frame], traverse: str, conditions: str = "") -> IngestReport:
+        """Ingest `frames` as (more of) `traverse`; the traverse is created with its first places, so a
+        run that stores nothing leaves no empty traverse behind."""
+        if not isinstance(traverse, str) or not traverse.strip():
+            raise VprdbError(f"a traverse needs a name (got {traverse!r})")
         report = IngestReport()
         start = time.perf_counter()
-        with self.store.writer() as w:
-            traverse_id = w.ensure_traverse(traverse, conditions)
-        known = self.store.known_sha256(traverse_id)
+        existing = self.store.traverse_id(traverse)
+        known = self.store.known_sha256(existing) if existing is not None else set()
         t_load = time.perf_counter()
         state = MapUtilityState.load(self.store)
         report.load_seconds = time.perf_counter() - t_load
+        self.origin = self.store.geo_origin()
+        self.pending_origin: tuple[float, float] | None = None
+        self.coordinates = "latlon" if self.origin is not None else "xy" if state.n else None
         prepared = self._prepared(frames, known, report)
 
         pending_feats: np.ndarray | None = None
@@ -169,22 +188,18 @@ class Ingestor:
                 offset += len(batch)
             descriptions = self._describe(batch, feats)
             locals_ = [self.extractor.extract(p.image) for p in batch]
-            records = [
-                self._record(traverse_id, p, d, f)
-                for p, d, f in zip(batch, descriptions, locals_, strict=True)
-            ]
-            state.commit(self.store, records)
+            records = [self._record(p, d, f) for p, d, f in zip(batch, descriptions, locals_, strict=True)]
+            state.commit(self.store, records, (traverse, conditions), self.pending_origin)
+            self.pending_origin = None
             report.ingested += len(records)
             self.events("batch", {"ingested": report.ingested, "places": state.n})
         report.seconds = time.perf_counter() - start
         return report
 
-    def _record(
-        self, traverse_id: int, p: PreparedFrame, d: GlobalDescription, f: LocalFeatures
-    ) -> PlaceRecord:
+    def _record(self, p: PreparedFrame, d: GlobalDescription, f: LocalFeatures) -> PlaceRecord:
         size = (self.settings.width, self.settings.height)
         return PlaceRecord(
-            traverse_id=traverse_id,
+            traverse_id=0,  # set by the transaction that stores it (which creates a new traverse)
             seq_index=p.frame.index,
             image_jpeg=encode_jpeg(p.image, self.settings.jpeg_quality),
             original_path=p.frame.path or p.frame.name,
@@ -265,9 +280,32 @@ class MapUtilityState:
             self.engine.add(slices[i], rows.presence[i], rows.positions[i])
             self.place_ids.append(int(place_id))
 
-    def commit(self, store: MapStore, records: list[PlaceRecord]) -> None:
-        """Store a batch of places and their utility updates in one transaction."""
+    def commit(
+        self,
+        store: MapStore,
+        records: list[PlaceRecord],
+        traverse: tuple[str, str] | None = None,
+        origin: tuple[float, float] | None = None,
+    ) -> None:
+        """Store a batch of places and their utility updates in one transaction.
+
+        `traverse` (name, conditions) is created in it when new, and the places are put in it; `origin`
+        is the GPS origin the batch's positions were made metres about, stored if the map has none yet.
+        """
         with store.writer() as w:
+            if traverse is not None:
+                traverse_id = w.ensure_traverse(*traverse)
+                for rec in records:
+                    rec.traverse_id = traverse_id
+            if origin is not None:
+                stored = w.geo_origin()
+                if stored is None:
+                    w.set_geo_origin(*origin)
+                elif stored != origin:
+                    raise VprdbError(
+                        f"{store.target}: another writer set the map's GPS origin meanwhile; "
+                        "nothing of this batch was stored, run the ingest again"
+                    )
             foreign = w.rows_after(self.place_ids[-1] if self.place_ids else 0)
             if len(foreign.place_ids):
                 self._catch_up(foreign)
