@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import atexit
 import dataclasses
+import errno
+import socket
 import sys
 import threading
 import time
@@ -85,8 +87,8 @@ class MapViewer:
         self.current: int | None = None
         self.last_query: QueryResult | None = None
 
-        with redirect_stdout(sys.stderr):  # viser prints its address; stdout carries JSON lines
-            self.server = viser.ViserServer(host=host, port=port, label="vprdb", verbose=False)
+        self.asked_port = port
+        self.server = _start_server(host, listen_port(host, port))
         self._stopped = False
         atexit.unregister(self.server.stop)  # our stop keeps viser's farewell off stdout
         atexit.register(self.stop)
@@ -412,12 +414,67 @@ class MapViewer:
         return result
 
 
+PORT_SCAN = 100  # ports tried after a busy one, as viser would (it tries on, past 65535, then hangs)
+START_TIMEOUT_S = 60.0
+
+
+def listen_port(host: str, port: int) -> int:
+    """The port the view will listen on: `port` when free, else the next free one; 0: any free port.
+
+    Checked here with a socket of our own, because viser reports no failure to bind: past 65535 its
+    thread dies and the caller waits forever, and an address that is not this machine's is tried on
+    1000 ports before that.
+    """
+    if not isinstance(port, int) or not 0 <= port <= 65535:
+        raise VprdbError(f"port {port} is outside 0..65535 (0 picks any free port)")
+    try:
+        family, _, _, _, address = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)[0]
+    except (OSError, UnicodeError) as e:
+        reason = getattr(e, "strerror", None) or e
+        raise VprdbError(f"host {host!r}: cannot listen there ({reason})") from None
+    last = min(port + PORT_SCAN, 65536) if port else 1
+    for candidate in range(port, last):
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server's own socket
+            try:
+                probe.bind((address[0], candidate))
+            except OSError as e:
+                if e.errno == errno.EADDRINUSE:
+                    continue
+                raise VprdbError(f"cannot listen on {host} port {candidate} ({e.strerror or e})") from None
+            return probe.getsockname()[1]
+    raise VprdbError(
+        f"ports {port}..{last - 1} of {host} are all in use; choose another with --port (0: any free one)"
+    )
+
+
+def _start_server(host: str, port: int) -> viser.ViserServer:
+    """viser's server, started in a thread of its own so that a start that never ends is an error."""
+    started: list = []
+
+    def start() -> None:
+        try:
+            with redirect_stdout(sys.stderr):  # viser prints its address; stdout carries JSON lines
+                started.append(viser.ViserServer(host=host, port=port, label="vprdb", verbose=False))
+        except Exception as e:  # reported in the caller's thread
+            started.append(e)
+
+    thread = threading.Thread(target=start, name="viser-start", daemon=True)
+    thread.start()
+    thread.join(START_TIMEOUT_S)
+    if not started:
+        raise VprdbError(f"the web view did not start on {host} port {port} within {START_TIMEOUT_S:.0f} s")
+    if isinstance(started[0], Exception):
+        raise VprdbError(f"the web view did not start on {host} port {port} ({started[0]})")
+    return started[0]
+
+
 class LiveView:
     """The live view of `vprdb query --view`: a `MapViewer` inside the query process, fed every result.
 
     The query process already holds the map open read-only, so the view reads the same map with no
     second channel to a separate server; it lives as long as the query runs (`--follow` keeps it up).
-    If the port is taken (say by a `vprdb serve`), viser takes the next free one: see `url`.
+    If the port is taken (say by a `vprdb serve`), the next free one is taken: see `url`.
     """
 
     def __init__(self, store: MapStore, port: int = 8080, host: str = "127.0.0.1") -> None:
