@@ -116,7 +116,7 @@ def test_a_csv_column_lists_several_positives_per_query(tmp_path):
     assert truth.tolerance == 0.0
     assert truth.target("q0.jpg").tolist() == [0, 1, 5] and truth.target("q1.jpg").tolist() == []
     (tmp_path / "bad.csv").write_text("query_image,reference_indices\nq0.jpg,1 two\n")
-    with pytest.raises(VprdbError, match="bad.csv: reference_indices must be integers"):
+    with pytest.raises(VprdbError, match="bad.csv: line 2: reference_indices must be integers"):
         load_ground_truth(tmp_path / "bad.csv")
 
 

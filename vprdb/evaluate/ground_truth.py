@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import csv
+import math
 import pickle
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -12,7 +12,15 @@ import numpy as np
 
 from ..config import MapSettings
 from ..errors import VprdbError
-from ..sources import VPR_METHODS_TOLERANCE, detect_format, list_images, utm_position, vpr_bench_ground_truth
+from ..sources import (
+    VPR_METHODS_TOLERANCE,
+    detect_format,
+    display_name,
+    list_images,
+    utm_position,
+    vpr_bench_ground_truth,
+)
+from ..sources.manifest import read_table
 from ..store import MapStore
 
 
@@ -55,7 +63,7 @@ def load_ground_truth(
         path = found
     path = Path(path)
     if not path.is_file():
-        raise VprdbError(f"{path}: ground-truth file not found")
+        raise VprdbError(f"{display_name(str(path))}: ground-truth file not found")
     if path.suffix.lower() == ".npy":
         if queries is None or not Path(queries).is_dir():
             raise VprdbError(f"{path}: VPR-Bench ground truth needs the query folder its indices count")
@@ -65,46 +73,92 @@ def load_ground_truth(
 
         frames = list(open_source(str(path), mat_part="query"))
         return GroundTruth("metric", {Path(f.name).name: np.array([f.x, f.y], float) for f in frames})
-    with path.open(newline="") as fh:
-        reader = csv.DictReader(fh)
-        cols = set(reader.fieldnames or [])
-        if "query_image" not in cols:
-            raise VprdbError(
-                f"{path}: ground truth needs a 'query_image' column (has: {', '.join(sorted(cols))})"
-            )
-        rows = list(reader)
-    if "reference_indices" in cols:
-        return GroundTruth(
-            "index",
-            {Path(r["query_image"]).name: _index_list(path, r["reference_indices"]) for r in rows},
-            tolerance=0.0,
-        )
-    if "reference_index" in cols:
-        return GroundTruth(
-            "index", {Path(r["query_image"]).name: np.array(int(r["reference_index"])) for r in rows}
-        )
-    if {"x", "y"} <= cols:
-        return GroundTruth(
-            "metric", {Path(r["query_image"]).name: np.array([float(r["x"]), float(r["y"])]) for r in rows}
-        )
-    if {"lat", "lon"} <= cols:
-        return GroundTruth(
-            "latlon",
-            {Path(r["query_image"]).name: np.array([float(r["lat"]), float(r["lon"])]) for r in rows},
-        )
-    raise VprdbError(
-        f"{path}: ground truth needs 'reference_index', 'reference_indices', 'x,y' or 'lat,lon' columns"
-    )
+    return _csv_truth(path)
 
 
-def _index_list(path: Path, text: str | None) -> np.ndarray:
-    """A cell of space-separated reference indices; an empty cell is a query with no positive."""
-    try:
-        return np.array([int(t) for t in (text or "").split()], int)
-    except ValueError:
+def _csv_truth(path: Path) -> GroundTruth:
+    """A GT CSV. A row that does not read (an index that is no integer, a position that is no finite
+    number, a query listed twice with two answers) refuses the file, naming the line: a recall measured
+    against part of the ground truth would look like a result."""
+    header, rows = read_table(path)
+    shown = display_name(str(path))
+    if "query_image" not in header:
         raise VprdbError(
-            f"{path}: reference_indices must be integers separated by spaces (got {text!r})"
+            f"{shown}: ground truth needs a 'query_image' column (has: {', '.join(sorted(header))})"
+        )
+    tolerance = None
+    if "reference_indices" in header:
+        kind, parse, tolerance = "index", _index_list, 0.0
+    elif "reference_index" in header:
+        kind, parse = "index", _index
+    elif {"x", "y"} <= set(header):
+        kind, parse = "metric", lambda row: _position(row, "x", "y")
+    elif {"lat", "lon"} <= set(header):
+        kind, parse = "latlon", _latlon
+    else:
+        raise VprdbError(
+            f"{shown}: ground truth needs 'reference_index', 'reference_indices', 'x,y' or 'lat,lon' columns"
+        )
+    targets: dict[str, np.ndarray] = {}
+    for line, row in rows:
+        name = Path((row.get("query_image") or "").strip()).name
+        try:
+            if not name:
+                raise ValueError("query_image is empty")
+            target = parse(row)
+        except ValueError as e:
+            raise VprdbError(f"{shown}: line {line}: {e}") from None
+        if name in targets and not np.array_equal(targets[name], target):
+            raise VprdbError(f"{shown}: line {line}: {display_name(name)} is listed twice, with two answers")
+        targets[name] = target
+    return GroundTruth(kind, targets, tolerance=tolerance)
+
+
+def _whole(raw: str, column: str) -> int:
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value == int(value) and value >= 0):
+        raise ValueError(f"{column} {raw!r} is not a whole number >= 0")
+    return int(value)
+
+
+def _index(row: dict[str, str]) -> np.ndarray:
+    return np.array(_whole((row.get("reference_index") or "").strip(), "reference_index"))
+
+
+def _index_list(row: dict[str, str]) -> np.ndarray:
+    """A cell of space-separated reference indices; an empty cell is a query with no positive."""
+    cell = row.get("reference_indices") or ""
+    try:
+        return np.array([_whole(t, "reference index") for t in cell.split()], int)
+    except ValueError:
+        raise ValueError(
+            f"reference_indices must be whole numbers separated by spaces (got {cell!r})"
         ) from None
+
+
+def _finite(row: dict[str, str], column: str) -> float:
+    raw = (row.get(column) or "").strip()
+    try:
+        value = float(raw)
+    except ValueError:
+        raise ValueError(f"{column} {raw!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{column} is {raw}")
+    return value
+
+
+def _position(row: dict[str, str], a: str, b: str) -> np.ndarray:
+    return np.array([_finite(row, a), _finite(row, b)])
+
+
+def _latlon(row: dict[str, str]) -> np.ndarray:
+    lat, lon = _position(row, "lat", "lon")
+    if not (-90 <= lat <= 90 and -180 <= lon <= 360):
+        raise ValueError(f"lat/lon out of range ({lat}, {lon})")
+    return np.array([lat, lon])
 
 
 def _utm_names_truth(queries: str | Path | None) -> GroundTruth:

@@ -18,29 +18,46 @@ _ALIASES = {"latitude": "lat", "longitude": "lon", "lng": "lon", "easting": "x",
 _PAIRS = (("x", "y"), ("lat", "lon"))
 
 
-def _read_csv(path: Path) -> tuple[list[str], list[tuple[int, dict[str, str]]]]:
-    """Header (lower-case, aliases folded) and the non-blank rows with their line numbers."""
+def read_table(path: Path) -> tuple[list[str], list[tuple[int, dict[str, str]]]]:
+    """Header (lower-case, aliases folded) and the non-blank rows with their first line numbers.
+
+    A quote left open would swallow the rows after it into one field: a field that runs over a line
+    break, or a quote never closed, refuses the file, naming the line.
+    """
     shown = display_name(str(path))
     try:
         text = path.read_bytes().decode("utf-8-sig", "surrogateescape")
     except OSError as e:
         raise VprdbError(f"{shown}: cannot read ({e.strerror or e})") from None
-    reader = csv.reader(io.StringIO(text))
+    reader = csv.reader(io.StringIO(text), strict=True)
+    start = 1
     try:
         header = next(reader, None)
         if not header:
             raise VprdbError(f"{shown}: empty CSV file (a header line is needed)")
+        _one_line(shown, header, start, reader.line_num)
         header = [_ALIASES.get(h.strip().casefold(), h.strip().casefold()) for h in header]
-        rows = [
-            (reader.line_num, dict(zip(header, r, strict=False))) for r in reader if any(c.strip() for c in r)
-        ]
+        rows = []
+        start = reader.line_num + 1
+        for r in reader:
+            _one_line(shown, r, start, reader.line_num)
+            if any(c.strip() for c in r):
+                rows.append((start, dict(zip(header, r, strict=False))))
+            start = reader.line_num + 1
     except csv.Error as e:
-        raise VprdbError(f"{shown}: not a readable CSV file ({e})") from None
+        if "unexpected end of data" in str(e):
+            raise VprdbError(f"{shown}: line {start}: a quote is opened and never closed") from None
+        raise VprdbError(f"{shown}: line {reader.line_num}: not readable as CSV ({e})") from None
     for a, b in _PAIRS:
         if (a in header) != (b in header):
             have, missing = (a, b) if a in header else (b, a)
             raise VprdbError(f"{shown}: column '{have}' without '{missing}'")
     return header, rows
+
+
+def _one_line(shown: str, row: list[str], start: int, end: int) -> None:
+    if any("\n" in c or "\r" in c for c in row):
+        raise VprdbError(f"{shown}: line {start}: a quoted field runs on to line {end} (a quote left open?)")
 
 
 def _number(row: dict[str, str], column: str) -> float:
@@ -90,7 +107,7 @@ def _with_fields(frame: Frame, row: dict[str, str], header: list[str]) -> Frame:
 
 
 def manifest_frames(path: Path, every: int, allow_outside: bool) -> Iterator[Frame]:
-    header, rows = _read_csv(path)
+    header, rows = read_table(path)
     if "path" not in header:
         raise VprdbError(f"{display_name(str(path))}: no 'path' column (columns: {', '.join(header)})")
 
@@ -111,7 +128,7 @@ class PositionTable:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.shown = display_name(str(self.path))
-        self.header, rows = _read_csv(self.path)
+        self.header, rows = read_table(self.path)
         key = "path" if "path" in self.header else "name" if "name" in self.header else None
         if key is None:
             raise VprdbError(f"{self.shown}: no 'path' or 'name' column (columns: {', '.join(self.header)})")
