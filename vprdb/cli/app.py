@@ -10,6 +10,7 @@ import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
+from pathlib import Path
 from typing import Annotated, Any
 
 import typer
@@ -52,7 +53,7 @@ class Terminal(Console):
         super().__init__(markup=False, emoji=False, **kw)
 
     def render_str(self, text: str, **kw: Any) -> Text:
-        return super().render_str(visible(text, keep="\n\t"), **{**kw, "markup": False, "emoji": False})
+        return super().render_str(visible(text, keep="\n\t\r"), **{**kw, "markup": False, "emoji": False})
 
 
 def styled(label: str, style: str, rest: object) -> Text:
@@ -196,6 +197,22 @@ def user_errors() -> Iterator[None]:
         raise typer.Exit(130) from None
     except BrokenPipeError:
         raise typer.Exit(stdout_gone()) from None
+
+
+def check_port(port: int, option: str = "--port") -> None:
+    """Before anything is loaded: a port a socket can have (viser hung on 70000 or -1)."""
+    if not 0 <= port <= 65535:
+        raise VprdbError(f"{option} {port}: a port is 1..65535, or 0 for any free one")
+
+
+def check_new_file(path: Path | None, force: bool, option: str) -> None:
+    """An output file is not overwritten unless asked to (--force); checked before the work starts."""
+    if path is None:
+        return
+    if path.is_dir():
+        raise VprdbError(f"{option} {path}: is a folder; give a file name")
+    if path.exists() and not force:
+        raise VprdbError(f"{option} {path} already exists; add --force to overwrite it")
 
 
 def progress_bar() -> Progress:

@@ -11,6 +11,7 @@ import typer
 from rich.table import Table
 
 from ..config import SELECTION_MODES, TABLE_MODES, QuerySettings, SequenceSettings, parse_clusters
+from ..errors import VprdbError
 from .app import (
     QUERY_DEFAULTS,
     SEQ_DEFAULTS,
@@ -23,6 +24,8 @@ from .app import (
     SourceArg,
     TrustOpt,
     app,
+    check_new_file,
+    check_port,
     emit,
     err,
     progress_bar,
@@ -74,11 +77,19 @@ def query(
     filter trusts the sequence or the single-frame answer ("answer" is the one to use).
     """
     from ..pipeline import Localizer, TrajectoryTracker, answer_stream
+    from ..sequence import check_settings
     from ..sources import open_source
     from ..store import MapStore
 
     stop = threading.Event()
     with user_errors():
+        if view:
+            check_port(view_port, "--view-port")
+        if reset_every < 0:
+            raise VprdbError(f"--reset-every must be >= 0, 0 for never (got {reset_every})")
+        seq = SequenceSettings(max_speed=max_speed, jump_probability=jump_probability, trust_mass=trust_mass)
+        if sequence:
+            check_settings(seq)  # before the models load
         settings = QuerySettings(
             mode=mode,
             matcher=matcher,
@@ -94,21 +105,17 @@ def query(
         live = _live_view(store, view_port) if view else None
         if live is not None:
             err.print(f"live view: {live.url}")
-        tracker = None
-        if sequence:
-            seq = SequenceSettings(
-                max_speed=max_speed, jump_probability=jump_probability, trust_mass=trust_mass
-            )
-            tracker = TrajectoryTracker(localizer, seq, reset_every=reset_every)
+        tracker = TrajectoryTracker(localizer, seq, reset_every=reset_every) if sequence else None
         frames = open_source(source, every=every, follow=follow, stop=stop)
         previous = signal.getsignal(signal.SIGINT)
         if follow:
             signal.signal(signal.SIGINT, lambda *_: stop.set())
-        done = 0
+        done = skipped = 0
         try:
             for answer in answer_stream(localizer, frames, tracker=tracker, with_top=top, keep_matches=view):
                 emit(answer.line)
                 if answer.result is None:
+                    skipped += 1
                     continue
                 if live is not None:
                     live.show_query(answer.frame, answer.result, localizer)
@@ -122,6 +129,10 @@ def query(
             localizer.close()
             store.close()
         err.print()
+        if skipped and not done:
+            raise VprdbError(
+                f"{source}: no frame could be localized ({skipped} skipped; see the error lines on stdout)"
+            )
 
 
 def _live_view(store, port: int):
@@ -186,6 +197,9 @@ def eval_cmd(
         Path | None,
         typer.Option(help="Write one line per query and row: answer, correct, score, first correct rank."),
     ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Overwrite the files --csv, --*-png and --*-csv name.")
+    ] = False,
     every: Annotated[int, typer.Option(help="Keep every N-th query frame.")] = 1,
     reverse: Annotated[bool, typer.Option(help="Feed the query stream in reverse order.")] = False,
     sequence: Annotated[
@@ -203,6 +217,18 @@ def eval_cmd(
     from ..evaluate import evaluate_source, plot_pr, plot_recall, plot_sweep, write_csv, write_per_query
 
     with user_errors():
+        outputs = {
+            "--csv": csv_out,
+            "--sweep-csv": sweep_csv,
+            "--sweep-png": sweep_png,
+            "--pr-png": pr_png,
+            "--recall-png": recall_png,
+            "--per-query-csv": per_query_csv,
+        }
+        for option, path in outputs.items():
+            check_new_file(path, force, option)
+        if tolerance is not None and not 0 <= tolerance < float("inf"):
+            raise VprdbError(f"--tolerance must be a finite number >= 0 (got {tolerance})")
         with progress_bar() as bar:
             task = bar.add_task("eval", total=None, rate="")
             report, tol = evaluate_source(

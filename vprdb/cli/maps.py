@@ -20,9 +20,11 @@ from .app import (
     db_app,
     emit,
     err,
+    fail,
     progress_bar,
     styled,
     user_errors,
+    visible,
 )
 
 # ------------------------------------------------------------------------------------------------ init
@@ -66,6 +68,7 @@ def init(
             positive_radius=radius,
             utility_distance=utility_distance,
         )
+        _check_models(settings)
         MapStore.create(map, settings).close()
     err.print(
         f"created map {map} ({settings.encoder} K={settings.num_clusters}, {settings.extractor}, "
@@ -107,6 +110,10 @@ def ingest(
     from ..sources import VPR_METHODS_TOLERANCE, detect_format, open_source
 
     with user_errors():
+        if not traverse.strip():
+            raise VprdbError("--traverse needs a name (got an empty one)")
+        if batch_size < 1:
+            raise VprdbError(f"--batch-size must be >= 1 (got {batch_size})")
         layout = detect_format(source, fmt) if positions is None else "plain"
         frames = open_source(  # checks the source before a map is created for it
             source,
@@ -127,7 +134,7 @@ def ingest(
         with store, progress_bar() as bar:
             if frame_positions and store.settings.position_kind != "frames":
                 raise VprdbError(f"{map}: this map uses metric positions; drop --frame-positions")
-            task = bar.add_task(f"ingest {traverse}", total=None, rate="")
+            task = bar.add_task(f"ingest {visible(traverse)}", total=None, rate="")
 
             def on_event(kind: str, payload: dict) -> None:
                 if kind == "bad":
@@ -153,6 +160,8 @@ def ingest(
         f"ingested {report.ingested}, skipped {report.bad}, duplicates {report.duplicates} "
         f"in {report.seconds:.1f} s ({report.rate:.2f} img/s)"
     )
+    if report.bad and not report.ingested and not report.duplicates:
+        fail(f"{source}: no frame could be ingested ({report.bad} skipped; see the reasons above)")
 
 
 def calibration_line(calibration) -> str:
@@ -186,12 +195,25 @@ def _open_or_create(map: str, position_kind: str | None, radius: float | None = 
 
     if "://" not in map and not Path(map).exists():
         settings = map_settings(position_kind=position_kind or "frames", positive_radius=radius)
+        _check_models(settings)
         err.print(
             f"creating map {map} with default settings ({settings.position_kind} positions; "
             "see `vprdb init --help` to choose)"
         )
         return MapStore.create(map, settings)
     return MapStore.open(map)
+
+
+def _check_models(settings) -> None:
+    from ..models import check_map_models
+
+    check_map_models(
+        settings.encoder,
+        settings.extractor,
+        settings.matcher,
+        settings.encoder_weights,
+        settings.extractor_weights,
+    )
 
 
 # ------------------------------------------------------------------------------------------------ info

@@ -50,7 +50,7 @@ def resolve(target: str | Path) -> tuple[str, URL]:
             url = sa.make_url(text)
         except sa.exc.ArgumentError as e:
             raise VprdbError(f"{text}: not a database URL ({e})") from None
-        shown = url.render_as_string(hide_password=True)
+        shown = text if url.password is None else url.render_as_string(hide_password=True)
         if url.drivername in ("postgres", "postgresql", "postgres+psycopg"):
             url = url.set(drivername=_PG_DRIVER)
         if url.drivername == "duckdb" and url.database in (None, "", ":memory:"):

@@ -7,8 +7,9 @@ single read-write connection; PostgreSQL: a transaction-scoped advisory lock).
 
 from __future__ import annotations
 
+import functools
 import json
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -45,6 +46,19 @@ from .writer import MapWriter
 PG_WRITE_LOCK_KEY = 0x7670726462
 # Maps this large get a compressed global index (an exact scan of 50k x 1792 float32 is ~360 MB).
 EXACT_INDEX_BELOW = 50_000
+
+
+def _reads_stored_arrays(method: Callable) -> Callable:
+    """Arrays decoded from the map that do not have the shape its settings give say it is damaged."""
+
+    @functools.wraps(method)
+    def reading(self: MapStore, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except ValueError as e:  # BlobError, a reshape, json: the stored bytes are not what was written
+            raise MapDamagedError(self._name, (str(e).splitlines() or [type(e).__name__])[0]) from None
+
+    return reading
 
 
 class MapStore:
@@ -175,22 +189,27 @@ class MapStore:
         with self._read() as conn:
             return conn.execute(sa.select(*columns).where(map_meta.c.id == 1)).one()
 
+    @_reads_stored_arrays
     def vocabulary(self) -> np.ndarray | None:
         blob, dim = self._meta(map_meta.c.vocabulary, map_meta.c.vocab_dim)
         return None if blob is None else from_blob(blob, "f4", (self._settings.num_clusters, dim))
 
+    @_reads_stored_arrays
     def geo_origin(self) -> tuple[float, float] | None:
         lat, lon = self._meta(map_meta.c.geo_lat, map_meta.c.geo_lon)
         return None if lat is None else (float(lat), float(lon))
 
+    @_reads_stored_arrays
     def model_versions(self) -> dict[str, str]:
         return json.loads(self._meta(map_meta.c.model_versions)[0])
 
+    @_reads_stored_arrays
     def calibration(self) -> dict[str, float] | None:
         """The scoring's calibration stored with the map; None until one is measured."""
         text = self._meta(map_meta.c.calibration)[0]
         return None if text is None else json.loads(text)
 
+    @_reads_stored_arrays
     def es_state(self) -> tuple[np.ndarray, int]:
         blob, n = self._meta(map_meta.c.es_sum, map_meta.c.es_places)
         return from_blob(blob, "f8"), int(n)
@@ -223,11 +242,13 @@ class MapStore:
             stmt = sa.select(places.c.sha256).where(places.c.traverse_id == traverse_id)
             return set(conn.execute(stmt).scalars())
 
+    @_reads_stored_arrays
     def utility_rows(self, after_id: int = 0, slices: bool = True) -> UtilityRows:
         """Places after `after_id` as the utility sees them; `slices=False` skips VLADs and residuals."""
         with self._read() as conn:
             return utility_rows(conn, self._settings.num_clusters, after_id, slices)
 
+    @_reads_stored_arrays
     def utility_view(self) -> UtilityView:
         """The map's current utility as readers use it (ES bins, PS rankings), without VLADs or residuals."""
         rows = self.utility_rows(slices=False)
@@ -236,6 +257,7 @@ class MapStore:
             rows.place_ids, rows.traverse_ids, rows.seq_index, rows.positions, rows.presence, state
         )
 
+    @_reads_stored_arrays
     def global_index(
         self, exact_below: int = EXACT_INDEX_BELOW, conf: dict | None = None, chunk: int = 50_000
     ) -> GlobalIndex | CompressedIndex:
@@ -268,6 +290,7 @@ class MapStore:
         dim = len(vlads[0]) // 4 if len(ids) else 0
         return np.asarray(ids, np.int64), stack_blobs(vlads, "f4", (len(ids), dim))
 
+    @_reads_stored_arrays
     def keypoints(
         self, place_ids: Sequence[int], kept: Mapping[int, np.ndarray] | None = None
     ) -> dict[int, tuple[LocalFeatures, np.ndarray]]:
@@ -279,6 +302,7 @@ class MapStore:
         with self._read() as conn:
             return keypoints_of(conn, self._settings.num_clusters, place_ids, kept)
 
+    @_reads_stored_arrays
     def keypoint_counts(self) -> tuple[np.ndarray, np.ndarray]:
         """(place_ids (N,), keypoints per cluster (N, K)), without reading any keypoint."""
         k = self._settings.num_clusters
@@ -343,6 +367,7 @@ class MapStore:
         """The stored JPEG at working resolution."""
         return self._place_column(place_id, places.c.image)[0]
 
+    @_reads_stored_arrays
     def place_assignment(self, place_id: int) -> np.ndarray:
         """(h, w) int16 hard cluster assignment of the place's feature grid."""
         blob, h, w = self._place_column(place_id, places.c.assignment, places.c.assign_h, places.c.assign_w)
