@@ -14,6 +14,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import duckdb
 import sqlalchemy as sa
 from sqlalchemy.engine import URL, Connection, Engine
 from sqlalchemy.pool import NullPool
@@ -197,6 +198,18 @@ def database_errors(name: str) -> Iterator[None]:
         yield
     except BlobError as e:
         raise MapDamagedError(name, str(e)) from None
+    except duckdb.Error as e:  # from the raw connection that bulk reads and writes go through
+        reason = _reason(e)
+        if _is_lock_conflict(reason):
+            raise MapBusyError(f"map {name} is in use by another writer") from None
+        if _damaged(reason):
+            raise MapDamagedError(name, reason) from None
+        if isinstance(e, duckdb.IOException):
+            raise VprdbError(
+                f"map {name}: reading or writing the file failed ({reason}); "
+                "the open transaction was rolled back, committed places are kept"
+            ) from None
+        raise
     except sa.exc.DBAPIError as e:
         reason = _reason(e)
         if _is_lock_conflict(reason):
