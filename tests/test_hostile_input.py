@@ -59,7 +59,7 @@ def route(tmp_path_factory) -> str:
 
 
 @pytest.fixture(scope="module")
-def small_map(route, tmp_path_factory) -> str:
+def tiny_map(route, tmp_path_factory) -> str:
     from vprdb.pipeline import Ingestor
 
     path = str(tmp_path_factory.mktemp("map") / "small.vprdb")
@@ -115,10 +115,10 @@ def test_a_glob_with_brackets_that_matches_nothing_is_named_as_typed(tmp_path):
     assert not (tmp_path / "m.vprdb").exists()
 
 
-def test_a_nul_byte_on_stdin_skips_that_line_and_the_stream_goes_on(tmp_path, small_map, route):
+def test_a_nul_byte_on_stdin_skips_that_line_and_the_stream_goes_on(tmp_path, tiny_map, route):
     frames = sorted(Path(route).glob("*.jpg"))
     lines = f"{frames[0]}\n{tmp_path}/a\x00b.jpg\n{frames[1]}\n"
-    proc = run_cli("query", small_map, "-", input=lines)
+    proc = run_cli("query", tiny_map, "-", input=lines)
     out = [line for line in proc.stdout.splitlines() if line]
     assert len(out) == 3 and '"error"' in out[1] and "NUL byte" in out[1]
     assert '"place"' in out[0] and '"place"' in out[2]
@@ -228,9 +228,9 @@ def test_a_file_in_no_format_whose_size_can_be_read_is_not_decoded():
         decode_image(ppm, "x.png")
 
 
-def test_a_query_of_a_decompression_bomb_is_an_error_line_and_exit_1(tmp_path, small_map):
+def test_a_query_of_a_decompression_bomb_is_an_error_line_and_exit_1(tmp_path, tiny_map):
     (tmp_path / "bomb.png").write_bytes(png_declaring(20000, 20000))
-    proc = run_cli("query", small_map, str(tmp_path / "bomb.png"), check=False)
+    proc = run_cli("query", tiny_map, str(tmp_path / "bomb.png"), check=False)
     assert proc.returncode == 1 and "above the 64 MP limit" in proc.stdout
     assert one_error(proc.stderr.strip().splitlines()).startswith("error: ")
 
@@ -281,29 +281,29 @@ def test_init_refuses_bad_settings_and_makes_no_file(tmp_path, args, reason):
         (["serve", "MAP", "--port", "-1"], "--port -1: a port is 1..65535, or 0 for any free one"),
     ],
 )
-def test_numbers_and_names_out_of_range_are_refused_before_anything_loads(small_map, route, command, reason):
-    args = [{"MAP": small_map, "SRC": route}.get(a, a) for a in command]
+def test_numbers_and_names_out_of_range_are_refused_before_anything_loads(tiny_map, route, command, reason):
+    args = [{"MAP": tiny_map, "SRC": route}.get(a, a) for a in command]
     start = time.monotonic()
     code, lines = cli(*args)
     assert code == 1 and reason in one_error(lines), lines
     assert time.monotonic() - start < 10  # no model was loaded for it
 
 
-def test_a_command_line_that_does_not_parse_is_one_line_and_exit_2(small_map):
-    code, lines = cli("query", small_map, "x", "--top-x", "many")
+def test_a_command_line_that_does_not_parse_is_one_line_and_exit_2(tiny_map):
+    code, lines = cli("query", tiny_map, "x", "--top-x", "many")
     assert code == 2 and one_error(lines).startswith("error: Invalid value for '--top-x': ")
-    code, lines = cli("ingest", small_map)
+    code, lines = cli("ingest", tiny_map)
     assert code == 2 and "Missing argument 'source'" in one_error(lines) and "ingest --help" in lines[-1]
 
 
-def test_an_unexpected_failure_is_one_line_not_a_traceback(small_map, monkeypatch):
+def test_an_unexpected_failure_is_one_line_not_a_traceback(tiny_map, monkeypatch):
     import vprdb.reports
 
     def broken(target):
         raise RuntimeError("something the code did not foresee\nsecond line")
 
     monkeypatch.setattr(vprdb.reports, "map_info", broken)
-    code, lines = cli("info", small_map)
+    code, lines = cli("info", tiny_map)
     assert code == 1
     assert one_error(lines) == (
         "error: internal error (RuntimeError: something the code did not foresee); please report it"
@@ -313,10 +313,10 @@ def test_an_unexpected_failure_is_one_line_not_a_traceback(small_map, monkeypatc
 # ---------------------------------------------------------------------------------------------- ports
 
 
-def test_a_port_outside_the_range_exits_at_once_instead_of_hanging(small_map):
+def test_a_port_outside_the_range_exits_at_once_instead_of_hanging(tiny_map):
     for args in (
-        ["serve", small_map, "--port", "70000"],
-        ["query", small_map, "x.jpg", "--view-port", "-1", "--view"],
+        ["serve", tiny_map, "--port", "70000"],
+        ["query", tiny_map, "x.jpg", "--view-port", "-1", "--view"],
     ):
         proc = run_cli(*args, check=False, timeout=60)
         assert proc.returncode == 1 and "a port is 1..65535" in proc.stderr
@@ -339,7 +339,7 @@ def test_the_view_takes_the_next_free_port_of_a_busy_one_and_any_free_port_for_0
         listen_port("no-such-host.invalid", 8080)
 
 
-def test_serve_on_a_busy_port_prints_the_port_it_bound(small_map):
+def test_serve_on_a_busy_port_prints_the_port_it_bound(tiny_map):
     import select
     import signal
     import subprocess
@@ -352,7 +352,7 @@ def test_serve_on_a_busy_port_prints_the_port_it_bound(small_map):
         busy.listen()
         taken = busy.getsockname()[1]
         proc = subprocess.Popen(
-            [sys.executable, "-m", "vprdb", "serve", small_map, "--port", str(taken)],
+            [sys.executable, "-m", "vprdb", "serve", tiny_map, "--port", str(taken)],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             cwd=REPO,
@@ -446,27 +446,27 @@ def test_a_ground_truth_row_that_does_not_read_refuses_the_file_naming_the_line(
     assert "\n" not in str(err.value)
 
 
-def test_eval_with_a_bad_ground_truth_is_one_line(tmp_path, small_map, route):
+def test_eval_with_a_bad_ground_truth_is_one_line(tmp_path, tiny_map, route):
     (tmp_path / "gt.csv").write_text("query_image,reference_index\nframe_0000.jpg,abc\n")
-    code, lines = cli("eval", small_map, route, "--gt", str(tmp_path / "gt.csv"))
+    code, lines = cli("eval", tiny_map, route, "--gt", str(tmp_path / "gt.csv"))
     assert code == 1 and "reference_index 'abc' is not a whole number" in one_error(lines)
 
 
 # ------------------------------------------------------------------------------------ files written
 
 
-def test_render_and_eval_refuse_to_overwrite_a_file_without_force(tmp_path, small_map, route):
+def test_render_and_eval_refuse_to_overwrite_a_file_without_force(tmp_path, tiny_map, route):
     out = tmp_path / "place.png"
     out.write_bytes(b"precious")
-    code, lines = cli("render", small_map, "--place", "1", "--out", str(out))
+    code, lines = cli("render", tiny_map, "--place", "1", "--out", str(out))
     assert code == 1 and one_error(lines) == f"error: --out {out} already exists; add --force to overwrite it"
     assert out.read_bytes() == b"precious"
-    code, _ = cli("render", small_map, "--place", "1", "--out", str(out), "--force")
+    code, _ = cli("render", tiny_map, "--place", "1", "--out", str(out), "--force")
     assert code == 0 and out.read_bytes().startswith(b"\x89PNG")
-    code, lines = cli("render", small_map, "--place", "1", "--out", str(tmp_path))
+    code, lines = cli("render", tiny_map, "--place", "1", "--out", str(tmp_path))
     assert code == 1 and "is a folder" in one_error(lines)
     table = tmp_path / "table.csv"
     table.write_text("mine")
     (tmp_path / "gt.csv").write_text("query_image,reference_index\nframe_0000.jpg,0\n")
-    code, lines = cli("eval", small_map, route, "--gt", str(tmp_path / "gt.csv"), "--csv", str(table))
+    code, lines = cli("eval", tiny_map, route, "--gt", str(tmp_path / "gt.csv"), "--csv", str(table))
     assert code == 1 and "--csv" in one_error(lines) and table.read_text() == "mine"

@@ -11,7 +11,12 @@ memory and time for 48-megapixel photos. An image whose header declares more tha
 from __future__ import annotations
 
 import hashlib
+import os
 import struct
+import tempfile
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import cv2
 import numpy as np
@@ -28,6 +33,10 @@ _SIGNATURES = (
     (b"GIF87a", "GIF"),
     (b"GIF89a", "GIF"),
 )
+# OpenCV logs its decoders' complaints on stderr ("[ERROR:0@1.2] global loadsave.cpp ..."), lines beside
+# the one-line reason given here for the same file.
+cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+
 _SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # frame headers (not DHT/JPG/DAC)
 _REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
 
@@ -201,18 +210,49 @@ def decode_image(data: bytes, name: str, *, min_size: tuple[int, int] | None = W
     problem = pixel_problem(image_size(data, fmt))
     if problem:
         raise BadFrameError(f"{name}: {problem}")
-    try:
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), _read_flag(data, fmt, min_size))
-    except cv2.error as e:
-        reason = str(e).strip().splitlines()[-1]
-        raise BadFrameError(f"{name}: cannot decode {fmt} ({reason})") from None
+    with _decoder_output() as said:
+        try:
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), _read_flag(data, fmt, min_size))
+        except cv2.error as e:
+            image, error = None, str(e).strip().splitlines()[-1]
+        else:
+            error = None
     if image is None:
-        raise BadFrameError(f"{name}: cannot decode {fmt} data (corrupt or unsupported variant)")
+        reason = error or (said[-1] if said else "corrupt or unsupported variant")
+        raise BadFrameError(f"{name}: cannot decode {fmt} data ({reason})")
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise BadFrameError(f"{name}: unsupported pixel layout {image.dtype} {image.shape}")
     if min(image.shape[:2]) < 1:
         raise BadFrameError(f"{name}: image has no pixels")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+_DECODING = threading.Lock()
+
+
+@contextmanager
+def _decoder_output() -> Iterator[list[str]]:
+    """What the C decoders write straight to the process's stderr ("libpng error: Not enough image data",
+    "Corrupt JPEG data: ..."), kept off the terminal: the lines it held, for the reason of a failure.
+
+    Decoding runs one at a time here; anything else written to stderr meanwhile is lost with it.
+    """
+    said: list[str] = []
+    with _DECODING, tempfile.TemporaryFile() as sink:
+        try:
+            saved = os.dup(2)
+        except OSError:  # no stderr at all: nothing to keep off it
+            yield said
+            return
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield said
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            text = sink.read(4096).decode("utf-8", "replace")
+            said += [line.strip() for line in text.splitlines() if line.strip()]
 
 
 def to_working(image: np.ndarray, size: tuple[int, int] = WORK_SIZE) -> np.ndarray:

@@ -6,6 +6,7 @@ import errno
 import json
 import os
 import re
+import signal
 import sys
 import threading
 from collections.abc import Iterator
@@ -69,6 +70,8 @@ class VprdbGroup(TyperGroup):
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         threading.excepthook = _thread_failed
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C is KeyboardInterrupt again
         try:
             code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except (typer.Abort, KeyboardInterrupt):
@@ -95,6 +98,8 @@ def _failed(exc: BaseException) -> int:
         return _say(f"error: {exc.format_message()}{hint}", exc.exit_code)
     if isinstance(exc, OSError) and exc.errno == errno.EPIPE:
         return stdout_gone()
+    if isinstance(exc, RuntimeError) and str(exc) == "Query interrupted":  # DuckDB's word for Ctrl-C
+        return _say("interrupted", 130)
     reason = (str(exc).strip().splitlines() or [""])[0]
     return _say(f"error: internal error ({type(exc).__name__}: {reason}); please report it", 1)
 

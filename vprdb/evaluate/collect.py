@@ -47,8 +47,11 @@ class EvalConfig:
 
 def default_consistent_clusters(view: UtilityView, top_x: int = DEFAULT_TOP_X) -> tuple[int, ...]:
     """The Cluster Consistency baseline's one cluster set for all places: top X by map-mean PS utility."""
-    mean_ps = np.nanmean(np.where(view.presence, view.ps, np.nan), axis=0)
-    mean_ps = np.nan_to_num(mean_ps, nan=-np.inf)
+    present = np.where(view.presence, view.ps, np.nan)
+    counted = np.isfinite(present).sum(axis=0)
+    total = np.nansum(present, axis=0)
+    # a cluster no place has a PS value for ranks last (and numpy warns nothing on stderr for it)
+    mean_ps = np.where(counted > 0, total / np.maximum(counted, 1), -np.inf)
     return tuple(int(k) for k in np.argsort(-mean_ps, kind="stable")[:top_x])
 
 

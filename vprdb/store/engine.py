@@ -198,6 +198,11 @@ def database_errors(name: str) -> Iterator[None]:
         yield
     except BlobError as e:
         raise MapDamagedError(name, str(e)) from None
+    except (duckdb.InterruptException, RuntimeError) as e:
+        # DuckDB turns Ctrl-C during one of its queries into an exception of its own: an interrupt still
+        if isinstance(e, duckdb.InterruptException) or "interrupted" in str(e).lower():
+            raise KeyboardInterrupt from None
+        raise
     except duckdb.Error as e:  # from the raw connection that bulk reads and writes go through
         reason = _reason(e)
         if _is_lock_conflict(reason):
@@ -211,6 +216,8 @@ def database_errors(name: str) -> Iterator[None]:
             ) from None
         raise
     except sa.exc.DBAPIError as e:
+        if isinstance(e.orig, duckdb.InterruptException):
+            raise KeyboardInterrupt from None
         reason = _reason(e)
         if _is_lock_conflict(reason):
             raise MapBusyError(f"map {name} is in use by another writer") from None

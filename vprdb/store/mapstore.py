@@ -103,7 +103,9 @@ class MapStore:
         try:
             with eng.database_errors(name), eng.connect(engine, name, readonly) as conn, conn.begin():
                 revision = migrate.current_revision(conn)
-                if revision is None and not sa.inspect(conn).get_table_names():
+                # an older vprdb, killed while creating a DuckDB map, left such a file (a server's creation
+                # is one transaction)
+                if revision is None and path is not None and not sa.inspect(conn).get_table_names():
                     raise VprdbError(
                         f"{name} is not a vprdb map (it holds no tables: a creation that was cut short?); "
                         "remove it and run again"
