@@ -124,10 +124,40 @@ def test_every_command_on_a_damaged_map_says_it_is_damaged_in_one_line(tiny_map,
         code, lines = cli(*args)
         assert code == 1, (name, lines)
         assert len(lines) >= 1 and lines[-1].startswith(f"error: {target} is damaged: "), (name, lines)
-        assert reason in lines[-1] and lines[-1].endswith(HINT), (name, lines)
+        assert reason in lines[-1], (name, lines)
         assert sum(line.startswith("error:") for line in lines) == 1
+        if name == "copy":
+            copied = lines[-1]
+        else:
+            assert lines[-1].endswith(HINT), (name, lines)
     assert target.read_bytes() == before  # nothing wrote to it
-    assert not (tmp_path / "copy.vprdb").exists()
+    copy = tmp_path / "copy.vprdb"
+    if copy.exists():  # what could be read of it, whole
+        assert "that read whole into" in copied
+        assert map_problems(str(copy)) == [] and recompute_gap(str(copy)) < 1e-9
+    else:
+        assert copied.endswith("(restore from a copy)"), copied
+
+
+def test_copy_keeps_the_places_of_a_damaged_map_that_read_whole_and_recomputes_their_utility(
+    tiny_map, route, tmp_path
+):
+    target = tmp_path / "city.vprdb"
+    shutil.copy(tiny_map, target)
+    sql(target, "UPDATE keypoints SET count = count + 1 WHERE place_id = (SELECT min(id) FROM places)")
+    copy = tmp_path / "saved.vprdb"
+    code, lines = cli("copy", str(target), str(copy))
+    assert code == 1
+    assert (
+        lines[-1].startswith(f"error: {target} is damaged: ") and "keypoint rows do not add up" in lines[-1]
+    )
+    assert lines[-1].endswith(
+        f"copied the 3 of its 4 places that read whole into {copy} (their utility recomputed), 1 left out"
+    )
+    assert traverse_counts(str(copy)) == {"day": 3}
+    assert map_problems(str(copy)) == [] and recompute_gap(str(copy)) < 1e-9
+    run_cli("ingest", str(copy), route, "--traverse", "day", "--frame-positions")  # the map goes on
+    assert traverse_counts(str(copy)) == {"day": 4} and recompute_gap(str(copy)) < 1e-9
 
 
 def test_an_array_of_the_wrong_size_in_a_place_says_the_map_is_damaged(tiny_map, route, tmp_path):

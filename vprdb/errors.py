@@ -18,3 +18,4 @@ class MapDamagedError(VprdbError):
 
     def __init__(self, name: str, reason: str) -> None:
         super().__init__(f"{name} is damaged: {reason} (restore from a copy; `vprdb copy` what can be read)")
+        self.name, self.reason = name, reason

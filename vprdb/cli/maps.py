@@ -300,11 +300,21 @@ def copy(
         str, typer.Argument(help="New map: a DuckDB path that does not exist, or an empty database.")
     ],
 ) -> None:
-    """Copy a map losslessly between backends (DuckDB file <-> PostgreSQL), ids and utility sums included."""
-    from ..store.transfer import copy_map
+    """Copy a map losslessly between backends (DuckDB file <-> PostgreSQL), ids and utility sums included.
+
+    A damaged map is copied as far as it reads: every place whose rows read whole, their utility
+    recomputed over the places kept; the run then exits 1, saying how many places were left out.
+    """
+    from ..store.transfer import SalvageReport, copy_map
 
     with user_errors():
         report = copy_map(src, dst)
+        if isinstance(report, SalvageReport):
+            total = report.places_kept + report.places_left_out
+            raise VprdbError(
+                f"{src} is damaged: {report.damage}; copied the {report.places_kept} of its {total} places "
+                f"that read whole into {dst} (their utility recomputed), {report.places_left_out} left out"
+            )
     rows = ", ".join(f"{name} {n}" for name, n in report.rows.items())
     err.print(f"copied {src} -> {dst} at schema {report.revision} in {report.seconds:.1f} s ({rows})")
 
