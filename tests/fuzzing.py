@@ -415,6 +415,7 @@ class Case:
     argv: list[str]
     stdin: str | None = None
     writes: Path | None = None
+    creates: Path | None = None  # a map the run may make: whole if it is there
     bound_s: float = 60.0
     interrupt_s: float | None = None
     notes: str = ""
@@ -499,7 +500,11 @@ def damaged_map_case(rng: random.Random, world: World, i: int) -> list[Case]:
         ["query", str(target), frame],
         ["ingest", str(target), frame, "--traverse", "again", "--frame-positions"],
     ]
-    return [Case(f"damaged/{argv[0]}", argv, notes=what) for argv in commands]
+    copy = world.root / f"d{i}-copy.vprdb"
+    return [
+        Case(f"damaged/{argv[0]}", argv, creates=copy if argv[0] == "copy" else None, notes=what)
+        for argv in commands
+    ]
 
 
 def source_case(rng: random.Random, world: World, i: int) -> Case:
@@ -632,6 +637,8 @@ def check_case(case: Case, runner: Callable[..., Run]) -> list[str]:
     problems = output_problems(run, case.bound_s)
     if before is not None and run.code != 130 and not run.timed_out:
         problems += map_state_problems(str(case.writes), before)
+    if case.creates is not None and case.creates.exists():
+        problems += map_state_problems(str(case.creates), {})
     shown = " ".join(repr(a) if any(c in a for c in " \x00\n") else a for a in case.argv)[:300]
     return [
         f"{case.name}: {p} [vprdb {shown}]{' (' + case.notes + ')' if case.notes else ''}" for p in problems
