@@ -135,7 +135,7 @@ def _index_list(row: dict[str, str]) -> np.ndarray:
         return np.array([_whole(t, "reference index") for t in cell.split()], int)
     except ValueError:
         raise ValueError(
-            f"reference_indices must be whole numbers separated by spaces (got {cell!r})"
+            f"reference_indices must be integers >= 0 separated by spaces (got {cell!r})"
         ) from None
 
 
