@@ -470,3 +470,77 @@ def test_render_and_eval_refuse_to_overwrite_a_file_without_force(tmp_path, tiny
     (tmp_path / "gt.csv").write_text("query_image,reference_index\nframe_0000.jpg,0\n")
     code, lines = cli("eval", tiny_map, route, "--gt", str(tmp_path / "gt.csv"), "--csv", str(table))
     assert code == 1 and "--csv" in one_error(lines) and table.read_text() == "mine"
+
+
+# --------------------------------------------------------------------------------- what the fuzzer found
+
+
+def test_ctrl_c_at_any_moment_of_an_ingest_exits_130_and_leaves_the_map_whole(tiny_map, route, tmp_path):
+    import shutil
+    import signal
+    import subprocess
+    import sys
+
+    from datapaths import REPO
+    from mapcheck import map_problems, recompute_gap
+
+    codes = []
+    for i, delay in enumerate((0.4, 1.0, 3.0, 6.0)):  # loading, opening the map, fitting, storing
+        target = tmp_path / f"m{i}.vprdb"
+        shutil.copy(tiny_map, target)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "vprdb", "ingest", str(target), route, "--traverse", "night"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            cwd=REPO,
+        )
+        time.sleep(delay)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+        codes.append(proc.returncode)
+        # -SIGINT: the signal came before the interpreter set up its handler (a busy machine starts it
+        # slowly); a shell reports that as 130 too
+        assert proc.returncode in (0, 130, -signal.SIGINT), (delay, err.decode())
+        assert b"Traceback" not in err and b"internal error" not in err
+        assert map_problems(str(target)) == [] and recompute_gap(str(target)) < 1e-9
+    print("exit codes after Ctrl-C:", codes)
+
+
+def test_a_reader_of_stdout_that_goes_away_ends_the_query_quietly(tiny_map, route):
+    import subprocess
+    import sys
+
+    from datapaths import REPO
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vprdb", "query", tiny_map, route],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        cwd=REPO,
+    )
+    assert proc.stdout.readline().startswith(b"{")
+    proc.stdout.close()  # `vprdb query ... | head -1`
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode in (0, 1)
+    assert b"Traceback" not in err and b"Broken pipe" not in err and b"Exception ignored" not in err
+
+
+def test_a_decoder_that_fails_writes_nothing_of_its_own_on_stderr(capfd):
+    good = cv2.imencode(".png", np.zeros((40, 40, 3), np.uint8))[1].tobytes()
+    zero_height = good[:20] + struct.pack(">I", 0) + good[24:]
+    for data in (good[: len(good) - 30] + good[-12:], zero_height):
+        with pytest.raises(BadFrameError, match="x.png: "):
+            decode_image(data, "x.png")
+    assert capfd.readouterr().err == ""  # libpng's and OpenCV's own lines would land here
+
+
+def test_the_cluster_consistency_set_of_a_map_without_ps_values_warns_nothing():
+    import warnings
+    from types import SimpleNamespace
+
+    from vprdb.evaluate.collect import default_consistent_clusters
+
+    view = SimpleNamespace(presence=np.zeros((3, 8), bool), ps=np.full((3, 8), np.nan))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's "Mean of empty slice" reached stderr
+        assert len(default_consistent_clusters(view, 3)) == 3
