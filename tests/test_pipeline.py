@@ -26,7 +26,7 @@ def test_the_keypoint_cache_serves_what_the_map_holds_and_stays_bounded(store):
     view = store.utility_view()
     kept = view.kept_masks("ps")
     ids = [int(p) for p in view.place_ids[:5]]
-    cache = KeptKeypointCache(store, kept, view.row, capacity=3)
+    cache = KeptKeypointCache(store, lambda p: kept[view.row[p]], capacity=3)
     first = cache.get(ids[:3])
     direct = store.keypoints(ids[:3], {p: kept[view.row[p]] for p in ids[:3]})
     for p in ids[:3]:

@@ -16,6 +16,8 @@ from .errors import VprdbError
 
 PositionKind = Literal["frames", "metres"]
 UtilityDistance = Literal["official", "raw"]
+UtilityEstimator = Literal["exact", "sampled"]
+UTILITY_ESTIMATORS: tuple[str, ...] = ("exact", "sampled")
 SelectionMode = Literal["vanilla", "es", "ps", "es+ps", "clusters"]
 SELECTION_MODES: tuple[str, ...] = ("vanilla", "es", "ps", "es+ps", "clusters")
 PER_PLACE_MODES: tuple[str, ...] = SELECTION_MODES[:4]  # each place keeps its own clusters
@@ -51,6 +53,11 @@ class MapSettings:
     jpeg_quality: int = 90
     vocabulary_frames: int = 200  # first-traverse frames the k-means vocabulary is fitted on
     seed: int = 0
+    # The exact engine (every sum exact, O(N) per new place) until the map holds `utility_switch_at`
+    # places (None: never), then the sampled estimator (O(samples) per place; vprdb/utility/estimator.py).
+    utility_estimator: UtilityEstimator = "exact"
+    utility_switch_at: int | None = 20_000
+    utility_samples: int = 1024  # reservoir of the sampled estimator
 
     def __post_init__(self) -> None:
         if self.num_clusters not in (8, 16, 32, 64, 128):
@@ -64,6 +71,7 @@ class MapSettings:
             ("height", 16, 8192),
             ("jpeg_quality", 1, 100),
             ("vocabulary_frames", 1, 1_000_000),
+            ("utility_samples", 1, 1_000_000),
         ):
             _check_int(name, getattr(self, name), low, high)
         for name in ("encoder", "extractor", "matcher"):
@@ -73,6 +81,13 @@ class MapSettings:
             raise VprdbError(f"position_kind must be 'frames' or 'metres' (got {self.position_kind!r})")
         if self.utility_distance not in ("official", "raw"):
             raise VprdbError(f"utility_distance must be 'official' or 'raw' (got {self.utility_distance!r})")
+        if self.utility_estimator not in UTILITY_ESTIMATORS:
+            raise VprdbError(
+                f"utility_estimator must be one of {', '.join(UTILITY_ESTIMATORS)} "
+                f"(got {self.utility_estimator!r})"
+            )
+        if self.utility_switch_at is not None:
+            _check_int("utility_switch_at", self.utility_switch_at, 1, 10**12)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)

@@ -349,7 +349,7 @@ class MapViewer:
 
     def _kept_row(self, place_id: int, localizer: Localizer | None) -> np.ndarray:
         if localizer is not None:
-            return localizer.kept[localizer.view.row[place_id]]
+            return localizer.kept_clusters(place_id)
         q = self.query
         return self.renderer.kept_clusters(place_id, q.mode, q.top_x, q.clusters)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Annotated
@@ -50,8 +51,34 @@ def init(
     utility_distance: Annotated[
         str | None, typer.Option(help="'official' (final VLAD slices) or 'raw' (residual sums).")
     ] = None,
+    utility_estimator: Annotated[
+        str | None,
+        typer.Option(help="Engine the map starts with: 'exact' (default) or 'sampled' (bounded cost)."),
+    ] = None,
+    switch_at: Annotated[
+        int | None,
+        typer.Option(help="An exact map moves to the sampled estimator at this many places (default 20000)."),
+    ] = None,
+    never_switch: Annotated[
+        bool, typer.Option("--never-switch", help="Keep the exact engine however large the map grows.")
+    ] = False,
+    utility_samples: Annotated[
+        int | None, typer.Option(help="Reservoir size M of the sampled estimator (default 1024).")
+    ] = None,
 ) -> None:
-    """Create an empty map with its settings fixed (they are stored in the map)."""
+    """Create an empty map with its settings fixed (they are stored in the map).
+
+    Utility engines. `exact` keeps every ES/PS sum exact (equal to a batch recompute); each new place
+    costs O(N K D) and updates a row of every place it is a negative of, and an ingest re-reads all
+    sums at start: fine to ~20k places. `sampled` measures each new place's PS against a fixed
+    reservoir of M places (the M smallest seeded hashes of image content, so the same map gives the same
+    reservoir whatever the order), corrected by the exact mean squared distance to all negatives (from
+    running sums); an insert costs O(M K D) and writes only its own rows. Against the exact engine on a
+    10k-place synthetic map and on GardensPoint: see the README ("How big can a map get") for the
+    measured agreement of kept cluster sets, ES bins and Recall@1. An exact map moves to `sampled` by
+    itself at --switch-at places, or on `vprdb utility MAP --estimator sampled`; the change is recorded
+    in the map (`vprdb utility MAP` shows it).
+    """
     from ..store import MapStore
 
     with user_errors():
@@ -67,7 +94,14 @@ def init(
             position_kind=position_kind,
             positive_radius=radius,
             utility_distance=utility_distance,
+            utility_estimator=utility_estimator,
+            utility_switch_at=switch_at,
+            utility_samples=utility_samples,
         )
+        if never_switch:
+            if switch_at is not None:
+                raise VprdbError("give --switch-at or --never-switch, not both")
+            settings = dataclasses.replace(settings, utility_switch_at=None)
         _check_models(settings)
         MapStore.create(map, settings).close()
     err.print(
@@ -140,6 +174,11 @@ def ingest(
                 if kind == "bad":
                     bar.console.print(
                         styled("skipped", "yellow", payload["error"]), highlight=False, soft_wrap=True
+                    )
+                elif kind == "estimator":
+                    bar.console.print(
+                        f"the map reached {payload['places']} places: its utility now follows the "
+                        f"{payload['engine']} estimator (recorded in the map)"
                     )
                 elif kind == "vocabulary":
                     bar.console.print(
@@ -260,15 +299,37 @@ def utility_cmd(
     check: Annotated[
         bool,
         typer.Option(
-            help="With --recompute: compare with the stored incremental state; exit 1 above 1e-6 relative."
+            help="Compare with a recompute under the map's engine; exit 1 above 1e-6 relative (sampled: "
+            "its bookkeeping; and below 0.98 kept ES+PS cluster sets identical to a fresh estimate, "
+            "or other ES bins). Implies --recompute."
         ),
     ] = False,
+    estimator: Annotated[
+        str | None,
+        typer.Option(
+            help="Move the map to this engine ('exact' or 'sampled'), recomputing its sums in one "
+            "transaction; recorded in the map. Exact is O(N^2): for maps of up to some 20k places."
+        ),
+    ] = None,
     places: Annotated[int, typer.Option(help="How many places' rankings to show (all with --json).")] = 10,
 ) -> None:
-    """ES utility and bin per cluster, and per place its PS-ranked clusters."""
+    """ES utility and bin per cluster, and per place its PS-ranked clusters; the map's utility engine."""
     from ..reports import utility_report
 
+    recompute = recompute or check
     with user_errors():
+        if estimator is not None:
+            from ..pipeline import switch_estimator
+            from ..store import MapStore
+
+            with MapStore.open(map) as store:
+                moved = switch_estimator(store, estimator, "vprdb utility --estimator")
+            if moved["changed"]:
+                err.print(
+                    f"{map}: utility moved {moved['from']} -> {moved['engine']} ({moved['places']} places)"
+                )
+            else:
+                err.print(f"{map}: its utility already follows the {moved['engine']} engine")
         data = utility_report(map, recompute=recompute)
     if as_json:
         emit(data)
@@ -283,10 +344,22 @@ def utility_cmd(
         err.print(table)
         for p in data["rankings"][:places]:
             err.print(f"place {p['place_id']} ({p['traverse']} #{p['seq_index']}): {p['ranking']}")
+    if not as_json:
+        err.print(f"utility estimator: {data['estimator']}")
     if recompute:
         diff = data["max_relative_difference"]
-        err.print(f"batch recompute vs stored incremental state: max relative difference {diff:.2e}")
-        if check and diff > 1e-6:
+        drift = data.get("drift")
+        if drift is None:
+            err.print(f"batch recompute vs stored incremental state: max relative difference {diff:.2e}")
+        else:
+            err.print(
+                f"sampled estimator: bookkeeping vs a recompute {diff:.2e}; stored estimates vs a fresh one: "
+                f"{drift['kept_identical']:.3f} of places keep the same ES+PS clusters, ES bins "
+                f"{'identical' if drift['es_bins_identical'] else 'DIFFERENT'}, "
+                f"max relative PS change {drift['max_relative_ps']:.2e}"
+            )
+        drifted = drift is not None and (drift["kept_identical"] < 0.98 or not drift["es_bins_identical"])
+        if check and (diff > 1e-6 or drifted):
             raise typer.Exit(1)
 
 

@@ -19,7 +19,10 @@ from ..images import encode_jpeg
 from ..sources import Frame
 from ..store import MapStore, PlaceRecord
 from ..types import GlobalDescription, LocalFeatures, keypoint_clusters
+from ..utility.estimator import content_rank
+from .batches import prepare_batch
 from .components import build_encoder, build_extractor
+from .estimation import SampledMapState, switch_estimator
 from .frames import prepare_frame
 
 EventSink = Callable[[str, dict], None]
@@ -162,7 +165,7 @@ class Ingestor:
         existing = self.store.traverse_id(traverse)
         known = self.store.known_sha256(existing) if existing is not None else set()
         t_load = time.perf_counter()
-        state = MapUtilityState.load(self.store)
+        state = self._switched(load_state(self.store))
         report.load_seconds = time.perf_counter() - t_load
         self.origin = self.store.geo_origin()
         self.pending_origin: tuple[float, float] | None = None
@@ -193,8 +196,18 @@ class Ingestor:
             self.pending_origin = None
             report.ingested += len(records)
             self.events("batch", {"ingested": report.ingested, "places": state.n})
+            state = self._switched(state)
         report.seconds = time.perf_counter() - start
         return report
+
+    def _switched(self, state: MapUtilityState | SampledMapState) -> MapUtilityState | SampledMapState:
+        """The state to go on with: an exact map that reached its switch size moves to the estimator."""
+        at = self.settings.utility_switch_at
+        if not isinstance(state, MapUtilityState) or at is None or state.n < at:
+            return state
+        switch_estimator(self.store, "sampled", f"reached {state.n} places (utility_switch_at={at})")
+        self.events("estimator", {"engine": "sampled", "places": state.n})
+        return SampledMapState.load(self.store)
 
     def _record(self, p: PreparedFrame, d: GlobalDescription, f: LocalFeatures) -> PlaceRecord:
         size = (self.settings.width, self.settings.height)
@@ -214,6 +227,7 @@ class Ingestor:
             keypoint_clusters=keypoint_clusters(f.keypoints, d.assignment, size),
             ps_sum=np.zeros(self.settings.num_clusters),
             neg_count=0,
+            sample_rank=content_rank(p.sha256, self.settings.seed),
         )
 
 
@@ -235,6 +249,13 @@ def _chain_batches(
     for i in range(0, len(first), size):
         yield first[i : i + size]
     yield from _batches(rest, size)
+
+
+def load_state(store: MapStore) -> MapUtilityState | SampledMapState:
+    """The in-memory utility state of the engine the map follows now."""
+    if store.utility_engine() == "sampled":
+        return SampledMapState.load(store)
+    return MapUtilityState.load(store)
 
 
 class MapUtilityState:
@@ -293,19 +314,11 @@ class MapUtilityState:
         is the GPS origin the batch's positions were made metres about, stored if the map has none yet.
         """
         with store.writer() as w:
-            if traverse is not None:
-                traverse_id = w.ensure_traverse(*traverse)
-                for rec in records:
-                    rec.traverse_id = traverse_id
-            if origin is not None:
-                stored = w.geo_origin()
-                if stored is None:
-                    w.set_geo_origin(*origin)
-                elif stored != origin:
-                    raise VprdbError(
-                        f"{store.target}: another writer set the map's GPS origin meanwhile; "
-                        "nothing of this batch was stored, run the ingest again"
-                    )
+            prepare_batch(w, store, records, traverse, origin)
+            if w.utility_engine() != "exact":
+                raise VprdbError(
+                    f"{store.target}: another writer moved the map to the sampled estimator; run again"
+                )
             foreign = w.rows_after(self.place_ids[-1] if self.place_ids else 0)
             if len(foreign.place_ids):
                 self._catch_up(foreign)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -71,15 +71,20 @@ class Localizer:
         self.view = store.utility_view()
         stored = store.calibration()  # measured at ingest; a map from before calibration has none
         self.calibration = scoring.Calibration.from_dict(stored) if stored else scoring.NEUTRAL
-        self.kept = self.view.kept_masks(query.mode, query.top_x, query.clusters)
         self.size = (self.settings.width, self.settings.height)
         self.traverse_names = {t.id: t.name for t in store.traverses()}
-        self.cache = KeptKeypointCache(store, self.kept, self.view.row, query.cache_places)
+        self.cache = KeptKeypointCache(store, self.kept_clusters, query.cache_places)
         self._pool = ThreadPoolExecutor(max(1, query.threads))
         # The pool verifies one candidate per thread; each mutual-NN product then ran OpenBLAS's own
         # threads on top (numpy's and OpenCV's copies), oversubscribing the cores: single-threaded BLAS
         # took a GardensPoint stream from 3.0 to 4.1 frames/s with USAC (RANSAC 1.42 -> 1.75).
         self._blas = threadpool_limits(1, user_api="blas") if query.threads > 1 else None
+
+    def kept_clusters(self, place_id: int) -> np.ndarray:
+        """(K,) bool: the clusters of a place whose keypoints this query's mode keeps (computed when asked:
+        a map of a million places never holds all its masks)."""
+        q = self.query
+        return self.view.kept(self.view.row[place_id], q.mode, q.top_x, q.clusters)[0]
 
     def close(self) -> None:
         self._pool.shutdown(wait=True)
@@ -193,10 +198,9 @@ class KeptKeypointCache:
     memory and the map is read (one query for all misses) only for the new ones.
     """
 
-    def __init__(self, store: MapStore, kept: np.ndarray, row: dict[int, int], capacity: int) -> None:
+    def __init__(self, store: MapStore, kept: Callable[[int], np.ndarray], capacity: int) -> None:
         self.store = store
-        self.kept = kept
-        self.row = row
+        self.kept = kept  # place id -> (K,) kept clusters
         self.capacity = max(0, capacity)
         self._items: OrderedDict[int, LocalFeatures] = OrderedDict()
 
@@ -207,7 +211,7 @@ class KeptKeypointCache:
         missing = [p for p in place_ids if p not in self._items]
         loaded = {}
         if missing:
-            rows = self.store.keypoints(missing, {p: self.kept[self.row[p]] for p in missing})
+            rows = self.store.keypoints(missing, {p: self.kept(p) for p in missing})
             loaded = {p: feats for p, (feats, _) in rows.items()}
         out = {p: loaded[p] if p in loaded else self._items[p] for p in place_ids}
         for p in place_ids:

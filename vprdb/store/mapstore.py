@@ -22,14 +22,15 @@ from ..config import MapSettings
 from ..errors import MapDamagedError, VprdbError
 from ..types import LocalFeatures
 from ..utility import UtilityState, UtilityView
+from ..utility.estimator import sampled_es_sum
 from . import engine as eng
 from . import migrate
 from .blobs import from_blob, stack_blobs, to_blob
 from .compressed_index import CompressedIndex
 from .compressed_index import default_conf as compressed_default_conf
 from .index import GlobalIndex
-from .reads import columns, keypoints_of, utility_rows
-from .records import PlaceInfo, TraverseInfo, UtilityRows
+from .reads import columns, keypoints_of, place_index, utility_rows
+from .records import PlaceIndex, PlaceInfo, TraverseInfo, UtilityRows
 from .schema import (
     MAP_TABLES,
     keypoint_bytes,
@@ -216,6 +217,34 @@ class MapStore:
         blob, n = self._meta(map_meta.c.es_sum, map_meta.c.es_places)
         return from_blob(blob, "f8"), int(n)
 
+    def utility_engine(self) -> str:
+        """The engine the map's stored utility sums follow now: "exact" or "sampled"."""
+        return self._meta(map_meta.c.utility_engine)[0] or "exact"
+
+    @_reads_stored_arrays
+    def utility_history(self) -> list[dict]:
+        """Every change of the map's utility engine, oldest first."""
+        return json.loads(self._meta(map_meta.c.utility_history)[0] or "[]")
+
+    @_reads_stored_arrays
+    def moments(self) -> tuple[np.ndarray | None, int]:
+        """The sampled estimator's running sums (float64 vector; None before any) and negative pairs."""
+        blob, pairs = self._meta(map_meta.c.utility_moments, map_meta.c.negative_pairs)
+        return (None if blob is None else from_blob(blob, "f8")), int(pairs or 0)
+
+    def place_index(self) -> PlaceIndex:
+        """Ids, positions and reservoir ranks of every place: 32 bytes a place, no utility rows."""
+        with self._read() as conn:
+            return place_index(conn)
+
+    @_reads_stored_arrays
+    def reservoir_rows(self, size: int) -> UtilityRows:
+        """The utility rows, slices included, of the `size` places first in reservoir order."""
+        stmt = sa.select(places.c.id).order_by(places.c.sample_rank, places.c.id).limit(int(size))
+        with self._read() as conn:
+            ids = [int(i) for i in conn.execute(stmt).scalars()]
+            return utility_rows(conn, self._settings.num_clusters, ids=ids)
+
     def traverses(self) -> list[TraverseInfo]:
         counts = (
             sa.select(places.c.traverse_id, sa.func.count().label("n"))
@@ -254,7 +283,10 @@ class MapStore:
     def utility_view(self) -> UtilityView:
         """The map's current utility as readers use it (ES bins, PS rankings), without VLADs or residuals."""
         rows = self.utility_rows(slices=False)
-        state = UtilityState(rows.ps_sum, rows.neg_count, self.es_state()[0])
+        es_sum, n = self.es_state()
+        if self.utility_engine() == "sampled":
+            es_sum = sampled_es_sum(es_sum, n, self.moments()[1])
+        state = UtilityState(rows.ps_sum, rows.neg_count, es_sum)
         return UtilityView.build(
             rows.place_ids, rows.traverse_ids, rows.seq_index, rows.positions, rows.presence, state
         )
@@ -417,6 +449,10 @@ def _build(name: str, url: sa.URL, settings: MapSettings) -> None:
                         created_at=utc_now(),
                         es_sum=to_blob(np.zeros(settings.num_clusters), "f8"),
                         es_places=0,
+                        utility_engine=settings.utility_estimator,
+                        utility_history=json.dumps(
+                            [{"engine": settings.utility_estimator, "places": 0, "reason": "created"}]
+                        ),
                     )
                 )
             if conn.dialect.name == "duckdb":  # everything into the file itself, none left in a WAL

@@ -11,7 +11,7 @@ from sqlalchemy.engine import Connection
 from ..errors import VprdbError
 from ..types import LocalFeatures
 from .blobs import stack_blobs
-from .records import UtilityRows
+from .records import PlaceIndex, UtilityRows
 from .schema import KEY_STRIDE, keypoints, place_clusters, places
 
 
@@ -30,8 +30,32 @@ def columns(conn: Connection, stmt: sa.Select) -> list[Sequence]:
     return [c.filled(np.nan) if isinstance(c, np.ma.MaskedArray) else c for c in out]
 
 
-def utility_rows(conn: Connection, num_clusters: int, after_id: int = 0, slices: bool = True) -> UtilityRows:
-    """Every place with id > after_id: two queries, one over places and one over their cluster rows.
+def place_index(conn: Connection, after_id: int = 0) -> PlaceIndex:
+    """Ids, positions and reservoir ranks of every place with id > after_id (one narrow query)."""
+    rank = sa.func.coalesce(places.c.sample_rank, 0)  # every place has one once the map is sampled
+    stmt = sa.select(places.c.id, places.c.x, places.c.y, rank).where(places.c.id > int(after_id))
+    ids, xs, ys, ranks = columns(conn, stmt.order_by(places.c.id))
+    n = len(ids)
+    return PlaceIndex(
+        np.asarray(ids, np.int64), np.array([xs, ys], np.float64).T.reshape(n, 2), np.asarray(ranks, np.int64)
+    )
+
+
+def unranked_places(conn: Connection) -> tuple[np.ndarray, list[str]]:
+    """(ids, sha256) of the places without a reservoir rank."""
+    rows = conn.execute(sa.select(places.c.id, places.c.sha256).where(places.c.sample_rank.is_(None))).all()
+    return np.array([r[0] for r in rows], np.int64), [r[1] for r in rows]
+
+
+def utility_rows(
+    conn: Connection,
+    num_clusters: int,
+    after_id: int = 0,
+    slices: bool = True,
+    ids: Sequence[int] | None = None,
+) -> UtilityRows:
+    """Every place with id > after_id (or the places `ids` names): two queries, one over places and one
+    over their cluster rows.
 
     `slices=False` leaves out the VLAD vectors and residuals (empty (N, 0) arrays): the 14 kB a place that
     only the utility update reads, not the query's view of the utility or the evaluation.
@@ -42,16 +66,19 @@ def utility_rows(conn: Connection, num_clusters: int, after_id: int = 0, slices:
     if slices:
         place_cols.append(places.c.vlad)
         cluster_cols.append(place_clusters.c.residual)
+    if ids is None:
+        which, which_clusters = places.c.id > int(after_id), place_clusters.c.place_id > int(after_id)
+    else:
+        chosen = sorted({int(i) for i in ids})
+        which, which_clusters = places.c.id.in_(chosen), place_clusters.c.place_id.in_(chosen)
     ids, tids, seqs, xs, ys, negs, *vlads = columns(
-        conn, sa.select(*place_cols).where(places.c.id > int(after_id)).order_by(places.c.id)
+        conn, sa.select(*place_cols).where(which).order_by(places.c.id)
     )
     present, ps, *residuals = columns(
         conn,
-        (
-            sa.select(*cluster_cols)
-            .where(place_clusters.c.place_id > int(after_id))
-            .order_by(place_clusters.c.place_id, place_clusters.c.cluster)
-        ),
+        sa.select(*cluster_cols)
+        .where(which_clusters)
+        .order_by(place_clusters.c.place_id, place_clusters.c.cluster),
     )
     n = len(ids)
     if len(present) != n * k:

@@ -29,6 +29,7 @@ class PlaceRecord:
     keypoint_clusters: np.ndarray  # (N,) int, cluster of each keypoint
     ps_sum: np.ndarray  # (K,) float64
     neg_count: int
+    sample_rank: int | None = None  # the sampled estimator's reservoir order (content_rank of sha256)
 
 
 @dataclass
@@ -47,6 +48,15 @@ class UtilityRows:
 
     def __len__(self) -> int:
         return int(self.place_ids.shape[0])
+
+
+@dataclass
+class PlaceIndex:
+    """Every place as the sampled estimator needs it at start: ids, positions and reservoir ranks."""
+
+    place_ids: np.ndarray  # (N,) int64
+    positions: np.ndarray  # (N, 2) float64
+    ranks: np.ndarray  # (N,) int64
 
 
 @dataclass

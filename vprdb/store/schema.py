@@ -48,6 +48,10 @@ map_meta = sa.Table(
     sa.Column("es_sum", sa.LargeBinary, nullable=False),  # (K,) float64
     sa.Column("es_places", sa.BigInteger, nullable=False),  # places the ES sums cover
     sa.Column("calibration", sa.Text),  # JSON: the scoring's calibration on the map's own places
+    sa.Column("utility_engine", sa.Text),  # "exact" or "sampled": what the stored sums mean now
+    sa.Column("utility_history", sa.Text),  # JSON list: each change of engine (places, time, reason)
+    sa.Column("utility_moments", sa.LargeBinary),  # sampled: (K*D + K,) float64 running sums
+    sa.Column("negative_pairs", sa.BigInteger),  # sampled: ordered (place, negative) pairs, exact
 )
 
 traverses = sa.Table(
@@ -81,6 +85,7 @@ places = sa.Table(
     sa.Column("assign_w", sa.Integer, nullable=False),
     sa.Column("neg_count", sa.BigInteger, nullable=False),
     sa.Column("num_keypoints", sa.Integer, nullable=False),
+    sa.Column("sample_rank", sa.BigInteger),  # seeded hash of sha256: the estimator's reservoir order
     sa.UniqueConstraint("traverse_id", "sha256", name="uq_places_traverse_sha256"),
 )
 

@@ -22,8 +22,8 @@ from ..errors import VprdbError
 from ..types import LocalFeatures
 from .blobs import from_blob, to_blob
 from .engine import utf8
-from .reads import utility_rows
-from .records import PlaceRecord, UtilityRows
+from .reads import place_index, unranked_places, utility_rows
+from .records import PlaceIndex, PlaceRecord, UtilityRows
 from .schema import KEY_STRIDE, keypoints, map_meta, place_clusters, place_id_seq, places, traverses, utc_now
 
 _stage_names = count()
@@ -63,11 +63,38 @@ class MapWriter:
         """Store the scoring's calibration (a small JSON record; None forgets it)."""
         self._meta(calibration=None if record is None else json.dumps(dict(record), sort_keys=True))
 
+    def es_state(self) -> tuple[np.ndarray, int]:
+        blob, n = self._conn.execute(sa.select(map_meta.c.es_sum, map_meta.c.es_places)).one()
+        return from_blob(blob, "f8"), int(n)
+
     def set_es(self, es_sum: np.ndarray, n_places: int) -> None:
         es_sum = np.asarray(es_sum, np.float64)
         if es_sum.shape != (self._k,):
             raise VprdbError(f"ES sums must be ({self._k},), got shape {es_sum.shape}")
         self._meta(es_sum=to_blob(es_sum, "f8"), es_places=int(n_places))
+
+    def utility_engine(self) -> str:
+        """The engine the stored sums follow, as this transaction sees it."""
+        return self._conn.execute(sa.select(map_meta.c.utility_engine)).scalar_one() or "exact"
+
+    def set_utility_engine(self, engine: str, record: Mapping[str, object]) -> None:
+        """Move the map to `engine`, appending `record` (places, reason, ...) to its history."""
+        old = self._conn.execute(sa.select(map_meta.c.utility_history)).scalar_one()
+        history = [*json.loads(old or "[]"), {**record, "engine": engine, "at": utc_now().isoformat()}]
+        self._meta(utility_engine=engine, utility_history=json.dumps(history, sort_keys=True))
+
+    def moments(self) -> tuple[np.ndarray | None, int]:
+        """The sampled estimator's stored running sums (float64 vector) and ordered negative pairs."""
+        blob, pairs = self._conn.execute(
+            sa.select(map_meta.c.utility_moments, map_meta.c.negative_pairs)
+        ).one()
+        return (None if blob is None else from_blob(blob, "f8")), int(pairs or 0)
+
+    def set_moments(self, values: np.ndarray | None, negative_pairs: int | None) -> None:
+        self._meta(
+            utility_moments=None if values is None else to_blob(np.asarray(values, np.float64), "f8"),
+            negative_pairs=None if negative_pairs is None else int(negative_pairs),
+        )
 
     def _meta(self, **values) -> None:
         self._conn.execute(sa.update(map_meta).where(map_meta.c.id == 1).values(**values))
@@ -89,6 +116,27 @@ class MapWriter:
     def rows_after(self, last_place_id: int) -> UtilityRows:
         """Places committed (by any writer) after `last_place_id`, as this transaction sees them."""
         return utility_rows(self._conn, self._k, last_place_id)
+
+    def place_index(self, after_id: int = 0) -> PlaceIndex:
+        return place_index(self._conn, after_id)
+
+    def rows_of(self, place_ids: Sequence[int]) -> UtilityRows:
+        """The utility rows (slices included) of the named places, in id order."""
+        return utility_rows(self._conn, self._k, ids=place_ids)
+
+    def unranked_places(self) -> tuple[np.ndarray, list[str]]:
+        return unranked_places(self._conn)
+
+    def set_sample_ranks(self, place_ids: np.ndarray, ranks: np.ndarray) -> None:
+        """Give places their reservoir rank (places stored before ranks existed)."""
+        ids = np.asarray(place_ids, np.int64)
+        if ids.size:
+            self._conn.execute(
+                sa.update(places)
+                .where(places.c.id == sa.bindparam("pid"))
+                .values(sample_rank=sa.bindparam("r")),
+                [{"pid": int(i), "r": int(r)} for i, r in zip(ids, ranks, strict=True)],
+            )
 
     def add_places(self, records: Sequence[PlaceRecord]) -> list[int]:
         """Store whole places (image, descriptions, cluster rows, keypoints by cluster); ids in order."""
@@ -209,6 +257,7 @@ def _rows(pid: int, rec: PlaceRecord, k: int) -> tuple[dict, list[dict], list[di
         "assign_w": int(assignment.shape[1]),
         "neg_count": int(rec.neg_count),
         "num_keypoints": len(f),
+        "sample_rank": None if rec.sample_rank is None else int(rec.sample_rank),
     }
     counts = np.bincount(clusters, minlength=k)
     presence = np.asarray(d.presence, bool)

@@ -69,3 +69,34 @@ def keypoint_mask(kept: np.ndarray, keypoint_clusters: np.ndarray) -> np.ndarray
     if ids.size and (ids.min() < 0 or ids.max() >= kept.shape[0]):
         raise VprdbError(f"keypoint cluster ids must lie in 0..{kept.shape[0] - 1}")
     return kept[ids]
+
+
+def select_clusters_rows(
+    mode: str,
+    ps_rank: np.ndarray,
+    presence: np.ndarray,
+    es_high: np.ndarray,
+    top_x: int | None = None,
+    clusters: Sequence[int] = (),
+) -> np.ndarray:
+    """(N, K) bool: `select_clusters` for the places of (N, K) rankings and presence at once."""
+    ps_rank = np.asarray(ps_rank, np.int64).reshape(-1, np.shape(presence)[-1])
+    presence = np.asarray(presence, bool).reshape(ps_rank.shape)
+    es_high = np.asarray(es_high, bool)
+    if mode not in ("ps", "es+ps"):  # the same clusters for every place, then its own presence
+        one = select_clusters(
+            mode, np.arange(es_high.shape[0]), np.ones_like(es_high), es_high, top_x, clusters
+        )
+        return np.broadcast_to(one, presence.shape) & (presence | (mode == "vanilla"))
+    if top_x is not None and top_x < 0:
+        raise VprdbError(f"top X must be >= 0 (got {top_x})")
+    if mode == "ps":
+        eligible = np.ones(ps_rank.shape, bool)
+        limit = DEFAULT_TOP_X if top_x is None else top_x
+    else:  # the PS ranking without low-ES clusters, X'-1 of them
+        eligible = es_high[ps_rank]
+        limit = max(int(es_high.sum()) - 1, 0) if top_x is None else top_x
+    taken = eligible & (np.cumsum(eligible, axis=1) <= limit)
+    kept = np.zeros(ps_rank.shape, bool)
+    np.put_along_axis(kept, ps_rank, taken, axis=1)
+    return kept & presence

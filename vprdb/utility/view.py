@@ -1,13 +1,54 @@
-"""The map's utility as a reader sees it: ES values and bins, PS values and rankings, one row per place."""
+"""The map's utility as a reader sees it: ES values and bins, PS values and rankings, one row per place.
+
+Compact for large maps: PS values in float32 (64 bytes a place at K=16), rankings and kept-cluster
+masks computed when asked (for one place, or vectorised for many), a row lookup by binary search
+instead of a dict of a million Python ints.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
-from .selection import ps_ranking, select_clusters
+from .selection import ps_ranking, select_clusters_rows
 from .sums import UtilityState, es_bins, es_values, ps_values
+
+
+class RowIndex(Mapping[int, int]):
+    """place id -> row of the view, over the ids in ascending order (the map's id order)."""
+
+    def __init__(self, place_ids: np.ndarray) -> None:
+        self._ids = np.asarray(place_ids, np.int64)
+        self._sorted = bool(np.all(np.diff(self._ids) > 0))
+        self._order = None if self._sorted else np.argsort(self._ids, kind="stable")
+
+    def _find(self, place_id: int) -> int | None:
+        keys = self._ids if self._sorted else self._ids[self._order]
+        i = int(np.searchsorted(keys, place_id))
+        if i == len(keys) or keys[i] != place_id:
+            return None
+        return i if self._sorted else int(self._order[i])
+
+    def __getitem__(self, place_id: int) -> int:
+        row = self._find(int(place_id))
+        if row is None:
+            raise KeyError(place_id)
+        return row
+
+    def __contains__(self, place_id: object) -> bool:
+        return isinstance(place_id, int | np.integer) and self._find(int(place_id)) is not None
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(int(p) for p in self._ids)
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    def rows(self, place_ids) -> np.ndarray:
+        """Rows of many ids at once (each must be in the view)."""
+        return np.array([self[int(p)] for p in place_ids], np.int64)
 
 
 @dataclass
@@ -15,7 +56,7 @@ class UtilityView:
     """One snapshot of a map's utility, row i describing place `place_ids[i]`.
 
     place_ids, traverse_ids, seq_index: (N,) int64; positions: (N, 2) float64; presence: (N, K) bool;
-    ps: (N, K) float64 PS values (nan without negatives); es: (K,) float64; es_high: (K,) bool.
+    ps: (N, K) float32 PS values (nan without negatives); es: (K,) float64; es_high: (K,) bool.
     """
 
     place_ids: np.ndarray
@@ -26,7 +67,7 @@ class UtilityView:
     ps: np.ndarray
     es: np.ndarray
     es_high: np.ndarray
-    row: dict[int, int]
+    row: RowIndex
 
     @classmethod
     def build(
@@ -47,10 +88,10 @@ class UtilityView:
             seq_index,
             positions,
             presence,
-            ps_values(state),
+            ps_values(state).astype(np.float32),
             es,
             high,
-            {int(p): i for i, p in enumerate(place_ids)},
+            RowIndex(place_ids),
         )
 
     def __len__(self) -> int:
@@ -59,11 +100,18 @@ class UtilityView:
     def ranking(self, i: int) -> np.ndarray:
         return ps_ranking(self.ps[i], self.presence[i])
 
+    def kept(
+        self, rows: np.ndarray, mode: str, top_x: int | None = None, clusters: tuple[int, ...] = ()
+    ) -> np.ndarray:
+        """(len(rows), K) bool: the clusters whose keypoints the places at `rows` keep under a mode."""
+        rows = np.asarray(rows, np.int64).reshape(-1)
+        ranks = ps_ranking(self.ps[rows], self.presence[rows])
+        return select_clusters_rows(mode, ranks, self.presence[rows], self.es_high, top_x, clusters)
+
     def kept_masks(self, mode: str, top_x: int | None = None, clusters: tuple[int, ...] = ()) -> np.ndarray:
         """(N, K) bool: the clusters whose keypoints each place keeps under a selection mode."""
         out = np.zeros(self.presence.shape, bool)
-        for i in range(len(self.place_ids)):
-            out[i] = select_clusters(
-                mode, self.ranking(i), self.presence[i], self.es_high, top_x=top_x, clusters=clusters
-            )
+        for r0 in range(0, len(self), 65536):  # blocks keep the rankings' temporaries small
+            rows = np.arange(r0, min(len(self), r0 + 65536))
+            out[rows] = self.kept(rows, mode, top_x, clusters)
         return out

@@ -1,0 +1,184 @@
+"""The sampled utility estimator in a map: its ingest state, and moving a map between engines.
+
+`SampledMapState` is the estimator's counterpart of `MapUtilityState`: it holds the places' ids,
+positions (for the negatives of a new place) and the reservoir, never a utility row of an old place;
+each batch reads the running sums from the map, the slices of the places within 2P of the new ones, and
+writes the new places, the sums and the ES sums. `switch_estimator` recomputes the whole map under the
+other engine in one transaction and records the change in the map.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import utility
+from ..config import MapSettings
+from ..errors import VprdbError
+from ..store import MapStore, MapWriter, PlaceRecord
+from ..types import GlobalDescription
+from ..utility.estimator import ESTIMATORS, Moments, SampledUtility, batch_sampled, content_rank, reservoir_of
+from .batches import prepare_batch
+
+
+def description_slices(settings: MapSettings, d: GlobalDescription) -> np.ndarray:
+    """(K, D) distance slices of one place."""
+    k = settings.num_clusters
+    return utility.distance_slices(
+        d.vlad.reshape(1, -1), d.residuals.reshape(1, k, -1), settings.utility_distance
+    )[0]
+
+
+class SampledMapState:
+    """What an ingest under the sampled estimator keeps in memory: O(N) ids and positions, the reservoir."""
+
+    def __init__(self, store: MapStore) -> None:
+        self.settings = s = store.settings
+        index = store.place_index()
+        rows = store.reservoir_rows(s.utility_samples)
+        ranks = index.ranks[np.searchsorted(index.place_ids, rows.place_ids)]
+        slices = utility.distance_slices(rows.vlad, rows.residuals, s.utility_distance)
+        reservoir = reservoir_of(rows.place_ids, ranks, rows.positions, slices, s.utility_samples)
+        self._ids = np.zeros(max(16, 2 * len(index.place_ids)), np.int64)
+        self._ids[: len(index.place_ids)] = index.place_ids
+        self.engine = SampledUtility(
+            s.num_clusters, s.positive_radius, index.positions, Moments.empty(s.num_clusters, 0), reservoir
+        )
+
+    @classmethod
+    def load(cls, store: MapStore) -> SampledMapState:
+        return cls(store)
+
+    @property
+    def n(self) -> int:
+        return self.engine.n
+
+    @property
+    def last_id(self) -> int:
+        return int(self._ids[self.n - 1]) if self.n else 0
+
+    def _append_ids(self, ids: np.ndarray) -> None:
+        start = self.n - len(ids)
+        while self._ids.shape[0] < self.n:
+            self._ids = np.concatenate([self._ids, np.zeros_like(self._ids)])
+        self._ids[start : self.n] = ids
+
+    def _catch_up(self, w: MapWriter) -> None:
+        """Places other writers committed meanwhile: their positions, and the reservoir's newcomers."""
+        foreign = w.place_index(self.last_id)
+        if not len(foreign.place_ids):
+            return
+        admitted = [
+            i
+            for i, r in zip(foreign.place_ids, foreign.ranks, strict=True)
+            if self.engine.reservoir.admits(r)
+        ]
+        slices = {}
+        if admitted:
+            rows = w.rows_of(admitted)
+            cut = utility.distance_slices(rows.vlad, rows.residuals, self.settings.utility_distance)
+            slices = dict(zip(rows.place_ids.tolist(), cut, strict=True))
+        for pid, pos, rank in zip(foreign.place_ids, foreign.positions, foreign.ranks, strict=True):
+            self.engine.append_foreign(pos)
+            if int(pid) in slices:
+                self.engine.reservoir.offer(int(rank), pos, slices[int(pid)])
+        self._append_ids(foreign.place_ids)
+
+    def _near_slices(
+        self, w: MapWriter, rows: np.ndarray, stored: int, batch: list[np.ndarray]
+    ) -> np.ndarray:
+        """Slices of the places at `rows` of the engine: from the map, or this batch's own."""
+        old = rows[rows < stored]
+        out = []
+        if old.size:
+            got = w.rows_of(self._ids[old])
+            out.append(utility.distance_slices(got.vlad, got.residuals, self.settings.utility_distance))
+        out += [batch[r - stored][None] for r in rows[rows >= stored]]
+        k = self.settings.num_clusters
+        return np.concatenate(out) if out else np.zeros((0, k, 0))
+
+    def commit(
+        self,
+        store: MapStore,
+        records: list[PlaceRecord],
+        traverse: tuple[str, str] | None = None,
+        origin: tuple[float, float] | None = None,
+    ) -> None:
+        """Store a batch of places with their estimated utility in one transaction (see module doc)."""
+        k = self.settings.num_clusters
+        with store.writer() as w:
+            prepare_batch(w, store, records, traverse, origin)
+            if w.utility_engine() != "sampled":
+                raise VprdbError(
+                    f"{store.target}: another writer moved the map to the exact engine; run again"
+                )
+            self._catch_up(w)
+            values, pairs = w.moments()
+            es_sum, _ = w.es_state()
+            stored = self.n
+            if values is not None:  # the map's sums, whoever wrote last
+                self.engine.moments = Moments.from_array(values, k, stored, pairs)
+            batch: list[np.ndarray] = []
+            for rec in records:
+                x = description_slices(self.settings, rec.description)
+                if self.engine.moments.s1.shape[1] != x.shape[1]:  # the map's first place
+                    self.engine.moments = Moments.empty(k, x.shape[1])
+                pos = np.array([rec.x, rec.y], float)
+                near = self._near_slices(w, self.engine.near(pos), stored, batch)
+                if rec.sample_rank is None:
+                    rec.sample_rank = content_rank(rec.sha256, self.settings.seed)
+                rank = rec.sample_rank
+                ps, m = self.engine.add(rank, x, rec.description.presence, pos, near)
+                ps = np.nan_to_num(ps, nan=0.0)
+                rec.ps_sum, rec.neg_count = ps * m, int(m)
+                es_sum = es_sum + ps
+                batch.append(x)
+            ids = w.add_places(records)
+            self._append_ids(np.asarray(ids, np.int64))
+            w.set_es(es_sum, self.n)
+            w.set_moments(self.engine.moments.to_array(), self.engine.moments.negative_pairs)
+
+
+def switch_estimator(store: MapStore, estimator: str, reason: str) -> dict:
+    """Recompute the map's utility under `estimator` ("exact" or "sampled") and record the change.
+
+    One transaction: every place keeps its rows; only the sums change. Reads every place's slices once
+    (N x 14 kB); the exact engine's recompute is O(N^2 K D), the estimator's O(N (samples + near) K D).
+    """
+    s = store.settings
+    if estimator not in ESTIMATORS:
+        raise VprdbError(f"unknown utility estimator {estimator!r}; choose exact or sampled")
+    with store.writer() as w:
+        current = w.utility_engine()
+        if current == estimator:
+            return {"changed": False, "engine": current, "places": store.place_count()}
+        missing, digests = w.unranked_places()
+        w.set_sample_ranks(missing, [content_rank(d, s.seed) for d in digests])
+        rows = w.rows_after(0)
+        index = w.place_index()
+        slices = utility.distance_slices(rows.vlad, rows.residuals, s.utility_distance)
+        n = len(rows)
+        if estimator == "sampled":
+            sampled = batch_sampled(
+                index.place_ids,
+                index.ranks,
+                slices,
+                rows.presence,
+                rows.positions,
+                s.positive_radius,
+                s.utility_samples,
+            )
+            state, moments = sampled.state, sampled.moments
+        else:
+            state = utility.batch_utility(slices, rows.presence, rows.positions, s.positive_radius)
+            moments = None
+        ps_delta = state.ps_sum - rows.ps_sum
+        neg_delta = state.neg_count - rows.neg_count
+        changed = (ps_delta != 0).any(1) | (neg_delta != 0)
+        w.add_utility(rows.place_ids[changed], ps_delta[changed], neg_delta[changed])
+        w.set_es(state.es_sum, n)
+        w.set_moments(
+            None if moments is None else moments.to_array(),
+            None if moments is None else moments.negative_pairs,
+        )
+        w.set_utility_engine(estimator, {"places": n, "reason": reason, "from": current})
+    return {"changed": True, "engine": estimator, "from": current, "places": n}

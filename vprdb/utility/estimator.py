@@ -1,0 +1,304 @@
+"""The sampled utility estimator: bounded cost per place, for maps too large for the exact engine.
+
+The exact PS of cluster K at place a is the mean of d = ||s_a - s_n|| over all of a's negatives n, and
+every new place changes it for every place it is a negative of (O(N) work and writes per insert). The
+estimator instead measures d against a fixed-size sample of the map and corrects the sample mean with
+a control variate whose mean over *all* negatives is known exactly from running sums:
+
+    u = d^2 = ||s_a||^2 + ||s_n||^2 - 2 s_a . s_n,  its mean over the negatives
+    u_bar = ||s_a||^2 + (rho - 2 s_a . mu) / m
+
+(mu, rho: the sums of s_n and ||s_n||^2 over a's m negatives = the map's running sums minus those of the
+places within 2P of a), and
+
+    PS(a, K) ~ mean_S(d) - (mean_S(u) - u_bar) / (2 sqrt(u_bar))
+
+the first-order correction of sqrt around u_bar. The sample S is the reservoir: the `size` places of the
+map with the smallest seeded hash of their content (sha256), those within 2P of a left out. It depends
+on the map's content, not on the order places came in; on a map of at most `size` places it holds every
+negative and the estimate is the exact mean.
+
+A place's PS is estimated once, when it is stored (or when the map moves to the estimator), against the
+map as it is then; an insert costs O(size K D) plus a scan of the positions, and writes the new place's
+own rows, the running sums and the ES sums (one row) — never a row of another place.
+
+ES: the exact ES sum of K is the sum over places of m(a) PS(a, K); the estimator keeps the sum of the
+places' PS values and scales it by the map's exact count of ordered negative pairs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import VprdbError
+from .sums import UtilityState, negative_mask
+
+ESTIMATORS = ("exact", "sampled")
+DEFAULT_SAMPLES = 1024
+_BLOCK = 128  # places estimated together against the reservoir
+
+
+def content_rank(sha256: str, seed: int = 0) -> int:
+    """The place's seeded position in the reservoir order: a signed 64-bit hash of its content digest."""
+    digest = hashlib.blake2b(f"{seed}:{sha256}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little", signed=True)
+
+
+@dataclass
+class Moments:
+    """Running sums over every place of the map: (K, D) slices, (K,) squared norms, counts."""
+
+    s1: np.ndarray  # (K, D) float64, sum of slices
+    r1: np.ndarray  # (K,) float64, sum of squared slice norms
+    n: int  # places summed
+    negative_pairs: int  # ordered (place, negative) pairs of the map, exact
+
+    @classmethod
+    def empty(cls, k: int, d: int) -> Moments:
+        return cls(np.zeros((k, d)), np.zeros(k), 0, 0)
+
+    @classmethod
+    def of(cls, slices: np.ndarray, negative_pairs: int) -> Moments:
+        slices = np.asarray(slices, np.float64)
+        return cls(slices.sum(0), (slices**2).sum((0, 2)), len(slices), int(negative_pairs))
+
+    def to_array(self) -> np.ndarray:
+        """One float64 vector (s1, r1) for storage; the counts are stored beside it."""
+        return np.concatenate([self.s1.ravel(), self.r1])
+
+    @classmethod
+    def from_array(cls, values: np.ndarray, k: int, n: int, negative_pairs: int) -> Moments:
+        values = np.asarray(values, np.float64)
+        if values.size % k or values.size < 2 * k:
+            raise ValueError(f"utility moments hold {values.size} values, not a multiple of K={k}")
+        d = values.size // k - 1
+        return cls(values[: k * d].reshape(k, d).copy(), values[k * d :].copy(), int(n), int(negative_pairs))
+
+
+def estimate_ps(
+    x: np.ndarray,
+    presence: np.ndarray,
+    neg_sum: np.ndarray,
+    neg_sq: np.ndarray,
+    m: np.ndarray,
+    sample: np.ndarray,
+    in_sample: np.ndarray,
+) -> np.ndarray:
+    """(B, K) estimated PS values (mean distance to the negatives); 0 for absent clusters, nan for m = 0.
+
+    x: (B, K, D) the places' slices; neg_sum (B, K, D), neg_sq (B, K): sums over each place's negatives;
+    m (B,): their counts; sample (S, K, D): the reservoir; in_sample (B, S) bool: members that are
+    negatives of the place.
+    """
+    x = np.asarray(x, np.float64)
+    sample = np.asarray(sample, np.float64)
+    m = np.asarray(m, np.float64)
+    x_sq = (x**2).sum(-1)  # (B, K)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u_bar = x_sq + (neg_sq - 2.0 * (x * neg_sum).sum(-1)) / m[:, None]
+    u_bar = np.maximum(u_bar, 0.0)
+    out = np.sqrt(u_bar)  # Jensen's bound: what a place with no sampled negative gets
+    counts = in_sample.sum(1)
+    if sample.shape[0] and counts.any():
+        dots = np.einsum("bkd,skd->bsk", x, sample)
+        u = np.maximum(x_sq[:, None, :] + (sample**2).sum(-1)[None] - 2.0 * dots, 0.0)  # (B, S, K)
+        w = in_sample[..., None]
+        has = counts > 0
+        mean_d = (np.sqrt(u) * w).sum(1)[has] / counts[has, None]
+        mean_u = (u * w).sum(1)[has] / counts[has, None]
+        root = np.sqrt(u_bar[has])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corrected = mean_d - np.where(root > 0, (mean_u - u_bar[has]) / (2.0 * root), 0.0)
+        out[has] = np.maximum(corrected, 0.0)
+    out = np.where(m[:, None] > 0, out, np.nan)
+    return np.where(np.asarray(presence, bool), out, 0.0)
+
+
+class Reservoir:
+    """The `size` places with the smallest content rank, their slices in memory (size x K x D)."""
+
+    def __init__(self, size: int) -> None:
+        if not isinstance(size, int) or size < 1:
+            raise VprdbError(f"utility samples must be an integer >= 1 (got {size!r})")
+        self.size = size
+        self.ranks = np.zeros(0, np.int64)
+        self.positions = np.zeros((0, 2))
+        self.slices: np.ndarray | None = None
+
+    def admits(self, rank: int) -> bool:
+        return len(self.ranks) < self.size or rank < int(self.ranks.max())
+
+    def offer(self, rank: int, position: np.ndarray, slices: np.ndarray) -> None:
+        """Take the place in if its rank is among the `size` smallest (the largest then leaves)."""
+        if not self.admits(rank):
+            return
+        slices = np.asarray(slices, np.float64)[None]
+        if self.slices is None:
+            self.slices = np.zeros((0, *slices.shape[1:]))
+        self.ranks = np.append(self.ranks, rank)
+        self.positions = np.vstack([self.positions, np.asarray(position, np.float64).reshape(1, 2)])
+        self.slices = np.concatenate([self.slices, slices])
+        if len(self.ranks) > self.size:
+            keep = np.argsort(self.ranks, kind="stable")[: self.size]
+            keep.sort()
+            self.ranks = self.ranks[keep]
+            self.positions, self.slices = self.positions[keep], self.slices[keep]
+
+    def sample_mask(self, positions: np.ndarray, radius: float) -> np.ndarray:
+        """(B, S) bool: members that are negatives of each position."""
+        return negative_mask(positions, self.positions, radius)
+
+    def sample(self, k: int, d: int) -> np.ndarray:
+        return np.zeros((0, k, d)) if self.slices is None else self.slices
+
+
+def reservoir_of(
+    ids: np.ndarray, ranks: np.ndarray, positions: np.ndarray, slices: np.ndarray, size: int
+) -> Reservoir:
+    """The reservoir of a whole map (ties of rank broken by place id)."""
+    res = Reservoir(size)
+    chosen = np.lexsort((ids, ranks))[:size]
+    chosen.sort()
+    res.ranks = np.asarray(ranks, np.int64)[chosen]
+    res.positions = np.asarray(positions, np.float64)[chosen]
+    res.slices = np.asarray(slices, np.float64)[chosen]
+    return res
+
+
+@dataclass
+class SampledState:
+    """What a map under the estimator stores: the UtilityState columns, the moments, the reservoir."""
+
+    state: UtilityState  # ps_sum = m * PS estimate, neg_count = m, es_sum = sum of present PS values
+    moments: Moments
+
+
+def batch_sampled(
+    ids: np.ndarray,
+    ranks: np.ndarray,
+    slices: np.ndarray,
+    presence: np.ndarray,
+    positions: np.ndarray,
+    radius: float,
+    size: int,
+) -> SampledState:
+    """The estimator over a whole map at once (moving a map to it, checking one); O(N (size + near) K D)."""
+    slices = np.asarray(slices, np.float64)
+    presence = np.asarray(presence, bool)
+    positions = np.asarray(positions, np.float64)
+    n, k, d = slices.shape
+    res = reservoir_of(ids, ranks, positions, slices, size)
+    total = Moments.of(slices, 0)
+    sq = (slices**2).sum(-1)
+    ps_mean = np.zeros((n, k))
+    neg_count = np.zeros(n, np.int64)
+    for r0 in range(0, n, _BLOCK):
+        r1 = min(n, r0 + _BLOCK)
+        near = ~negative_mask(positions[r0:r1], positions, radius)  # (B, N), each place near itself
+        near_sum = np.stack([slices[row].sum(0) for row in near])
+        near_sq = near.astype(np.float64) @ sq
+        neg_count[r0:r1] = n - near.sum(1)
+        ps_mean[r0:r1] = estimate_ps(
+            slices[r0:r1],
+            presence[r0:r1],
+            total.s1[None] - near_sum,
+            total.r1[None] - near_sq,
+            neg_count[r0:r1],
+            res.sample(k, d),
+            res.sample_mask(positions[r0:r1], radius),
+        )
+    total.negative_pairs = int(neg_count.sum())
+    return SampledState(sampled_state(ps_mean, neg_count), total)
+
+
+def sampled_state(ps_mean: np.ndarray, neg_count: np.ndarray) -> UtilityState:
+    """The stored form of PS estimates: ps_sum = m * PS (0 without negatives), es_sum = sum of PS values."""
+    ps_mean = np.nan_to_num(np.asarray(ps_mean, np.float64), nan=0.0)
+    neg_count = np.asarray(neg_count, np.int64)
+    return UtilityState(ps_mean * neg_count[:, None], neg_count, ps_mean.sum(0))
+
+
+def sampled_es_sum(ps_value_sum: np.ndarray, n: int, negative_pairs: int) -> np.ndarray:
+    """The exact engine's ES sum estimated from the sum of PS values: each place weighs the map's mean
+    number of negatives (ES = this / (N (N - 1)), as for the exact engine)."""
+    return np.asarray(ps_value_sum, np.float64) * (negative_pairs / n if n else 0.0)
+
+
+class SampledUtility:
+    """The in-memory state of a map under the estimator: positions and ranks of every place, the
+    reservoir, the running sums. O(N) small numbers (40 bytes a place) plus size x K x D floats."""
+
+    def __init__(
+        self,
+        num_clusters: int,
+        radius: float,
+        positions: np.ndarray,
+        moments: Moments,
+        reservoir: Reservoir,
+    ) -> None:
+        self.num_clusters = int(num_clusters)
+        self.radius = float(radius)
+        positions = np.asarray(positions, np.float64).reshape(-1, 2)
+        self._n = len(positions)
+        self._positions = np.zeros((max(16, 2 * self._n), 2))
+        self._positions[: self._n] = positions
+        self.moments = moments
+        self.reservoir = reservoir
+
+    @property
+    def n(self) -> int:
+        return self._n
+
+    @property
+    def positions(self) -> np.ndarray:
+        return self._positions[: self.n]
+
+    def near(self, position: np.ndarray) -> np.ndarray:
+        """Rows of the places within 2P of a position (not its negatives)."""
+        pos = np.asarray(position, np.float64).reshape(1, 2)
+        return np.flatnonzero(~negative_mask(pos, self.positions, self.radius)[0])
+
+    def append_foreign(self, position: np.ndarray) -> None:
+        """A place another writer stored (its sums are already in the map's moments)."""
+        if self.n == self._positions.shape[0]:
+            self._positions = np.vstack([self._positions, np.zeros_like(self._positions)])
+        self._positions[self.n] = np.asarray(position, np.float64).reshape(2)
+        self._n += 1
+
+    def add(
+        self,
+        rank: int,
+        slices: np.ndarray,
+        presence: np.ndarray,
+        position: np.ndarray,
+        near_slices: np.ndarray,
+    ) -> tuple[np.ndarray, int]:
+        """Estimate a new place's PS values against the map, then add it; (PS values (K,), negatives).
+
+        near_slices: (T, K, D) slices of the places `near(position)` named, in that order.
+        """
+        x = np.asarray(slices, np.float64)
+        pos = np.asarray(position, np.float64).reshape(2)
+        k, d = x.shape
+        near_slices = np.asarray(near_slices, np.float64).reshape(-1, k, d)
+        mo = self.moments
+        m = self.n - len(near_slices)
+        ps = estimate_ps(
+            x[None],
+            np.asarray(presence, bool)[None],
+            (mo.s1 - near_slices.sum(0))[None],
+            (mo.r1 - (near_slices**2).sum((0, 2)))[None],
+            np.array([m]),
+            self.reservoir.sample(k, d),
+            self.reservoir.sample_mask(pos[None], self.radius),
+        )[0]
+        self.append_foreign(pos)
+        mo.s1 = mo.s1 + x
+        mo.r1 = mo.r1 + (x**2).sum(-1)
+        mo.n += 1
+        mo.negative_pairs += 2 * m
+        self.reservoir.offer(int(rank), pos, x)
+        return ps, m
