@@ -35,7 +35,11 @@ def upgrade() -> None:
     op.add_column("map_meta", sa.Column("utility_history", sa.Text))
     op.add_column("map_meta", sa.Column("utility_moments", sa.LargeBinary))
     op.add_column("map_meta", sa.Column("negative_pairs", sa.BigInteger))
-    op.add_column("places", sa.Column("sample_rank", sa.BigInteger))
+    op.create_table(
+        "place_ranks",
+        sa.Column("place_id", sa.BigInteger, primary_key=True, autoincrement=False),
+        sa.Column("rank", sa.BigInteger, nullable=False),
+    )
     conn = op.get_bind()
     row = conn.execute(sa.text("SELECT settings FROM map_meta WHERE id = 1")).one_or_none()
     if row is None:  # a map being created: its record is written after the schema
@@ -49,7 +53,7 @@ def upgrade() -> None:
     places = conn.execute(sa.text("SELECT id, sha256 FROM places")).all()
     if places:
         conn.execute(
-            sa.text("UPDATE places SET sample_rank = :r WHERE id = :i"),
+            sa.text("INSERT INTO place_ranks (place_id, rank) VALUES (:i, :r)"),
             [{"r": _rank(sha, seed), "i": int(pid)} for pid, sha in places],
         )
 
@@ -68,6 +72,6 @@ def downgrade() -> None:
             sa.text("UPDATE map_meta SET settings = :s WHERE id = 1"),
             {"s": json.dumps(settings, sort_keys=True)},
         )
-    op.drop_column("places", "sample_rank")
+    op.drop_table("place_ranks")
     for column in ("negative_pairs", "utility_moments", "utility_history", "utility_engine"):
         op.drop_column("map_meta", column)

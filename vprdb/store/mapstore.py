@@ -37,6 +37,7 @@ from .schema import (
     keypoints,
     map_meta,
     place_clusters,
+    place_ranks,
     places,
     traverses,
     utc_now,
@@ -240,7 +241,8 @@ class MapStore:
     @_reads_stored_arrays
     def reservoir_rows(self, size: int) -> UtilityRows:
         """The utility rows, slices included, of the `size` places first in reservoir order."""
-        stmt = sa.select(places.c.id).order_by(places.c.sample_rank, places.c.id).limit(int(size))
+        stmt = sa.select(place_ranks.c.place_id).order_by(place_ranks.c.rank, place_ranks.c.place_id)
+        stmt = stmt.limit(int(size))
         with self._read() as conn:
             ids = [int(i) for i in conn.execute(stmt).scalars()]
             return utility_rows(conn, self._settings.num_clusters, ids=ids)

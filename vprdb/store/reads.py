@@ -12,7 +12,7 @@ from ..errors import VprdbError
 from ..types import LocalFeatures
 from .blobs import stack_blobs
 from .records import PlaceIndex, UtilityRows
-from .schema import KEY_STRIDE, keypoints, place_clusters, places
+from .schema import KEY_STRIDE, keypoints, place_clusters, place_ranks, places
 
 
 def columns(conn: Connection, stmt: sa.Select) -> list[Sequence]:
@@ -32,8 +32,12 @@ def columns(conn: Connection, stmt: sa.Select) -> list[Sequence]:
 
 def place_index(conn: Connection, after_id: int = 0) -> PlaceIndex:
     """Ids, positions and reservoir ranks of every place with id > after_id (one narrow query)."""
-    rank = sa.func.coalesce(places.c.sample_rank, 0)  # every place has one once the map is sampled
-    stmt = sa.select(places.c.id, places.c.x, places.c.y, rank).where(places.c.id > int(after_id))
+    rank = sa.func.coalesce(place_ranks.c.rank, 0)  # every place has one once the map is sampled
+    stmt = (
+        sa.select(places.c.id, places.c.x, places.c.y, rank)
+        .outerjoin(place_ranks, place_ranks.c.place_id == places.c.id)
+        .where(places.c.id > int(after_id))
+    )
     ids, xs, ys, ranks = columns(conn, stmt.order_by(places.c.id))
     n = len(ids)
     return PlaceIndex(
@@ -43,7 +47,12 @@ def place_index(conn: Connection, after_id: int = 0) -> PlaceIndex:
 
 def unranked_places(conn: Connection) -> tuple[np.ndarray, list[str]]:
     """(ids, sha256) of the places without a reservoir rank."""
-    rows = conn.execute(sa.select(places.c.id, places.c.sha256).where(places.c.sample_rank.is_(None))).all()
+    stmt = (
+        sa.select(places.c.id, places.c.sha256)
+        .outerjoin(place_ranks, place_ranks.c.place_id == places.c.id)
+        .where(place_ranks.c.rank.is_(None))
+    )
+    rows = conn.execute(stmt).all()
     return np.array([r[0] for r in rows], np.int64), [r[1] for r in rows]
 
 

@@ -85,7 +85,6 @@ places = sa.Table(
     sa.Column("assign_w", sa.Integer, nullable=False),
     sa.Column("neg_count", sa.BigInteger, nullable=False),
     sa.Column("num_keypoints", sa.Integer, nullable=False),
-    sa.Column("sample_rank", sa.BigInteger),  # seeded hash of sha256: the estimator's reservoir order
     sa.UniqueConstraint("traverse_id", "sha256", name="uq_places_traverse_sha256"),
 )
 
@@ -98,6 +97,15 @@ place_clusters = sa.Table(
     sa.Column("residual", sa.LargeBinary, nullable=False),  # (D,) float32 raw residual sum V_K
     sa.Column("ps_sum", sa.Double, nullable=False),
     sa.Column("num_keypoints", sa.Integer, nullable=False),
+)
+
+# The sampled estimator's reservoir order of every place: a seeded hash of its sha256 (a table of its
+# own: DuckDB cannot drop a column of a table others reference, so a downgrade drops the table).
+place_ranks = sa.Table(
+    "place_ranks",
+    metadata,
+    sa.Column("place_id", sa.BigInteger, primary_key=True, autoincrement=False),
+    sa.Column("rank", sa.BigInteger, nullable=False),
 )
 
 # Only clusters that own keypoints get a row; a query reads the rows of the clusters it keeps, by

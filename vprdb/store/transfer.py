@@ -25,7 +25,16 @@ from ..errors import MapDamagedError, VprdbError
 from . import engine as eng
 from . import migrate
 from .blobs import stack_blobs, to_blob
-from .schema import MAP_TABLES, keypoints, map_meta, place_clusters, place_id_seq, places, traverse_id_seq
+from .schema import (
+    MAP_TABLES,
+    keypoints,
+    map_meta,
+    place_clusters,
+    place_id_seq,
+    place_ranks,
+    places,
+    traverse_id_seq,
+)
 from .schema import traverses as traverses_table
 from .writer import insert_rows
 
@@ -38,6 +47,7 @@ _ORDER: tuple[tuple[sa.Table, sa.Column], ...] = (
     (places, places.c.id),
     (place_clusters, place_clusters.c.place_id),
     (keypoints, keypoints.c.key),
+    (place_ranks, place_ranks.c.place_id),
 )
 _SEQUENCES = ((traverse_id_seq, traverses_table.c.id), (place_id_seq, places.c.id))
 CHUNK_BYTES = 32 << 20  # rows read and written per round trip: about this many bytes of blobs
@@ -247,7 +257,8 @@ def salvage_map(src: str | Path, dst: str | Path, damage: str) -> SalvageReport:
     The settings, the vocabulary and the traverses must read (without them no place means anything).
     Places are read a chunk at a time; a chunk that fails is split until the places that fail are
     alone, and those are left out. Leaving places out changes the others' utility, so it is recomputed
-    over the places kept (the copy passes `vprdb utility --recompute --check`).
+    exactly over the places kept (the copy follows the exact engine and passes `vprdb utility --check`;
+    the reservoir ranks are given again when it moves to the sampled estimator).
     """
     src_name, src_url = eng.resolve(src)
     dst_name, dst_url = eng.resolve(dst)
@@ -277,6 +288,11 @@ def salvage_map(src: str | Path, dst: str | Path, damage: str) -> SalvageReport:
     cluster_rows = [c for _, cs, _ in kept for c in cs]
     keypoint_rows = [k for _, _, ks in kept for k in ks]
     meta["es_sum"], meta["es_places"] = _recomputed(settings, place_rows, cluster_rows)
+    if meta.get("utility_engine") == "sampled":  # the sums were recomputed exactly
+        history = json.loads(meta.get("utility_history") or "[]")
+        history.append({"engine": "exact", "places": len(place_rows), "reason": "salvaged copy"})
+        meta.update(utility_engine="exact", utility_moments=None, negative_pairs=None)
+        meta["utility_history"] = json.dumps(history, sort_keys=True)
 
     def fill(conn: Connection) -> dict[str, int]:
         for table, rows in (

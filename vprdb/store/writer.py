@@ -24,7 +24,17 @@ from .blobs import from_blob, to_blob
 from .engine import utf8
 from .reads import place_index, unranked_places, utility_rows
 from .records import PlaceIndex, PlaceRecord, UtilityRows
-from .schema import KEY_STRIDE, keypoints, map_meta, place_clusters, place_id_seq, places, traverses, utc_now
+from .schema import (
+    KEY_STRIDE,
+    keypoints,
+    map_meta,
+    place_clusters,
+    place_id_seq,
+    place_ranks,
+    places,
+    traverses,
+    utc_now,
+)
 
 _stage_names = count()
 
@@ -129,14 +139,8 @@ class MapWriter:
 
     def set_sample_ranks(self, place_ids: np.ndarray, ranks: np.ndarray) -> None:
         """Give places their reservoir rank (places stored before ranks existed)."""
-        ids = np.asarray(place_ids, np.int64)
-        if ids.size:
-            self._conn.execute(
-                sa.update(places)
-                .where(places.c.id == sa.bindparam("pid"))
-                .values(sample_rank=sa.bindparam("r")),
-                [{"pid": int(i), "r": int(r)} for i, r in zip(ids, ranks, strict=True)],
-            )
+        rows = [{"place_id": int(i), "rank": int(r)} for i, r in zip(place_ids, ranks, strict=True)]
+        insert_rows(self._conn, place_ranks, rows)
 
     def add_places(self, records: Sequence[PlaceRecord]) -> list[int]:
         """Store whole places (image, descriptions, cluster rows, keypoints by cluster); ids in order."""
@@ -154,6 +158,12 @@ class MapWriter:
             insert_rows(self._conn, place_clusters, cluster_rows)
             if keypoint_rows:
                 insert_rows(self._conn, keypoints, keypoint_rows)
+            ranks = [
+                {"place_id": pid, "rank": int(rec.sample_rank)}
+                for pid, rec in zip(ids, records, strict=True)
+                if rec.sample_rank is not None
+            ]
+            insert_rows(self._conn, place_ranks, ranks)
         except (sa.exc.IntegrityError, duckdb.ConstraintException) as e:
             reason = str(getattr(e, "orig", None) or e).splitlines()[0]
             raise VprdbError(
@@ -257,7 +267,6 @@ def _rows(pid: int, rec: PlaceRecord, k: int) -> tuple[dict, list[dict], list[di
         "assign_w": int(assignment.shape[1]),
         "neg_count": int(rec.neg_count),
         "num_keypoints": len(f),
-        "sample_rank": None if rec.sample_rank is None else int(rec.sample_rank),
     }
     counts = np.bincount(clusters, minlength=k)
     presence = np.asarray(d.presence, bool)
