@@ -8,7 +8,7 @@ import numpy as np
 
 from . import utility
 from .store import MapStore
-from .utility.estimator import batch_sampled
+from .utility.estimator import batch_sampled, replay_sampled
 
 
 def map_info(target: str) -> dict:
@@ -77,7 +77,7 @@ def utility_report(target: str, recompute: bool = False) -> dict:
         ],
     }
     if recompute and engine == "sampled":
-        data.update(_sampled_check(settings, view, rows, es_sum, index, moments))
+        data.update(_sampled_check(settings, view, rows, es_sum, index, moments, history))
     elif recompute:
         slices = utility.distance_slices(rows.vlad, rows.residuals, settings.utility_distance)
         batch = utility.batch_utility(slices, rows.presence, rows.positions, settings.positive_radius)
@@ -89,44 +89,41 @@ def utility_report(target: str, recompute: bool = False) -> dict:
     return data
 
 
-def _sampled_check(settings, view, rows, es_sum, index, moments) -> dict:
-    """A map under the estimator, against the estimator run afresh over the whole map.
+def _sampled_check(settings, view, rows, es_sum, index, moments, history) -> dict:
+    """A map under the estimator against its replay (`replay_sampled`: the estimator run again over the
+    places in commit order, from the size at which the map moved to it): `max_relative_difference`.
 
-    Its bookkeeping must agree exactly (the running sums, the negative pairs, the ES sums against the
-    stored PS values): `max_relative_difference`. The stored PS values were estimated when each place
-    came, against the map as it was then, so they drift from a fresh estimate: `drift` says by how much,
-    in the terms a query sees (kept ES+PS cluster sets and ES bins).
+    Each place's PS was estimated when it came, against the map as it was then; `drift` says how far
+    those estimates lie from estimating every place afresh against today's map, in the terms a query
+    sees (kept ES+PS cluster sets, ES bins). It is reported, not checked: `--estimator` again refreshes.
     """
-    slices = utility.distance_slices(rows.vlad, rows.residuals, settings.utility_distance)
-    fresh = batch_sampled(
-        index.place_ids,
-        index.ranks,
-        slices,
-        rows.presence,
-        rows.positions,
-        settings.positive_radius,
-        settings.utility_samples,
-    )
-    stored_ps = np.nan_to_num(utility.ps_values(utility.UtilityState(rows.ps_sum, rows.neg_count, es_sum)))
+    s = settings
+    slices = utility.distance_slices(rows.vlad, rows.residuals, s.utility_distance)
+    args = (rows.presence, rows.positions, s.positive_radius, s.utility_samples)
+    switched_at = next((h["places"] for h in reversed(history) if h.get("engine") == "sampled"), 0)
+    replay = replay_sampled(index.ranks, slices, *args, switched_at)
     values, pairs = moments
-    stored_moments = np.zeros_like(fresh.moments.to_array()) if values is None else values
-    bookkeeping = max(
-        _relative_difference(fresh.moments.to_array(), stored_moments),
-        _relative_difference(np.array([float(fresh.moments.negative_pairs)]), np.array([float(pairs)])),
-        _relative_difference(stored_ps.sum(0), es_sum),
+    stored_moments = np.zeros_like(replay.moments.to_array()) if values is None else values
+    difference = max(
+        _relative_difference(replay.state.ps_sum, rows.ps_sum),
+        _relative_difference(replay.state.neg_count.astype(float), rows.neg_count.astype(float)),
+        _relative_difference(replay.state.es_sum, es_sum),
+        _relative_difference(replay.moments.to_array(), stored_moments),
+        _relative_difference(np.array([float(replay.moments.negative_pairs)]), np.array([float(pairs)])),
     )
+    fresh = batch_sampled(index.place_ids, index.ranks, slices, *args)
     fresh_view = utility.UtilityView.build(
         view.place_ids, view.traverse_ids, view.seq_index, view.positions, view.presence, fresh.state
     )
-    rows_all = np.arange(len(view))
-    same = (view.kept(rows_all, "es+ps") == fresh_view.kept(rows_all, "es+ps")).all(1)
-    fresh_ps = np.nan_to_num(utility.ps_values(fresh.state))
+    every = np.arange(len(view))
+    same = (view.kept(every, "es+ps") == fresh_view.kept(every, "es+ps")).all(1)
+    stored_ps = np.nan_to_num(view.ps.astype(np.float64))
     return {
-        "max_relative_difference": bookkeeping,
+        "max_relative_difference": difference,
         "drift": {
             "kept_identical": float(same.mean()) if len(same) else 1.0,
             "es_bins_identical": bool((view.es_high == fresh_view.es_high).all()),
-            "max_relative_ps": _relative_difference(fresh_ps, stored_ps),
+            "max_relative_ps": _relative_difference(np.nan_to_num(utility.ps_values(fresh.state)), stored_ps),
         },
     }
 

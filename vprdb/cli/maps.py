@@ -299,17 +299,21 @@ def utility_cmd(
     check: Annotated[
         bool,
         typer.Option(
-            help="Compare with a recompute under the map's engine; exit 1 above 1e-6 relative (sampled: "
-            "its bookkeeping; and below 0.98 kept ES+PS cluster sets identical to a fresh estimate, "
-            "or other ES bins). Implies --recompute."
+            help="Compare the stored sums with a recompute under the map's engine (exact: a batch "
+            "recompute; sampled: the estimator replayed in commit order); exit 1 above 1e-6 relative. "
+            "Implies --recompute."
         ),
     ] = False,
     estimator: Annotated[
         str | None,
         typer.Option(
             help="Move the map to this engine ('exact' or 'sampled'), recomputing its sums in one "
-            "transaction; recorded in the map. Exact is O(N^2): for maps of up to some 20k places."
+            "transaction; recorded in the map. 'sampled' on a sampled map re-estimates every place "
+            "against the map as it is now. Exact is O(N^2): for maps of up to some 20k places."
         ),
+    ] = None,
+    samples: Annotated[
+        int | None, typer.Option(help="With --estimator sampled: a new reservoir size M for the map.")
     ] = None,
     places: Annotated[int, typer.Option(help="How many places' rankings to show (all with --json).")] = 10,
 ) -> None:
@@ -318,12 +322,14 @@ def utility_cmd(
 
     recompute = recompute or check
     with user_errors():
+        if samples is not None and estimator is None:
+            raise VprdbError("--samples goes with --estimator sampled")
         if estimator is not None:
             from ..pipeline import switch_estimator
             from ..store import MapStore
 
             with MapStore.open(map) as store:
-                moved = switch_estimator(store, estimator, "vprdb utility --estimator")
+                moved = switch_estimator(store, estimator, "vprdb utility --estimator", samples)
             if moved["changed"]:
                 err.print(
                     f"{map}: utility moved {moved['from']} -> {moved['engine']} ({moved['places']} places)"
@@ -352,14 +358,14 @@ def utility_cmd(
         if drift is None:
             err.print(f"batch recompute vs stored incremental state: max relative difference {diff:.2e}")
         else:
+            err.print(f"sampled estimator replayed vs stored state: max relative difference {diff:.2e}")
             err.print(
-                f"sampled estimator: bookkeeping vs a recompute {diff:.2e}; stored estimates vs a fresh one: "
+                f"stored estimates (each made when its place came) vs estimating every place today: "
                 f"{drift['kept_identical']:.3f} of places keep the same ES+PS clusters, ES bins "
-                f"{'identical' if drift['es_bins_identical'] else 'DIFFERENT'}, "
-                f"max relative PS change {drift['max_relative_ps']:.2e}"
+                f"{'identical' if drift['es_bins_identical'] else 'different'}, max relative PS change "
+                f"{drift['max_relative_ps']:.2e} (`--estimator sampled` again re-estimates all)"
             )
-        drifted = drift is not None and (drift["kept_identical"] < 0.98 or not drift["es_bins_identical"])
-        if check and (diff > 1e-6 or drifted):
+        if check and diff > 1e-6:
             raise typer.Exit(1)
 
 

@@ -138,18 +138,24 @@ class SampledMapState:
             w.set_moments(self.engine.moments.to_array(), self.engine.moments.negative_pairs)
 
 
-def switch_estimator(store: MapStore, estimator: str, reason: str) -> dict:
+def switch_estimator(store: MapStore, estimator: str, reason: str, samples: int | None = None) -> dict:
     """Recompute the map's utility under `estimator` ("exact" or "sampled") and record the change.
 
+    Asked for the estimator it already follows, a sampled map re-estimates every place against the map
+    as it is now (what each place's estimate was made against drifts as the map grows).
     One transaction: every place keeps its rows; only the sums change. Reads every place's slices once
     (N x 14 kB); the exact engine's recompute is O(N^2 K D), the estimator's O(N (samples + near) K D).
     """
     s = store.settings
     if estimator not in ESTIMATORS:
         raise VprdbError(f"unknown utility estimator {estimator!r}; choose exact or sampled")
+    if samples is not None and estimator != "sampled":
+        raise VprdbError("a reservoir size (--samples) is a setting of the sampled estimator only")
     with store.writer() as w:
+        if samples is not None:
+            s = w.set_utility_samples(samples)
         current = w.utility_engine()
-        if current == estimator:
+        if current == estimator == "exact":  # a sampled map asked again re-estimates every place
             return {"changed": False, "engine": current, "places": store.place_count()}
         missing, digests = w.unranked_places()
         w.set_sample_ranks(missing, [content_rank(d, s.seed) for d in digests])
@@ -180,5 +186,8 @@ def switch_estimator(store: MapStore, estimator: str, reason: str) -> dict:
             None if moments is None else moments.to_array(),
             None if moments is None else moments.negative_pairs,
         )
-        w.set_utility_engine(estimator, {"places": n, "reason": reason, "from": current})
+        w.set_utility_engine(
+            estimator, {"places": n, "reason": reason, "from": current, "samples": s.utility_samples}
+        )
+    store.reload_settings()
     return {"changed": True, "engine": estimator, "from": current, "places": n}

@@ -131,6 +131,11 @@ class MapStore:
     def settings(self) -> MapSettings:
         return self._settings
 
+    def reload_settings(self) -> None:
+        """Read the settings again (after `MapWriter.set_utility_samples`)."""
+        with self._read() as conn:
+            self._settings = _checked_settings(self._name, conn)
+
     @property
     def target(self) -> str:
         return self._name

@@ -7,6 +7,7 @@ connection; other backends use a multi-row INSERT and stage deltas through a tem
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -105,6 +106,14 @@ class MapWriter:
             utility_moments=None if values is None else to_blob(np.asarray(values, np.float64), "f8"),
             negative_pairs=None if negative_pairs is None else int(negative_pairs),
         )
+
+    def set_utility_samples(self, samples: int) -> MapSettings:
+        """Change the estimator's reservoir size, the one setting a map may change after creation (its
+        meaning is only the sampled estimator's, and moving to it recomputes every sum)."""
+        text = self._conn.execute(sa.select(map_meta.c.settings)).scalar_one()
+        settings = dataclasses.replace(MapSettings.from_json(text), utility_samples=samples)
+        self._meta(settings=settings.to_json())
+        return settings
 
     def _meta(self, **values) -> None:
         self._conn.execute(sa.update(map_meta).where(map_meta.c.id == 1).values(**values))

@@ -302,3 +302,36 @@ class SampledUtility:
         mo.negative_pairs += 2 * m
         self.reservoir.offer(int(rank), pos, x)
         return ps, m
+
+
+def replay_sampled(
+    ranks: np.ndarray,
+    slices: np.ndarray,
+    presence: np.ndarray,
+    positions: np.ndarray,
+    radius: float,
+    size: int,
+    switched_at: int,
+) -> SampledState:
+    """What a map under the estimator must hold, rebuilt from its places in id (commit) order: the first
+    `switched_at` estimated together when the map moved to the estimator, each later one against the
+    places before it. A stored map that differs from this was not written by the estimator."""
+    slices = np.asarray(slices, np.float64)
+    positions = np.asarray(positions, np.float64)
+    n, k, d = slices.shape
+    head = min(int(switched_at), n)
+    first = batch_sampled(
+        np.arange(head), ranks[:head], slices[:head], presence[:head], positions[:head], radius, size
+    )
+    ps_mean = np.zeros((n, k))
+    neg_count = np.zeros(n, np.int64)
+    ps_mean[:head] = np.nan_to_num(first.state.ps_sum / np.maximum(first.state.neg_count, 1)[:, None])
+    neg_count[:head] = first.state.neg_count
+    moments = first.moments if head else Moments.empty(k, d)
+    res = reservoir_of(np.arange(head), ranks[:head], positions[:head], slices[:head], size)
+    engine = SampledUtility(k, radius, positions[:head], moments, res)
+    for i in range(head, n):
+        near = engine.near(positions[i])
+        ps, m = engine.add(int(ranks[i]), slices[i], presence[i], positions[i], slices[near])
+        ps_mean[i], neg_count[i] = np.nan_to_num(ps, nan=0.0), m
+    return SampledState(sampled_state(ps_mean, neg_count), engine.moments)

@@ -1,0 +1,173 @@
+"""The sampled utility estimator: exact where the reservoir holds the map, bounded error, reproducible,
+and a map that moves to it keeps every place and passes `vprdb utility --check`."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import pytest
+from conftest import run_cli
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_utility import random_map
+
+from vprdb.config import map_settings
+from vprdb.pipeline import Ingestor, load_state, switch_estimator
+from vprdb.sources import open_source
+from vprdb.store import MapStore
+from vprdb.utility import batch_utility, ps_values
+from vprdb.utility.estimator import batch_sampled, content_rank, replay_sampled
+
+
+def route_map(rng, n, k=6, d=8, radius=1.0):
+    """Places along a route whose slices drift smoothly (neighbours alike), official-style norms."""
+    walk = np.cumsum(rng.normal(size=(n, k, d)) * 0.3, 0) + rng.normal(size=(1, k, d))
+    noisy = walk + rng.normal(size=(n, k, d)) * 0.5
+    slices = noisy / np.linalg.norm(noisy, axis=-1, keepdims=True) / np.sqrt(k)
+    presence = rng.random((n, k)) > 0.1
+    slices = slices * presence[..., None]
+    positions = np.stack([np.arange(n) * radius * rng.uniform(0.5, 1.5), np.zeros(n)], 1)
+    return slices, presence, positions
+
+
+def ranks_of(n, seed=0):
+    return np.array([content_rank(hashlib.sha256(str(i).encode()).hexdigest(), seed) for i in range(n)])
+
+
+def test_a_map_the_reservoir_holds_gets_the_exact_ps_and_negative_counts():
+    rng = np.random.default_rng(0)
+    slices, presence, positions = random_map(rng, 3, 20, 4, 6, 1.0)
+    n = len(slices)
+    exact = batch_utility(slices, presence, positions, 1.0)
+    est = batch_sampled(np.arange(n), ranks_of(n), slices, presence, positions, 1.0, size=n)
+    np.testing.assert_array_equal(est.state.neg_count, exact.neg_count)
+    np.testing.assert_allclose(est.state.ps_sum, exact.ps_sum, rtol=1e-9, atol=1e-12)
+    assert est.moments.negative_pairs == exact.neg_count.sum()
+    replay = replay_sampled(ranks_of(n), slices, presence, positions, 1.0, n, switched_at=0)
+    # grown place by place, the last place was estimated against the whole map: exact too
+    np.testing.assert_allclose(replay.state.ps_sum[-1], exact.ps_sum[-1], rtol=1e-9, atol=1e-12)
+
+
+def test_the_estimate_does_not_depend_on_the_order_places_came_in():
+    rng = np.random.default_rng(1)
+    slices, presence, positions = route_map(rng, 300)
+    ranks = ranks_of(300)
+    est = batch_sampled(np.arange(300), ranks, slices, presence, positions, 1.0, size=40)
+    order = rng.permutation(300)
+    again = batch_sampled(order, ranks[order], slices[order], presence[order], positions[order], 1.0, size=40)
+    np.testing.assert_allclose(again.state.ps_sum, est.state.ps_sum[order], rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(again.state.neg_count, est.state.neg_count[order])
+
+
+@settings(max_examples=25, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(30, 160), size=st.integers(1, 40))
+def test_the_estimate_lies_within_its_bound_of_the_exact_ps(seed, n, size):
+    """PS = sqrt(u_bar) + mean over negatives of g(u), g(u) = -(sqrt(u) - sqrt(u_bar))^2 / (2 sqrt(u_bar));
+    the estimate takes the mean of g over a sample instead, so it errs by at most max |g| over the
+    negatives, whatever the sample."""
+    rng = np.random.default_rng(seed)
+    slices, presence, positions = route_map(rng, n, radius=float(rng.uniform(0.5, 3.0)))
+    radius = 1.0
+    est = ps_values(
+        batch_sampled(np.arange(n), ranks_of(n, seed), slices, presence, positions, radius, size).state
+    )
+    exact_state = batch_utility(slices, presence, positions, radius)
+    exact = ps_values(exact_state)
+    for a in range(n):
+        neg = np.linalg.norm(positions - positions[a], axis=1) > 2 * radius
+        if not neg.any():
+            continue
+        d = np.linalg.norm(slices[neg] - slices[a][None], axis=-1)  # (m, K)
+        root = np.sqrt((d**2).mean(0))  # sqrt(u_bar)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            bound = np.where(root > 0, ((d - root) ** 2).max(0) / (2 * root), 0.0)
+        present = presence[a]
+        assert np.all(np.abs(est[a] - exact[a])[present] <= bound[present] + 1e-9)
+        # and much tighter than the bound on average: the sample is the map's own negatives
+    rel = np.nanmean(np.abs(est - exact)[presence]) / np.nanmean(exact[presence])
+    assert rel < 0.05
+
+
+@pytest.fixture(scope="module")
+def switched_map(street, tmp_path_factory):
+    """The synthetic street ingested into an exact map that moves to the estimator at 10 places."""
+    path = tmp_path_factory.mktemp("estimator") / "street.vprdb"
+    settings = map_settings(
+        position_kind="frames",
+        max_keypoints=128,
+        width=320,
+        height=240,
+        utility_switch_at=10,
+        utility_samples=6,
+    )
+    events = []
+    with MapStore.create(path, settings) as store:
+        report = Ingestor(store, events=lambda kind, payload: events.append((kind, payload))).run(
+            open_source(str(street.reference)), "reference"
+        )
+    return path, report, events
+
+
+def test_a_map_that_moves_to_the_estimator_keeps_every_place_and_passes_the_check(switched_map, street):
+    path, report, events = switched_map
+    frames = len(list(open_source(str(street.reference))))
+    assert report.ingested == frames
+    assert [p["places"] for kind, p in events if kind == "estimator"] == [
+        16
+    ]  # after the batch that crossed 10
+    with MapStore.open(path, readonly=True) as store:
+        assert store.place_count() == frames
+        assert store.utility_engine() == "sampled"
+        history = store.utility_history()
+        assert [(h["engine"], h["places"]) for h in history] == [("exact", 0), ("sampled", 16)]
+        assert len(store.utility_view()) == frames
+    proc = run_cli("utility", str(path), "--check", "--json")
+    assert '"estimator": "sampled"' in proc.stdout
+    assert "replayed vs stored state" in proc.stderr
+
+
+def test_the_check_refuses_a_sampled_map_whose_sums_were_changed(switched_map, tmp_path):
+    import shutil
+
+    import duckdb
+
+    path = tmp_path / "edited.vprdb"
+    shutil.copy(switched_map[0], path)
+    con = duckdb.connect(str(path))
+    con.execute(
+        "UPDATE place_clusters SET ps_sum = ps_sum * 1.01 WHERE place_id = (SELECT max(id) FROM places)"
+    )
+    con.close()
+    proc = run_cli("utility", str(path), "--check", check=False)
+    assert proc.returncode == 1
+
+
+def test_moving_back_to_exact_gives_the_batch_recompute_and_an_ingest_follows_the_engine(
+    switched_map, tmp_path
+):
+    import shutil
+
+    path = tmp_path / "back.vprdb"
+    shutil.copy(switched_map[0], path)
+    with MapStore.open(path) as store:
+        moved = switch_estimator(store, "exact", "test")
+        assert moved == {"changed": True, "engine": "exact", "from": "sampled", "places": store.place_count()}
+        assert type(load_state(store)).__name__ == "MapUtilityState"
+        assert store.moments() == (None, 0)
+    run_cli("utility", str(path), "--check")
+    proc = run_cli("utility", str(path), "--estimator", "sampled")
+    assert "moved exact -> sampled" in proc.stderr
+    run_cli("utility", str(path), "--check")
+
+
+def test_init_explains_and_stores_the_estimator(tmp_path):
+    assert "sampled" in run_cli("init", "--help").stdout
+    path = tmp_path / "big.vprdb"
+    run_cli("init", str(path), "--utility-estimator", "sampled", "--utility-samples", "256")
+    with MapStore.open(path, readonly=True) as store:
+        assert store.settings.utility_estimator == "sampled"
+        assert store.settings.utility_samples == 256
+        assert store.utility_engine() == "sampled"
+    proc = run_cli("init", str(tmp_path / "bad.vprdb"), "--utility-estimator", "guess", check=False)
+    assert proc.returncode == 1 and "utility_estimator must be one of exact, sampled" in proc.stderr
