@@ -34,10 +34,9 @@ class SampledMapState:
     def __init__(self, store: MapStore) -> None:
         self.settings = s = store.settings
         index = store.place_index()
-        rows = store.reservoir_rows(s.utility_samples)
-        ranks = index.ranks[np.searchsorted(index.place_ids, rows.place_ids)]
-        slices = utility.distance_slices(rows.vlad, rows.residuals, s.utility_distance)
-        reservoir = reservoir_of(rows.place_ids, ranks, rows.positions, slices, s.utility_samples)
+        ids, slices = store.reservoir(s.utility_samples)
+        where = np.searchsorted(index.place_ids, ids)
+        reservoir = reservoir_of(ids, index.ranks[where], index.positions[where], slices, s.utility_samples)
         self._ids = np.zeros(max(16, 2 * len(index.place_ids)), np.int64)
         self._ids[: len(index.place_ids)] = index.place_ids
         self.engine = SampledUtility(
@@ -74,9 +73,8 @@ class SampledMapState:
         ]
         slices = {}
         if admitted:
-            rows = w.rows_of(admitted)
-            cut = utility.distance_slices(rows.vlad, rows.residuals, self.settings.utility_distance)
-            slices = dict(zip(rows.place_ids.tolist(), cut, strict=True))
+            got, cut = w.slices_of(admitted, self.settings.utility_distance)
+            slices = dict(zip(got.tolist(), cut, strict=True))
         for pid, pos, rank in zip(foreign.place_ids, foreign.positions, foreign.ranks, strict=True):
             self.engine.append_foreign(pos)
             if int(pid) in slices:
@@ -89,9 +87,8 @@ class SampledMapState:
         """Slices of the places at `rows` of the engine: from the map, or this batch's own."""
         old = rows[rows < stored]
         out = []
-        if old.size:
-            got = w.rows_of(self._ids[old])
-            out.append(utility.distance_slices(got.vlad, got.residuals, self.settings.utility_distance))
+        if old.size:  # ascending rows hold ascending ids: the read's id order is theirs
+            out.append(w.slices_of(self._ids[old], self.settings.utility_distance)[1])
         out += [batch[r - stored][None] for r in rows[rows >= stored]]
         k = self.settings.num_clusters
         return np.concatenate(out) if out else np.zeros((0, k, 0))

@@ -29,7 +29,7 @@ from .blobs import from_blob, stack_blobs, to_blob
 from .compressed_index import CompressedIndex
 from .compressed_index import default_conf as compressed_default_conf
 from .index import GlobalIndex
-from .reads import columns, keypoints_of, place_index, utility_rows
+from .reads import columns, keypoints_of, place_index, slices_of, utility_rows
 from .records import PlaceIndex, PlaceInfo, TraverseInfo, UtilityRows
 from .schema import (
     MAP_TABLES,
@@ -244,13 +244,13 @@ class MapStore:
             return place_index(conn)
 
     @_reads_stored_arrays
-    def reservoir_rows(self, size: int) -> UtilityRows:
-        """The utility rows, slices included, of the `size` places first in reservoir order."""
+    def reservoir(self, size: int) -> tuple[np.ndarray, np.ndarray]:
+        """(ids, (n, K, D) distance slices) of the `size` places first in reservoir order."""
         stmt = sa.select(place_ranks.c.place_id).order_by(place_ranks.c.rank, place_ranks.c.place_id)
         stmt = stmt.limit(int(size))
         with self._read() as conn:
             ids = [int(i) for i in conn.execute(stmt).scalars()]
-            return utility_rows(conn, self._settings.num_clusters, ids=ids)
+            return slices_of(conn, self._settings.num_clusters, ids, self._settings.utility_distance)
 
     def traverses(self) -> list[TraverseInfo]:
         counts = (

@@ -45,6 +45,25 @@ def place_index(conn: Connection, after_id: int = 0) -> PlaceIndex:
     )
 
 
+def slices_of(
+    conn: Connection, num_clusters: int, place_ids: Sequence[int], kind: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """(ids in id order, (n, K, D) float64 distance slices) of the named places.
+
+    "official" slices are the stored VLAD vectors, read by the places' key; "raw" ones are the
+    residuals, whose cluster rows (a composite key) DuckDB finds only by scanning.
+    """
+    chosen = sorted({int(i) for i in place_ids})
+    if kind == "official":
+        stmt = sa.select(places.c.id, places.c.vlad).where(places.c.id.in_(chosen)).order_by(places.c.id)
+        ids, vlads = columns(conn, stmt) if chosen else ([], [])
+        n = len(ids)
+        dim = len(vlads[0]) // 4 // num_clusters if n else 0
+        return np.asarray(ids, np.int64), stack_blobs(vlads, "f4", (n, num_clusters, dim)).astype(np.float64)
+    rows = utility_rows(conn, num_clusters, ids=chosen)
+    return rows.place_ids, rows.residuals.astype(np.float64)
+
+
 def unranked_places(conn: Connection) -> tuple[np.ndarray, list[str]]:
     """(ids, sha256) of the places without a reservoir rank."""
     stmt = (

@@ -23,7 +23,7 @@ from ..errors import VprdbError
 from ..types import LocalFeatures
 from .blobs import from_blob, to_blob
 from .engine import utf8
-from .reads import place_index, unranked_places, utility_rows
+from .reads import place_index, slices_of, unranked_places, utility_rows
 from .records import PlaceIndex, PlaceRecord, UtilityRows
 from .schema import (
     KEY_STRIDE,
@@ -139,9 +139,9 @@ class MapWriter:
     def place_index(self, after_id: int = 0) -> PlaceIndex:
         return place_index(self._conn, after_id)
 
-    def rows_of(self, place_ids: Sequence[int]) -> UtilityRows:
-        """The utility rows (slices included) of the named places, in id order."""
-        return utility_rows(self._conn, self._k, ids=place_ids)
+    def slices_of(self, place_ids: Sequence[int], kind: str) -> tuple[np.ndarray, np.ndarray]:
+        """(ids in id order, (n, K, D) distance slices of `kind`) of the named places."""
+        return slices_of(self._conn, self._k, place_ids, kind)
 
     def unranked_places(self) -> tuple[np.ndarray, list[str]]:
         return unranked_places(self._conn)

@@ -136,7 +136,7 @@ class Reservoir:
         if not self.admits(rank):
             return
         slices = np.asarray(slices, np.float64)[None]
-        if self.slices is None:
+        if self.slices is None or not len(self.slices):  # the first: gives the shape (K, D)
             self.slices = np.zeros((0, *slices.shape[1:]))
         self.ranks = np.append(self.ranks, rank)
         self.positions = np.vstack([self.positions, np.asarray(position, np.float64).reshape(1, 2)])

@@ -1,0 +1,302 @@
+"""How big a map can get: the exact utility engine against the sampled estimator.
+
+    python -m benchmarks.bench_scale [--out FILE.json] [--sizes 10000,100000] [--sampled-sizes 1000000]
+                                     [--agreement 10000] [--store 10000] [--quick]
+
+(a) insert: the utility work of one new place into a map already holding N places (synthetic places
+    with real shapes, benchmarks/synthetic_vlad.py: K=16, D=112, one place a frame, P=2): median wall
+    and CPU ms, and the peak RSS of a process that holds that state (each (engine, N) in its own
+    process). The exact engine is given the persisted sums (no O(N^2) recompute); the estimator its
+    positions, running sums and reservoir (M=1024), pre-filled in bulk.
+(b) agreement at N synthetic places against the exact batch recompute: the fraction of places whose
+    ES+PS kept cluster set is identical, whether the ES bins are, and the PS error; for the estimator
+    run over the whole map at once (what `vprdb utility --estimator sampled` stores) and grown as an
+    ingest grows it (exact up to N/5 places, then each place estimated when it comes).
+(c) store: a DuckDB map of N filler places (bench_pipeline's real shapes, 128 keypoints a place) under
+    each engine: the start-up of an ingest (its utility state), of a query (utility view, global
+    index), one 8-place batch's utility transaction, and the map file size per place.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vprdb.utility import IncrementalUtility, batch_utility, es_bins, es_values, ps_ranking, ps_values
+from vprdb.utility.estimator import Moments, SampledUtility, batch_sampled, replay_sampled, reservoir_of
+from vprdb.utility.selection import select_clusters_rows
+
+from .common import CACHE, REPO, machine, parser, write_json
+from .synthetic_vlad import SyntheticVlad
+
+K, D, RADIUS, SAMPLES = 16, 112, 2.0, 1024
+CHUNK = 50_000
+
+
+def slices_of(gen: SyntheticVlad, start: int, stop: int) -> np.ndarray:
+    return gen.places(start, stop).reshape(stop - start, K, D)
+
+
+def ranks_of(start: int, stop: int) -> np.ndarray:
+    return np.random.default_rng((7, start, stop)).integers(-(2**63), 2**63 - 1, stop - start)
+
+
+def positions_of(start: int, stop: int) -> np.ndarray:
+    return np.stack([np.arange(start, stop, dtype=np.float64), np.zeros(stop - start)], 1)
+
+
+# ----------------------------------------------------------------------------------------- (a) insert
+
+
+def one_insert_run(engine: str, n: int, repeats: int) -> dict:
+    """In this process: pre-fill the state of an n-place map, time `repeats` inserts, report RSS."""
+    gen = SyntheticVlad()
+    probe = slices_of(gen, n, n + repeats)
+    t0 = time.perf_counter()
+    if engine == "exact":
+        slices = np.concatenate([slices_of(gen, s, min(n, s + CHUNK)) for s in range(0, n, CHUNK)])
+        state = IncrementalUtility(
+            K, RADIUS, slices, np.ones((n, K), bool), positions_of(0, n),
+            np.zeros((n, K)), np.zeros(n, np.int64), np.zeros(K),
+        )  # fmt: skip
+        del slices
+
+        def insert(i: int) -> None:
+            state.add(probe[i], np.ones(K, bool), positions_of(n + i, n + i + 1)[0])
+    else:
+        moments = Moments.empty(K, D)
+        best = (np.zeros(0, np.int64), np.zeros((0, K, D)))
+        for s in range(0, n, CHUNK):
+            part = slices_of(gen, s, min(n, s + CHUNK))
+            moments.s1 += part.sum(0)
+            moments.r1 += (part.astype(np.float64) ** 2).sum((0, 2))
+            ranks = np.concatenate([best[0], ranks_of(s, s + len(part))])
+            keep = np.argsort(ranks)[:SAMPLES]
+            best = (ranks[keep], np.concatenate([best[1], part])[keep])
+        moments.n = n
+        reservoir = reservoir_of(best[0], best[0], positions_of(0, len(best[0])) + 1e9, best[1], SAMPLES)
+        state = SampledUtility(K, RADIUS, positions_of(0, n), moments, reservoir)
+        tail = {i: s for i, s in zip(range(n - 8, n), slices_of(gen, n - 8, n), strict=True)}
+
+        def insert(i: int) -> None:
+            pos = positions_of(n + i, n + i + 1)[0]
+            near = state.near(pos)  # what the ingest reads from the map: the few places within 2P
+            near_slices = np.stack([tail[j] if j in tail else probe[j - n] for j in near])
+            state.add(int(ranks_of(n + i, n + i + 1)[0]), probe[i], np.ones(K, bool), pos, near_slices)
+            tail[n + i] = probe[i]
+
+    fill_s = time.perf_counter() - t0
+    wall, cpu = [], []
+    for i in range(repeats):
+        a, b = time.perf_counter(), time.process_time()
+        insert(i)
+        wall.append(time.perf_counter() - a)
+        cpu.append(time.process_time() - b)
+    return {
+        "engine": engine,
+        "n": n,
+        "median_ms": 1e3 * float(np.median(wall)),
+        "median_cpu_ms": 1e3 * float(np.median(cpu)),
+        "repeats": repeats,
+        "fill_s": fill_s,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def inserts(sizes: list[int], sampled_sizes: list[int]) -> list[dict]:
+    runs = [(e, n) for n in sizes for e in ("exact", "sampled")] + [("sampled", n) for n in sampled_sizes]
+    out = []
+    for engine, n in runs:
+        code = (
+            "import json, sys; from benchmarks.bench_scale import one_insert_run; "
+            f"print(json.dumps(one_insert_run({engine!r}, {n}, {max(10, min(50, 500_000 // n))})))"
+        )
+        proc = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True
+        )
+        out.append(json.loads(proc.stdout.splitlines()[-1]))
+        print(
+            f"  insert {engine} N={n}: {out[-1]['median_ms']:.2f} ms, {out[-1]['peak_rss_mb']:.0f} MB",
+            flush=True,
+        )
+    return out
+
+
+# -------------------------------------------------------------------------------------- (b) agreement
+
+
+def kept(ps: np.ndarray, presence: np.ndarray, high: np.ndarray) -> np.ndarray:
+    return select_clusters_rows("es+ps", ps_ranking(ps, presence), presence, high)
+
+
+def agreement(n: int) -> dict:
+    slices = slices_of(SyntheticVlad(), 0, n).astype(np.float64)
+    presence = np.ones((n, K), bool)
+    positions, ranks = positions_of(0, n), ranks_of(0, n)
+    t0 = time.perf_counter()
+    exact = batch_utility(slices, presence, positions, RADIUS)
+    exact_s = time.perf_counter() - t0
+    ps_exact = ps_values(exact)
+    high = es_bins(es_values(exact))
+    kept_exact = kept(ps_exact, presence, high)
+    rows = {}
+    for name, run in (
+        (
+            "whole map at once",
+            lambda: batch_sampled(np.arange(n), ranks, slices, presence, positions, RADIUS, SAMPLES),
+        ),
+        (
+            "grown (exact to N/5)",
+            lambda: replay_sampled(ranks, slices, presence, positions, RADIUS, SAMPLES, n // 5),
+        ),
+    ):
+        t0 = time.perf_counter()
+        est = run()
+        seconds = time.perf_counter() - t0
+        ps = ps_values(est.state)
+        es_est = est.state.es_sum * est.moments.negative_pairs / n / (n * (n - 1.0))
+        high_est = es_bins(es_est)
+        rows[name] = {
+            "seconds": seconds,
+            "kept_identical": float((kept(ps, presence, high_est) == kept_exact).all(1).mean()),
+            "es_bins_identical": bool((high_est == high).all()),
+            "mean_relative_ps_error": float(np.mean(np.abs(ps - ps_exact)) / np.mean(ps_exact)),
+            "max_relative_ps_error": float(np.max(np.abs(ps - ps_exact) / ps_exact)),
+            "max_relative_es_error": float(np.max(np.abs(es_est - es_values(exact)) / es_values(exact))),
+        }
+        print(f"  agreement {name}: {rows[name]}", flush=True)
+    return {"n": n, "samples": SAMPLES, "exact_batch_s": exact_s, "estimator": rows}
+
+
+# ------------------------------------------------------------------------------------------ (c) store
+
+
+def store_run(n: int, folder: Path) -> dict:
+    from vprdb.config import MapSettings
+    from vprdb.images import encode_jpeg
+    from vprdb.pipeline import MapUtilityState, SampledMapState, switch_estimator
+    from vprdb.store import MapStore
+
+    from .bench_pipeline import filler_records
+
+    rng = np.random.default_rng(0)
+    jpeg = encode_jpeg((rng.random((60, 80, 3)) * 255).astype(np.uint8), 90)
+    path = folder / "scale.vprdb"
+    out = {"n": n}
+    with MapStore.create(path, MapSettings(utility_estimator="sampled", utility_switch_at=None)) as store:
+        with store.writer() as w:
+            filler = w.ensure_traverse("filler")
+        t0 = time.perf_counter()
+        state = SampledMapState.load(store)
+        while state.n < n:
+            state.commit(
+                store, filler_records(filler, state.n, min(500, n - state.n), store.settings, jpeg, rng)
+            )
+        out["fill_s"] = time.perf_counter() - t0
+        out["file_bytes_per_place"] = store.file_bytes() / n
+        for engine, cls in (("sampled", SampledMapState), ("exact", MapUtilityState)):
+            if engine == "exact":
+                t0 = time.perf_counter()
+                switch_estimator(store, "exact", "benchmark")
+                out["switch_to_exact_s"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            state = cls.load(store)
+            load_s = time.perf_counter() - t0
+            commits = []
+            for b in range(3):
+                records = filler_records(
+                    filler,
+                    (2 if engine == "exact" else 1) * 10_000_000 + 100 * b,
+                    8,
+                    store.settings,
+                    jpeg,
+                    rng,
+                )
+                t0 = time.perf_counter()
+                state.commit(store, records)
+                commits.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            view = store.utility_view()
+            view_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            store.global_index()
+            index_s = time.perf_counter() - t0
+            out[engine] = {
+                "ingest_state_load_s": load_s,
+                "batch_commit_ms_median": 1e3 * float(np.median(commits)),
+                "query_utility_view_s": view_s,
+                "query_global_index_s": index_s,
+                "view_ps_bytes": int(view.ps.nbytes),
+            }
+            print(f"  store {engine} N={n}: {out[engine]}", flush=True)
+    return out
+
+
+def main(sizes, sampled_sizes, agreement_n, store_n) -> dict:
+    result = {"benchmark": "scale", "machine": machine()}
+    result["insert"] = inserts(sizes, sampled_sizes)
+    if agreement_n:
+        result["agreement"] = agreement(agreement_n)
+    if store_n:
+        CACHE.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=CACHE) as tmp:
+            result["store"] = store_run(store_n, Path(tmp))
+    result["machine_after"] = machine()
+    return result
+
+
+def print_table(result: dict) -> None:
+    m = result["machine"]
+    print(
+        f"utility at scale; {m['cpu']}, {m['cores']} cores, "
+        f"load {m['load_avg']} -> {result['machine_after']['load_avg']}"
+    )
+    print(f"{'engine':>8} {'N':>9} {'insert ms':>10} {'(cpu ms)':>9} {'peak RSS MB':>12}")
+    for r in result["insert"]:
+        print(
+            f"{r['engine']:>8} {r['n']:>9} {r['median_ms']:10.2f} {r['median_cpu_ms']:9.2f} "
+            f"{r['peak_rss_mb']:12.0f}"
+        )
+    if "agreement" in result:
+        a = result["agreement"]
+        print(f"agreement with the exact engine at {a['n']} places (M={a['samples']}):")
+        for name, r in a["estimator"].items():
+            print(
+                f"  {name:22s} kept ES+PS sets identical {r['kept_identical']:.4f}, ES bins "
+                f"{'identical' if r['es_bins_identical'] else 'DIFFERENT'}, PS error mean "
+                f"{r['mean_relative_ps_error']:.2e} max {r['max_relative_ps_error']:.2e}"
+            )
+    if "store" in result:
+        s = result["store"]
+        print(f"DuckDB map of {s['n']} filler places ({s['file_bytes_per_place'] / 1e3:.1f} kB a place):")
+        for engine in ("exact", "sampled"):
+            r = s[engine]
+            print(
+                f"  {engine:8s} ingest start {r['ingest_state_load_s']:.2f} s, 8-place batch "
+                f"{r['batch_commit_ms_median']:.0f} ms; query utility view "
+                f"{r['query_utility_view_s']:.2f} s, "
+                f"global index {r['query_global_index_s']:.2f} s"
+            )
+
+
+if __name__ == "__main__":
+    p = parser(__doc__)
+    p.add_argument("--sizes", default="10000,100000", help="N for both engines in (a)")
+    p.add_argument("--sampled-sizes", default="1000000", help="N for the estimator only in (a)")
+    p.add_argument("--agreement", type=int, default=10_000, help="N of (b); 0 leaves it out")
+    p.add_argument("--store", type=int, default=10_000, help="N of (c); 0 leaves it out")
+    args = p.parse_args()
+    ints = lambda text: [int(v) for v in text.split(",") if v]  # noqa: E731
+    if args.quick:
+        res = main([2000], [], 1000, 600)
+    else:
+        res = main(ints(args.sizes), ints(args.sampled_sizes), args.agreement, args.store)
+    print_table(res)
+    write_json(res, args.out)
