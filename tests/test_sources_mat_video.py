@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
@@ -140,6 +141,16 @@ def test_a_video_truncated_halfway_ends_with_the_frames_it_decoded(tmp_path):
     frames = list(open_source(tmp_path / "cut.avi"))
     assert 10 <= len(frames) < 40
     assert [f.index for f in frames] == list(range(len(frames)))
+
+
+def test_a_video_whose_name_is_not_utf8_is_one_line_not_a_crash(tmp_path):
+    write_video(tmp_path / "clip.avi", "MJPG", count=3)
+    odd = os.fsdecode(os.path.join(os.fsencode(tmp_path), b"caf\xe9.avi"))  # a Latin-1 file name
+    os.rename(tmp_path / "clip.avi", odd)
+    with pytest.raises(VprdbError) as err:  # OpenCV given this name crashed the process
+        open_source(odd)
+    reason = "the name is not UTF-8, which OpenCV cannot open (rename it)"
+    assert str(err.value) == f"{tmp_path}/caf\\xe9.avi: {reason}"
 
 
 def test_a_video_that_cannot_be_opened_is_one_line_naming_it(tmp_path):
