@@ -3,11 +3,13 @@
 `open_source(spec)` tells the kind from the spec: `-` (image paths on stdin), a folder (natural order,
 optionally watched with `follow=True`), a glob pattern, a video file, a CSV manifest, a HEAPUtil /
 pytorch-NetVlad `.mat` dbStruct, or a single image; `layout="vpr-methods"` takes each frame's position
-from its file name (`datasets.py`: the standard dataset layouts and their detection). Problems with the
+from its file name (`datasets.py`: the standard dataset layouts and their detection). With `live=True`
+it reads a camera, a stream URL or a video file live (`live.py`: the newest frame, `dropped` counted);
+a live spec without it is refused. Problems with the
 source as a whole raise a one-line `VprdbError` at once; a frame that cannot be read (missing file,
 position missing or NaN, path outside the manifest folder) is yielded with `error` set, so that the
 pipeline can report it, count it and go on.
-Decoding is not done here (see `images.decode_image`), except for video frames.
+Decoding is not done here (see `images.decode_image`), except for video and live frames.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TextIO
 
@@ -30,6 +32,7 @@ from .datasets import (
 )
 from .files import folder_frames, glob_frames, list_images, path_frames, stdin_paths
 from .frame import IMAGE_EXTENSIONS, OUTSIDE, Frame, display_name, is_image_name, natural_key, read_file
+from .live import Backoff, LiveFrames, is_live, live_frames, live_name
 from .manifest import PositionTable, manifest_frames
 from .mat import MatStruct, mat_frames, read_mat_struct
 from .video import VIDEO_EXTENSIONS, video_frames
@@ -43,12 +46,16 @@ __all__ = [
     "OUTSIDE",
     "VIDEO_EXTENSIONS",
     "VPR_METHODS_TOLERANCE",
+    "Backoff",
     "Frame",
+    "LiveFrames",
     "MatStruct",
     "PositionTable",
     "detect_format",
     "display_name",
     "is_image_name",
+    "is_live",
+    "live_name",
     "list_images",
     "natural_key",
     "open_source",
@@ -78,6 +85,9 @@ def open_source(
     poll_s: float = 0.5,
     stop: threading.Event | None = None,
     layout: str = "plain",
+    live: bool = False,
+    live_fps: float | None = None,
+    notify: Callable[[str], None] | None = None,
 ) -> Iterator[Frame]:
     """Frames of SOURCE in order; source-level problems raise VprdbError here, before any frame.
 
@@ -86,10 +96,14 @@ def open_source(
     Ctrl-C; `mat_part` picks the reference ("db") or query list of a .mat file, whose image paths are
     relative to `images_root` (default: the .mat file's folder); `layout` (one of FORMATS, 'auto'
     detects it) 'vpr-methods' reads positions from the file names (folder, glob, stdin, image).
+    `live` reads a camera, a stream URL or a video file (paced at `live_fps` frames/s) as `LiveFrames`,
+    until `stop` is set; `notify` gets its one-line notes (a lost stream being reopened).
     """
     if every < 1:
         raise VprdbError(f"every must be >= 1 (got {every})")
     spec = os.fspath(spec)
+    if live or is_live(spec):
+        return _live(spec, live, every, positions, follow, layout, live_fps, stop, notify)
     suffix = os.path.splitext(spec)[1].lower()
     if positions is not None and suffix in (".csv", ".mat"):
         raise VprdbError(f"{display_name(spec)}: carries its own positions; drop --positions")
@@ -123,3 +137,19 @@ def open_source(
     if GLOB_CHARS & set(spec):
         return _joined(glob_frames(spec, every), table, named)
     raise VprdbError(f"{display_name(spec)}: no such file or folder")
+
+
+def _live(spec, live, every, positions, follow, layout, fps, stop, notify) -> LiveFrames:
+    name = live_name(spec)
+    if not live:
+        raise VprdbError(f"{name}: a camera or stream is a live source; `vprdb query` reads it")
+    refused = {
+        "--every": every != 1,
+        "--positions": positions is not None,
+        "--follow": follow,
+        "--format": layout not in ("plain", "auto"),
+    }
+    for option, given in refused.items():
+        if given:
+            raise VprdbError(f"{name}: {option} does not apply to a live source (it takes the newest frame)")
+    return live_frames(spec, fps=fps, stop=stop, notify=notify)

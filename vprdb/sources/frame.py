@@ -33,6 +33,7 @@ class Frame:
     lon: float | None = None
     timestamp: float | None = None  # seconds (Unix time, or offset into a video)
     error: str | None = None  # the reason this frame cannot be used; report as f"{name}: {error}"
+    dropped: int | None = None  # live sources only: frames skipped unseen since the one taken before
 
 
 def display_name(name: str) -> str:
