@@ -36,10 +36,20 @@ from .app import (
 # ----------------------------------------------------------------------------------------------- query
 
 
+QuerySourceArg = Annotated[
+    str,
+    typer.Argument(
+        help="Frames: a folder, a glob ('imgs/*.jpg'), a video, a CSV manifest, a HEAPUtil .mat, '-' for "
+        "image paths on stdin, or live: a camera (camera:N for OpenCV's device N, or /dev/videoN) or a "
+        "stream URL (rtsp://, rtsps://, http://, https://)."
+    ),
+]
+
+
 @app.command()
 def query(
     map: MapArg,
-    source: SourceArg,
+    source: QuerySourceArg,
     mode: Annotated[
         str, typer.Option(help=f"Keypoint selection: {', '.join(SELECTION_MODES)}.")
     ] = QUERY_DEFAULTS.mode,
@@ -56,6 +66,21 @@ def query(
     follow: Annotated[
         bool, typer.Option(help="Watch the folder and localize new files until Ctrl-C.")
     ] = False,
+    live: Annotated[
+        bool,
+        typer.Option(
+            "--live",
+            help="Play a video file as a live source, as if a camera sent it (a camera or a stream URL "
+            "is always live).",
+        ),
+    ] = False,
+    live_fps: Annotated[
+        float | None,
+        typer.Option(
+            help="Pace a video file played live at N frames/s, as a camera would (implies --live; "
+            "without it the file is read as fast as it decodes).",
+        ),
+    ] = None,
     top: Annotated[bool, typer.Option("--top", help="Include the top-C list with scores.")] = False,
     every: Annotated[int, typer.Option(help="Keep every N-th frame.")] = 1,
     threads: Annotated[int, typer.Option(help="Candidates verified in parallel.")] = QUERY_DEFAULTS.threads,
@@ -75,10 +100,17 @@ def query(
 
     With --sequence each line gains "sequence": the filtered place, its belief mass, and whether the
     filter trusts the sequence or the single-frame answer ("answer" is the one to use).
+
+    A live source (`camera:0`, `/dev/video0`, `rtsp://host/stream`, `http://host/video.mjpg`, or a video
+    file with --live) is read as fast as it delivers; each frame localized is the newest one, and its line
+    gains "dropped": the frames that arrived meanwhile and were skipped (other sources' lines have no
+    "dropped"). The totals (read, answered, dropped) come on stderr at the end. A camera or stream that
+    stops is reopened after 0.5 s, doubling to 8 s, 6 attempts, a note on stderr for each; a URL's user
+    and password are shown as ***. Ctrl-C ends a live or --follow query cleanly.
     """
     from ..pipeline import Localizer, TrajectoryTracker, answer_stream
     from ..sequence import check_settings
-    from ..sources import open_source
+    from ..sources import LiveFrames, is_live, open_source
     from ..store import MapStore
 
     stop = threading.Event()
@@ -101,34 +133,67 @@ def query(
             scoring=scoring,
         )
         store = MapStore.open(map, readonly=True)
-        localizer = Localizer(store, settings)
-        live = _live_view(store, view_port) if view else None
-        if live is not None:
-            err.print(f"live view: {live.url}")
-        tracker = TrajectoryTracker(localizer, seq, reset_every=reset_every) if sequence else None
-        frames = open_source(source, every=every, follow=follow, stop=stop)
-        previous = signal.getsignal(signal.SIGINT)
-        if follow:
-            signal.signal(signal.SIGINT, lambda *_: stop.set())
         done = skipped = 0
+        progress_shown = threading.Event()  # a progress line is open on stderr (no newline yet)
+
+        def end_progress_line() -> None:
+            if progress_shown.is_set():
+                progress_shown.clear()
+                err.print()
+
+        def note(line: str) -> None:  # from the live reader's thread
+            end_progress_line()
+            err.print(line, highlight=False, soft_wrap=True)
+
+        frames = open_source(  # before the models load: a source that cannot open fails at once
+            source,
+            every=every,
+            follow=follow,
+            stop=stop,
+            live=live or live_fps is not None or is_live(source),
+            live_fps=live_fps,
+            notify=note,
+        )
+        localizer = Localizer(store, settings)
+        viewer = _live_view(store, view_port) if view else None
+        if viewer is not None:
+            err.print(f"live view: {viewer.url}")
+        tracker = TrajectoryTracker(localizer, seq, reset_every=reset_every) if sequence else None
+        streaming = isinstance(frames, LiveFrames)
+        previous = signal.getsignal(signal.SIGINT)
+        if follow or streaming:
+            signal.signal(signal.SIGINT, lambda *_: stop.set())
         try:
             for answer in answer_stream(localizer, frames, tracker=tracker, with_top=top, keep_matches=view):
                 emit(answer.line)
                 if answer.result is None:
                     skipped += 1
                     continue
-                if live is not None:
-                    live.show_query(answer.frame, answer.result, localizer)
+                if viewer is not None:
+                    viewer.show_query(answer.frame, answer.result, localizer)
                 done += 1
                 total = answer.result.timings_ms["total"]
-                err.print(f"\r{done} frames, last {total:.0f} ms ({1e3 / max(total, 1e-9):.1f} fps)", end="")
+                dropped = f", {frames.dropped} dropped" if streaming else ""
+                err.print(
+                    f"\r{done} frames, last {total:.0f} ms ({1e3 / max(total, 1e-9):.1f} fps){dropped}",
+                    end="",
+                )
+                progress_shown.set()
         finally:
             signal.signal(signal.SIGINT, previous)
-            if live is not None:
-                live.close()
+            end_progress_line()
+            if streaming:
+                frames.close()
+                err.print(
+                    f"{frames.name}: {frames.read} frames read, {frames.taken} answered, "
+                    f"{frames.dropped} dropped",
+                    highlight=False,
+                    soft_wrap=True,
+                )
+            if viewer is not None:
+                viewer.close()
             localizer.close()
             store.close()
-        err.print()
         if skipped and not done:
             raise VprdbError(
                 f"{source}: no frame could be localized ({skipped} skipped; see the error lines on stdout)"

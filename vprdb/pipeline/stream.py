@@ -23,12 +23,13 @@ def result_json(localizer: Localizer, frame: Frame, result: QueryResult, with_to
     """One query's JSON line: the frame, the best place, its scores, and per-stage timings.
 
     "score" is what the ranking sorted by (fused: robust z units, higher is better; paper: equal to
-    "paper_score", inliers / (query + candidate keypoints), in [0, 1]).
+    "paper_score", inliers / (query + candidate keypoints), in [0, 1]). A live source's frame also says
+    "dropped": the frames it skipped since the one answered before.
     """
     meta = localizer.place_meta
     best = result.best
     out = {
-        "frame": frame.name,
+        **_frame_head(frame),
         "place": meta(best.place_id),
         "score": round(best.score, 5),
         "paper_score": round(best.paper_score, 5),
@@ -51,6 +52,11 @@ def result_json(localizer: Localizer, frame: Frame, result: QueryResult, with_to
     return out
 
 
+def _frame_head(frame: Frame) -> dict:
+    """What names the frame in its line; "dropped" only for a live source's frames."""
+    return {"frame": frame.name} if frame.dropped is None else {"frame": frame.name, "dropped": frame.dropped}
+
+
 def answer_stream(
     localizer: Localizer,
     frames: Iterable[Frame],
@@ -62,7 +68,7 @@ def answer_stream(
     """Localize each frame; with a tracker each line gains "sequence" (the filtered trajectory's answer)."""
     for frame, result, error in localize_frames(localizer, frames, keep_matches=keep_matches):
         if error:
-            yield StreamAnswer(frame, {"frame": frame.name, "error": error}, None)
+            yield StreamAnswer(frame, {**_frame_head(frame), "error": error}, None)
             continue
         line = result_json(localizer, frame, result, with_top)
         if tracker is not None:
