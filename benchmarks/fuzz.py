@@ -1,15 +1,16 @@
 """The fuzzing harness on a long budget (`make fuzz`): hostile input against `vprdb`, each run a process.
 
-    python -m benchmarks.fuzz [--minutes 10] [--seed 0] [--kind all|numbers|damaged|sources|gt|interrupt|
-                               pipe|images|csv] [--cases N] [--out FILE.json]
+    python -m benchmarks.fuzz [--minutes 10] [--seed 0] [--kind all|numbers|damaged|sources|gt|live|
+                               interrupt|pipe|images|csv] [--cases N] [--out FILE.json]
 
 Round after round, one case of each kind: hostile option values, damaged map files read by every command
 that reads maps, hostile file names, image bytes, manifests, stdin lines and symlinks ingested and
-queried, hostile ground truths, a Ctrl-C at a random moment of an ingest, a reader of stdout that goes
-away. Every run is held to the rules of tests/fuzzing.py (exit code 0/1/2/130, one closing error line,
-no traceback, no other library's log lines, no run past its bound, committed places intact and the
-utility equal to a batch recompute after every write). Prints each finding with the seed that replays
-it, then how many runs of each kind were made; exits 1 when there is a finding.
+queried, hostile ground truths, cameras and stream URLs that are not there, a Ctrl-C at a random moment
+of an ingest, a reader of stdout that goes away. Every run is held to the rules of tests/fuzzing.py
+(exit code 0/1/2/130, one closing error line, no traceback, no other library's log lines, no run past
+its bound, committed places intact and the utility equal to a batch recompute after every write).
+Prints each finding with the seed that replays it, then how many runs of each kind were made; exits 1
+when there is a finding.
 """
 
 from __future__ import annotations
@@ -28,19 +29,16 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
 from fuzzing import (  # noqa: E402
+    CASE_KINDS,
     Case,
     World,
     check_case,
     csv_findings,
-    damaged_map_case,
-    gt_case,
     image_findings,
     map_state_problems,
-    number_case,
     output_problems,
     run_process,
     snapshot,
-    source_case,
 )
 from mapcheck import SMALL, write_traverses  # noqa: E402
 
@@ -93,7 +91,7 @@ def run_kind(kind: str, rng: random.Random, world: World, i: int) -> tuple[int, 
         return 1, interrupt_case(rng, world, i)
     if kind == "pipe":
         return 1, pipe_case(rng, world, i)
-    make = {"numbers": number_case, "damaged": damaged_map_case, "sources": source_case, "gt": gt_case}[kind]
+    make = CASE_KINDS[kind]
     cases = make(rng, world, i)
     cases = cases if isinstance(cases, list) else [cases]
     found = []
@@ -103,7 +101,7 @@ def run_kind(kind: str, rng: random.Random, world: World, i: int) -> tuple[int, 
     return len(cases), found
 
 
-KINDS = ("numbers", "damaged", "sources", "gt", "interrupt", "pipe", "images", "csv")
+KINDS = ("numbers", "damaged", "sources", "gt", "live", "interrupt", "pipe", "images", "csv")
 
 
 def main() -> None:

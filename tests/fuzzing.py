@@ -562,6 +562,36 @@ def source_case(rng: random.Random, world: World, i: int) -> Case:
     return Case(f"sources/query-{kind}", ["query", str(target), source, "--top"], stdin=stdin)
 
 
+# Live sources that cannot open here (no camera, nothing listening), in the spellings a user might try
+LIVE_SPECS = [
+    "camera:0",
+    "camera:99",
+    "camera:-1",
+    "camera:",
+    "camera:99999999999999999999",
+    "/dev/video99",
+    "/dev/video",
+    "rtsp://127.0.0.1:9/none",
+    "rtsps://127.0.0.1:99999/x",
+    "http://127.0.0.1:9/video.mjpg",
+    "https://user:pa ss@127.0.0.1:9/x",
+    "HTTP://127.0.0.1:9/\udcff",
+    "rtsp://",
+    "http://[::1",
+]
+
+
+def live_case(rng: random.Random, world: World, i: int) -> Case:
+    """A query of a camera or stream that is not there, or with options that do not fit a live source."""
+    spec = rng.choice([*LIVE_SPECS, str(world.frames[0]), str(world.route)])
+    argv = ["query", str(world.good_map), spec]
+    if spec in (str(world.frames[0]), str(world.route)):
+        argv.append("--live")  # an image or a folder played live: refused, not localized
+    for option in rng.sample(["--live", "--live-fps", "--every", "--follow"], rng.randint(0, 2)):
+        argv += [option] if option in ("--live", "--follow") else [option, hostile_value(rng)]
+    return Case("live/query", argv, bound_s=30.0)
+
+
 def gt_case(rng: random.Random, world: World, i: int) -> Case:
     names = [f.name for f in world.frames]
     gt = world.root / f"gt{i}.csv"
@@ -624,6 +654,7 @@ CASE_KINDS: dict[str, Callable] = {
     "damaged": damaged_map_case,
     "sources": source_case,
     "gt": gt_case,
+    "live": live_case,
 }
 
 

@@ -1,5 +1,6 @@
 """The fuzzing harness on a short budget (about 45 s): hostile image bytes, CSV tables, option values,
-damaged map files and hostile sources, drawn from fixed seeds and run through `vprdb` in this process.
+damaged map files, hostile sources and live sources that cannot open, drawn from fixed seeds and run
+through `vprdb` in this process.
 
 The rules each run must keep are in tests/fuzzing.py; `make fuzz` runs the same cases, and more kinds,
 for minutes, each in a fresh process. A finding names the case's seed: `python -m benchmarks.fuzz
@@ -20,6 +21,7 @@ from fuzzing import (
     damaged_map_case,
     gt_case,
     image_findings,
+    live_case,
     number_case,
     run_in_process,
     source_case,
@@ -74,6 +76,7 @@ def test_hostile_manifests_and_ground_truths_read_or_give_one_line(world):
         ("damaged", damaged_map_case, 10, 2),
         ("sources", source_case, 10, 4),
         ("gt", gt_case, 4, 1),
+        ("live", live_case, 4, 8),
     ],
 )
 def test_hostile_runs_keep_every_rule(world, kind, make, budget_s, least):
