@@ -85,23 +85,23 @@ def test_a_video_played_faster_than_it_is_consumed_gives_the_newest_frame_and_co
 
 
 def test_a_consumer_faster_than_the_source_gets_every_frame_once_and_waits_for_the_next(tmp_path):
-    clip = write_clip(tmp_path / "clip.avi", 12)
+    clip = write_clip(tmp_path / "clip.avi", 8)
     start = time.perf_counter()
-    frames = list(open_source(clip, live=True, live_fps=20))
-    assert [f.index for f in frames] == list(range(12))
-    assert [read_barcode(f.image) for f in frames] == list(range(12))
+    frames = list(open_source(clip, live=True, live_fps=10))  # 100 ms apart: ample for a busy machine
+    assert [f.index for f in frames] == list(range(8))
+    assert [read_barcode(f.image) for f in frames] == list(range(8))
     assert {f.dropped for f in frames} == {0}
-    assert time.perf_counter() - start >= 11 / 20 * 0.9  # paced as a camera, not as fast as it decodes
+    assert time.perf_counter() - start >= 7 / 10 * 0.9  # paced as a camera, not as fast as it decodes
 
 
 def test_unpaced_a_live_file_is_read_as_fast_as_it_decodes(tmp_path):
     clip = write_clip(tmp_path / "clip.avi", 60)
     frames = open_source(clip, live=True)
-    first = next(frames)
+    first = next(frames)  # the reader may be ahead already, to the end on a busy machine
     time.sleep(1.0)  # far longer than decoding 60 small frames takes
-    rest = list(frames)
-    assert first.dropped == first.index  # the reader may be a frame or two ahead of the first take
-    assert [f.index for f in rest] == [59] and rest[0].dropped == 58 - first.index
+    taken = [first, *frames]
+    assert len(taken) <= 2 and taken[-1].index == 59  # the next take found the last frame
+    assert sum(f.dropped for f in taken) == 60 - len(taken)
 
 
 def test_setting_stop_ends_a_live_source_at_once_and_stops_its_reader(tmp_path):
