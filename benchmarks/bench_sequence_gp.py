@@ -50,7 +50,7 @@ def main() -> None:
     for (_, mode, top_x), traces in report.traces.items():
         for stream, order in (("forward", traces), ("reversed", traces[::-1]), ("every 2nd", traces[::2])):
             single = np.mean([judge.flags(gt.target(t.name), t.place_ids[:1])[0] for t in order])
-            answers = filter_traces(view, order, SequenceSettings())
+            answers, _ = filter_traces(view, order, SequenceSettings())
             filtered = np.mean(
                 [judge.flags(gt.target(t.name), a[:1])[0] for t, a in zip(order, answers, strict=True)]
             )

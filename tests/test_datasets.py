@@ -143,7 +143,7 @@ def test_a_vpr_methods_dataset_ingests_and_evaluates_with_no_hand_written_file(t
     vanilla = report["rows"][1]
     assert vanilla["recall@1"] >= 0.8
     assert 0 < vanilla["pr_auc"] <= 1 and 0 <= vanilla["recall@100p"] <= vanilla["recall@1"]
-    assert "frames/s" in out.stderr and "score for 99%P" in out.stderr
+    assert "frames/s" in out.stderr and "confidence for 99%P" in out.stderr
     for name in ("pr.png", "recall.png"):
         assert files[name].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     lines = list(csv.DictReader(files["per_query.csv"].open()))

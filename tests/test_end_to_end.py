@@ -40,6 +40,7 @@ def test_query_from_a_pipe_gives_one_json_line_per_frame_and_survives_a_bad_one(
         assert set(line["place"]) == {"id", "traverse", "seq_index", "x", "y"}
         assert line["place"]["traverse"] == "reference"
         assert 0 <= line["paper_score"] <= 1 and line["inliers"] >= 0
+        assert 0 <= line["confidence"] <= 1
         assert len(line["top"]) == 20
         assert [c["score"] for c in line["top"]] == sorted((c["score"] for c in line["top"]), reverse=True)
 
@@ -67,7 +68,8 @@ def test_query_with_sequence_follows_the_stream_and_takes_its_settings_by_name(s
     )
     steps = [json.loads(line)["sequence"] for line in proc.stdout.splitlines()]
     assert len(steps) == 12
-    assert set(steps[0]) == {"place", "answer", "mass", "speed", "trusted", "jumped", "reset"}
+    assert set(steps[0]) == {"place", "answer", "confidence", "mass", "speed", "trusted", "jumped", "reset"}
+    assert all(0 <= s["confidence"] <= 1 for s in steps)
     correct = sum(abs(s["answer"]["seq_index"] - i) <= 2 for i, s in enumerate(steps))
     assert correct >= 10, f"only {correct}/12 sequence answers within 2 frames"
     assert all(-3 <= s["speed"] <= 3 for s in steps)
@@ -112,6 +114,9 @@ def test_eval_beats_chance_and_es_ps_keeps_fewer_descriptors(street_map, street)
     assert vanilla["storage"] == 1.0 and esps["storage"] < 1.0  # ES+PS stores less than vanilla
     for r in rows.values():
         assert 0 <= r["recall@1"] <= r["recall@5"] <= r["recall@10"] <= r["recall@20"] <= 1
+    for key in (("vanilla", False), ("vanilla", True)):  # the scale of query's per-frame confidence
+        threshold = rows[key]["threshold@99p"]
+        assert 0 < rows[key]["pr_auc"] <= 1 and (threshold is None or 0 <= threshold <= 1)
 
 
 def test_eval_sweeps_the_top_x_values_asked_for(street_map, street):

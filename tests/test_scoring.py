@@ -131,3 +131,22 @@ def test_the_paper_option_ranks_by_the_paper_score_alone(street_map, street):
         assert c.paper_score == pytest.approx(c.inliers / (result.query_keypoints + c.kept_keypoints))
     order = sorted(result.candidates, key=lambda c: -c.score)  # stable: ties keep retrieval order
     assert [c.place_id for c in order] == [c.place_id for c in result.candidates]
+
+
+def test_confidence_grows_with_how_far_the_answer_stands_out_of_its_shortlist_and_of_chance():
+    cal = scoring.Calibration(level=np.log1p(10), spread=0.5, floor=np.log1p(25), pairs=120)
+    by_fused = [scoring.answer_confidence(f, 60, cal) for f in (-5.0, 0.0, 5.0, 20.0, 60.0)]
+    by_inliers = [scoring.answer_confidence(8.0, n, cal) for n in (0, 10, 40, 200, 2000)]
+    for values in (by_fused, by_inliers):
+        assert all(0.0 <= v <= 1.0 for v in values)
+        assert values == sorted(values) and values[-1] - values[0] > 0.5
+    # the same inliers convince less on a map whose wrong pairs verify well
+    noisy = scoring.Calibration(level=np.log1p(100), spread=0.5, floor=np.log1p(200), pairs=120)
+    assert scoring.answer_confidence(8.0, 120, noisy) < scoring.answer_confidence(8.0, 120, cal)
+    assert np.isfinite(scoring.answer_confidence(1e9, 1e9, cal))
+
+
+def test_a_trusted_sequence_answer_adds_the_frames_confidence_only_where_the_frame_agrees():
+    assert scoring.sequence_confidence(0.6, 0.5, trusted=True, agrees=True) == pytest.approx(0.8)
+    assert scoring.sequence_confidence(0.6, 0.5, trusted=True, agrees=False) == pytest.approx(0.6)
+    assert scoring.sequence_confidence(0.1, 0.7, trusted=False, agrees=True) == pytest.approx(0.7)

@@ -40,6 +40,9 @@ class ScoringConf:
     local_weight: float = 3.0  # local z units per global z unit
     floor_quantile: float = 0.95  # quantile of the wrong pairs' log(1 + inliers) reported as their floor
     min_spread: float = 0.15  # lower bound of any spread of log(1 + inliers)
+    # confidence = sigmoid(a * fused top-1 + b * verified z of its inliers + c), fitted by logistic
+    # regression on GardensPoint day_right -> night_right (200 queries); see docs/scoring.md
+    confidence_weights: tuple[float, float, float] = (0.152, 0.198, -1.361)
 
 
 default_conf = ScoringConf()
@@ -141,6 +144,36 @@ def fused_score(
     """(C,) gate * local_weight * local evidence + global evidence; higher is better."""
     weight = conf.local_weight * verification_gate(inliers, calibration)
     return weight * local_evidence(inliers, calibration, conf) + global_evidence(distances)
+
+
+def verified_z(inliers: float, calibration: Calibration = NEUTRAL) -> float:
+    """How many of the map's wrong-pair spreads one candidate's log(1 + inliers) lies above their median."""
+    return (float(np.log1p(inliers)) - calibration.level) / calibration.spread
+
+
+def answer_confidence(
+    top_fused: float, top_inliers: float, calibration: Calibration = NEUTRAL, conf: ScoringConf = default_conf
+) -> float:
+    """In [0, 1]: the probability that a single-frame top-1 is right, from its fused score (how far it
+    stands out of its shortlist) and its inliers against the map's wrong pairs (how far it stands out of
+    chance). A shortlist can be flat and its best still unverified, so both are needed.
+    """
+    a, b, c = conf.confidence_weights
+    logit = a * top_fused + b * verified_z(top_inliers, calibration) + c
+    return float(1.0 / (1.0 + np.exp(-np.clip(logit, -50.0, 50.0))))
+
+
+def sequence_confidence(mass: float, frame_confidence: float, trusted: bool, agrees: bool) -> float:
+    """In [0, 1]: how sure the filtered answer is.
+
+    Trusted, the answer carries the filter's belief mass around it, raised (noisy-or) by the frame's own
+    confidence when the frame's top-1 lies within reach of it; untrusted, the answer is the frame's.
+    """
+    if not trusted:
+        return float(frame_confidence)
+    if agrees:
+        return float(1.0 - (1.0 - mass) * (1.0 - frame_confidence))
+    return float(mass)
 
 
 def rank_order(scores: np.ndarray) -> np.ndarray:

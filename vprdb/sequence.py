@@ -206,6 +206,12 @@ class PlaceFilter:
         """(N,) float64 posterior over places (summed over speeds), in the map's place order."""
         return self._belief.sum(axis=0)[self.chains.position]
 
+    def within_reach(self, a: int, b: int) -> bool:
+        """Whether places a and b (map indices) lie on one chain within max_speed places of each other."""
+        pa, pb = int(self.chains.position[a]), int(self.chains.position[b])
+        same_chain = self.chains.chain[pa] == self.chains.chain[pb]
+        return bool(same_chain and abs(pa - pb) <= self.settings.max_speed)
+
     def update(self, candidate_places: np.ndarray, scores: np.ndarray) -> FilterStep:
         """Predict with the motion model, correct with this frame's shortlist, and answer."""
         places, scores = self._check(candidate_places, scores)

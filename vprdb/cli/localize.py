@@ -312,19 +312,28 @@ def _row_name(r) -> str:
 
 
 def trust_table(rows) -> Table:
-    """Per row: how far its top-1 score can be trusted (precision-recall over the top-1 scores)."""
-    table = Table(title="when to trust the top-1 (precision-recall over its score)")
-    for col in ("mode", "matcher", "PR AUC", "R@100%P", "score for 99%P"):
+    """Per row: how far its answers can be trusted (precision-recall over their confidence).
+
+    `vprdb query` writes the same confidence per frame; the global row has none and is ranked by distance.
+    """
+    table = Table(title="when to trust an answer (precision-recall over its confidence)")
+    for col in ("mode", "matcher", "PR AUC", "R@100%P", "confidence for 99%P"):
         table.add_column(col, justify="right" if col not in ("mode", "matcher") else "left")
     for r in rows:
         if r.pr is None:
             continue
         threshold = r.trust_threshold
+        if threshold is None:
+            cell = "not reached"
+        elif r.mode == "global":
+            cell = f"distance <= {-threshold:.4g}"
+        else:
+            cell = f">= {threshold:.4g}"
         table.add_row(
             _row_name(r),
             r.matcher,
             f"{100 * r.pr.average_precision:.1f}",
             f"{100 * r.pr.recall_at_full_precision:.1f}",
-            "not reached" if threshold is None else f">= {threshold:.4g}",
+            cell,
         )
     return table

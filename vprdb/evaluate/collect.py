@@ -18,18 +18,24 @@ from .ground_truth import Correctness, GroundTruth
 
 @dataclass
 class QueryTrace:
-    """One query's ranked shortlist under one (matcher, mode), with the paper scores the filter consumes
-    and the ranking scores it was sorted by (what says how sure the top-1 is)."""
+    """One query's ranked shortlist under one (matcher, mode), with the paper scores the filter consumes,
+    the ranking scores it was sorted by, and the confidence of its top-1 (NaN for retrieval alone)."""
 
     name: str
     place_ids: np.ndarray
     scores: np.ndarray
     rank_scores: np.ndarray | None = None
+    confidence: float = float("nan")
 
     @property
     def top_score(self) -> float:
         source = self.rank_scores if self.rank_scores is not None else self.scores
         return float(source[0]) if len(source) else float("nan")
+
+    @property
+    def trust(self) -> float:
+        """What says how sure the top-1 is: its confidence, or its ranking score where it has none."""
+        return self.top_score if np.isnan(self.confidence) else self.confidence
 
 
 @dataclass
@@ -155,6 +161,7 @@ def collect(
                     np.array(ranked_ids),
                     np.array([c.paper_score for c in ranked]),
                     np.array([c.score for c in ranked]),
+                    localizer.confidence(ranked),
                 )
             )
         out.queries += 1

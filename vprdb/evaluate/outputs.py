@@ -71,13 +71,14 @@ def write_per_query(
     places: Mapping[int, tuple[str, int]],
     path: str | Path,
 ) -> None:
-    """One line per query and table row: its answer, whether it is right, its score and the rank of the
-    first correct candidate (empty when none of the shortlist is)."""
+    """One line per query and table row: its answer, whether it is right, its score, its confidence
+    (empty for the global row) and the rank of the first correct candidate (empty when none of the
+    shortlist is)."""
     with Path(path).open("w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(
             ("mode", "matcher", "query", "answer_place", "answer_traverse", "answer_index", "correct",
-             "score", "first_correct_rank")
+             "score", "confidence", "first_correct_rank")
         )  # fmt: skip
         for row in rows:
             if row.sequence or _key(row) not in traces:
@@ -86,9 +87,11 @@ def write_per_query(
                 answer = int(trace.place_ids[0]) if len(trace.place_ids) else None
                 traverse, index = places.get(answer, ("", "")) if answer is not None else ("", "")
                 rank = first_correct_rank(flags)
+                confidence = "" if np.isnan(trace.confidence) else f"{trace.confidence:.4f}"
                 writer.writerow(
                     (row.mode, row.matcher, trace.name, "" if answer is None else answer, traverse, index,
-                     int(bool(flags[:1].any())), f"{trace.top_score:.6g}", "" if rank is None else rank)
+                     int(bool(flags[:1].any())), f"{trace.top_score:.6g}", confidence,
+                     "" if rank is None else rank)
                 )  # fmt: skip
 
 

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import scoring
 from ..config import PER_PLACE_MODES, SequenceSettings
 from ..sequence import PlaceFilter
 from ..utility import UtilityView
@@ -15,7 +16,7 @@ from .collect import EvalConfig, QueryTrace
 from .ground_truth import Correctness, GroundTruth
 from .precision import PrecisionRecall, precision_recall
 
-TRUST_PRECISION = 0.99  # the precision whose score threshold eval prints
+TRUST_PRECISION = 0.99  # the precision whose confidence threshold eval prints
 
 RECALL_AT = (1, 5, 10, 20)
 SEQUENCE_MODES = PER_PLACE_MODES  # the fixed cluster list of 'clusters' has no per-place meaning to filter
@@ -31,7 +32,7 @@ class EvalRow:
     match_ms: float
     sequence: bool = False
     top_x: int | None = None
-    pr: PrecisionRecall | None = None  # over the top-1 scores; none for the sequence rows
+    pr: PrecisionRecall | None = None  # over the top-1 confidences (global row: minus the distance)
 
     @property
     def trust_threshold(self) -> float | None:
@@ -57,9 +58,9 @@ class EvalRow:
 
 
 def top1_pr(traces: Sequence[QueryTrace], correct: Sequence[np.ndarray]) -> PrecisionRecall:
-    """Precision-recall of trusting each query's top-1 by its ranking score."""
+    """Precision-recall of trusting each query's top-1 by its confidence (or score, where it has none)."""
     return precision_recall(
-        np.array([t.top_score for t in traces], float), np.array([bool(c[:1].any()) for c in correct])
+        np.array([t.trust for t in traces], float), np.array([bool(c[:1].any()) for c in correct])
     )
 
 
@@ -72,20 +73,26 @@ def recall_at(correct: list[np.ndarray]) -> dict[int, float]:
 
 def filter_traces(
     view: UtilityView, traces: Sequence[QueryTrace], settings: SequenceSettings
-) -> list[np.ndarray]:
+) -> tuple[list[np.ndarray], np.ndarray]:
     """Run the causal place filter over a query stream's shortlists, in stream order.
 
-    Each frame's ranked answer: the filter's answer first, then the places of highest belief.
+    Returns each frame's ranked answer (the filter's answer first, then the places of highest belief)
+    and (Q,) the confidence of each answer (what `vprdb query --sequence` writes).
     """
     place_filter = PlaceFilter(view.traverse_ids, view.seq_index, settings)
-    out = []
+    out, confidences = [], []
     for trace in traces:
         rows = np.array([view.row[int(p)] for p in trace.place_ids], int)
         step = place_filter.update(rows, trace.scores)
         top = np.argsort(-place_filter.belief, kind="stable")[: max(RECALL_AT)]
         ranked = [step.answer, *[int(i) for i in top if i != step.answer]][: max(RECALL_AT)]
         out.append(view.place_ids[ranked])
-    return out
+        frame_confidence = 0.0 if np.isnan(trace.confidence) else trace.confidence
+        agrees = place_filter.within_reach(step.answer, int(rows[0]))
+        confidences.append(
+            scoring.sequence_confidence(step.mass, frame_confidence, step.trusted == "sequence", agrees)
+        )
+    return out, np.array(confidences, float)
 
 
 def storage_of(kept: np.ndarray, view: UtilityView, place_ids: np.ndarray, counts: np.ndarray) -> float:
@@ -125,7 +132,8 @@ def table_rows(
         out = sweep if cfg.top_x is not None else rows
         out.append(row)
         if sequence is not None and cfg.mode in SEQUENCE_MODES:
-            out.append(dataclasses.replace(row, recall=sequence.recall(cfg.traces), sequence=True, pr=None))
+            recall, pr = sequence.score(cfg.traces)
+            out.append(dataclasses.replace(row, recall=recall, sequence=True, pr=pr))
     return rows, sweep
 
 
@@ -138,8 +146,10 @@ class SequenceRows:
     gt: GroundTruth
     settings: SequenceSettings
 
-    def recall(self, traces: Sequence[QueryTrace]) -> dict[int, float]:
-        answers = filter_traces(self.view, traces, self.settings)
-        return recall_at(
-            [self.judge.flags(self.gt.target(t.name), ids) for t, ids in zip(traces, answers, strict=True)]
-        )
+    def score(self, traces: Sequence[QueryTrace]) -> tuple[dict[int, float], PrecisionRecall]:
+        """Recall@N of the filtered answers, and precision-recall over their confidences."""
+        answers, confidences = filter_traces(self.view, traces, self.settings)
+        flags = [
+            self.judge.flags(self.gt.target(t.name), ids) for t, ids in zip(traces, answers, strict=True)
+        ]
+        return recall_at(flags), precision_recall(confidences, np.array([bool(f[:1].any()) for f in flags]))

@@ -31,7 +31,8 @@ class Candidate:
     """One shortlisted place after verification.
 
     score: what the ranking sorts by (the query's `scoring`); paper_score: inliers / (n_q + n_ref), the
-    scale-free evidence the sequence filter consumes whatever the ranking.
+    scale-free evidence the sequence filter consumes whatever the ranking; fused: the fused score, which
+    the answer's confidence is read from whatever the ranking.
     """
 
     place_id: int
@@ -40,6 +41,7 @@ class Candidate:
     inliers: int = 0
     kept_keypoints: int = 0
     paper_score: float = 0.0
+    fused: float = 0.0
 
 
 @dataclass
@@ -47,6 +49,7 @@ class QueryResult:
     candidates: list[Candidate]  # reranked: best first
     query_keypoints: int
     timings_ms: dict[str, float]
+    confidence: float = 0.0  # in [0, 1]: how likely the best candidate is right
     features: LocalFeatures | None = None
     matches: dict[int, MatchResult] | None = None  # place_id -> MatchResult (for the viewer)
 
@@ -142,16 +145,24 @@ class Localizer:
 
         Ties keep the global retrieval order.
         """
-        if self.query.scoring == "fused" and candidates:
+        if candidates:
             fused = scoring.fused_score(
                 np.array([c.inliers for c in candidates]),
                 np.array([c.global_distance for c in candidates]),
                 self.calibration,
             )
             for c, value in zip(candidates, fused, strict=True):
-                c.score = float(value)
+                c.fused = float(value)
+                if self.query.scoring == "fused":
+                    c.score = c.fused
         order = scoring.rank_order(np.array([c.score for c in candidates]))
         return [candidates[j] for j in order]
+
+    def confidence(self, ranked: list[Candidate]) -> float:
+        """In [0, 1]: how likely the top of a ranked shortlist is the right place (0 for no candidate)."""
+        if not ranked:
+            return 0.0
+        return scoring.answer_confidence(ranked[0].fused, ranked[0].inliers, self.calibration)
 
     def rematch(self, image: np.ndarray, place_id: int) -> tuple[LocalFeatures, MatchResult]:
         """The query's keypoints and their matches with one place's kept keypoints (what the view draws)."""
@@ -183,7 +194,14 @@ class Localizer:
             "total": decode_ms + (t5 - t0) * 1e3,
         }
         matches = {int(i): r for i, r in zip(ids, results, strict=True)} if keep_matches else None
-        return QueryResult(ranked, len(features), timings, features if keep_matches else None, matches)
+        return QueryResult(
+            ranked,
+            len(features),
+            timings,
+            self.confidence(ranked),
+            features if keep_matches else None,
+            matches,
+        )
 
 
 class KeptKeypointCache:

@@ -22,6 +22,7 @@ class StreamAnswer:
 def result_json(localizer: Localizer, frame: Frame, result: QueryResult, with_top: bool) -> dict:
     """One query's JSON line: the frame, the best place, its scores, and per-stage timings.
 
+    "confidence" in [0, 1] is how likely "place" is right (see `vprdb eval`'s threshold for 99% precision);
     "score" is what the ranking sorted by (fused: robust z units, higher is better; paper: equal to
     "paper_score", inliers / (query + candidate keypoints), in [0, 1]).
     """
@@ -30,6 +31,7 @@ def result_json(localizer: Localizer, frame: Frame, result: QueryResult, with_to
     out = {
         "frame": frame.name,
         "place": meta(best.place_id),
+        "confidence": round(result.confidence, 4),
         "score": round(best.score, 5),
         "paper_score": round(best.paper_score, 5),
         "inliers": best.inliers,

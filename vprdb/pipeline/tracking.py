@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from .. import scoring
 from ..config import SequenceSettings
 from ..errors import VprdbError
 from ..sequence import PlaceFilter
@@ -49,9 +50,16 @@ class TrajectoryTracker:
         rows = np.array([view.row[c.place_id] for c in result.candidates], int)
         out = self.filter.update(rows, np.array([c.paper_score for c in result.candidates]))
         meta = self.localizer.place_meta
+        confidence = scoring.sequence_confidence(
+            out.mass,
+            result.confidence,
+            out.trusted == "sequence",
+            self.filter.within_reach(out.answer, int(rows[0])),  # rows[0]: the frame's own top-1
+        )
         return {
             "place": meta(int(view.place_ids[out.place])),
             "answer": meta(int(view.place_ids[out.answer])),
+            "confidence": round(confidence, 4),
             "mass": round(out.mass, 4),
             "speed": out.speed,
             "trusted": out.trusted,
