@@ -13,6 +13,7 @@ import json
 
 import numpy as np
 
+from vprdb import scoring
 from vprdb.config import SequenceSettings
 from vprdb.evaluate import Correctness, evaluate, filter_traces, load_ground_truth
 from vprdb.sources import open_source
@@ -42,6 +43,8 @@ def main() -> None:
         sweep=sweep,
     )
     view = store.utility_view()
+    stored = store.calibration()
+    calibration = scoring.Calibration.from_dict(stored) if stored else scoring.NEUTRAL
     judge = Correctness(store, gt, args.tolerance, None)
     rows = []
     rows_by = {
@@ -50,7 +53,7 @@ def main() -> None:
     for (_, mode, top_x), traces in report.traces.items():
         for stream, order in (("forward", traces), ("reversed", traces[::-1]), ("every 2nd", traces[::2])):
             single = np.mean([judge.flags(gt.target(t.name), t.place_ids[:1])[0] for t in order])
-            answers, _ = filter_traces(view, order, SequenceSettings())
+            answers, _ = filter_traces(view, order, SequenceSettings(), calibration)
             filtered = np.mean(
                 [judge.flags(gt.target(t.name), a[:1])[0] for t, a in zip(order, answers, strict=True)]
             )

@@ -234,3 +234,59 @@ def test_out_of_range_settings_are_refused():
         PlaceFilter(np.zeros(10, int), np.arange(10), SequenceSettings(unlisted_likelihood=0.0))
     with pytest.raises(VprdbError, match="slip"):
         PlaceFilter(np.zeros(10, int), np.arange(10), SequenceSettings(slip=-0.1))
+
+
+def run_pruned(route: Route, truth: list[tuple[int, int]], settings=SETTINGS, seed: int = 1):
+    """As `run`, verifying only the candidates the filter finds plausible (as `query --sequence` does).
+
+    Retrieval ranks the truth among its first five when it is listed; the others are left out.
+    """
+    rng = np.random.default_rng(seed)
+    filt = PlaceFilter(route.traverse, route.seq, settings)
+    seq_ok, verified = [], []
+    for traverse, i in truth:
+        places, scores = noisy_frame(route, route.place(traverse, i), rng)
+        order = np.argsort(places != route.place(traverse, i), kind="stable")  # the truth first ...
+        order[:5] = rng.permutation(order[:5])  # ... somewhere among the first five
+        places, scores = places[order], scores[order]
+        keep = filt.plausible(places)
+        verified.append(keep.mean())
+        step = filt.update(places[keep], scores[keep])
+        seq_ok.append(route.correct(step.answer, traverse, i))
+    return np.array(seq_ok), np.array(verified)
+
+
+def test_a_fresh_filter_verifies_every_candidate_and_a_settled_one_only_those_near_its_track():
+    route = Route([300])
+    filt = PlaceFilter(route.traverse, route.seq, SETTINGS)
+    places = np.array([route.place(0, i) for i in (200, 10, 250, 150, 120, 52, 155)])
+    assert filt.plausible(places).all()  # uniform belief: nothing to go by
+    rng = np.random.default_rng(0)
+    for i in range(30, 50):
+        filt.update(
+            np.array([route.place(0, i), *rng.choice(route.size, 5, replace=False)]),
+            np.r_[1.0, 0.1 * np.ones(5)],
+        )
+    # the track is at 50 next: the first five by retrieval, and those within reach of 50
+    assert filt.plausible(places).tolist() == [True, True, True, True, True, True, False]
+    assert PlaceFilter(route.traverse, route.seq, SequenceSettings(verify_reach=None)).plausible(places).all()
+
+
+def test_verifying_only_plausible_candidates_keeps_the_track_and_still_recovers_from_a_kidnapping():
+    route = Route([400])
+    truth = forward(20, 120) + forward(280, 380)
+    for seed in SEEDS:
+        seq_ok, verified = run_pruned(route, truth, seed=seed)
+        assert seq_ok[20:100].mean() >= 0.85, f"seed {seed}"
+        frames = recovery(seq_ok, 100)
+        assert frames <= RECOVERY_FRAMES, f"seed {seed}: recovered after {frames} frames"
+        assert seq_ok[100 + frames :].mean() >= 0.85
+        assert verified[20:100].mean() <= 0.5, f"seed {seed}: verified {verified[20:100].mean():.2f}"
+
+
+@pytest.mark.parametrize(
+    ("name", "value"), [("verify_reach", -1), ("verify_first", 0), ("verify_first", 2.5)]
+)
+def test_out_of_range_pruning_settings_are_refused_by_name(name, value):
+    with pytest.raises(VprdbError, match=name):
+        PlaceFilter(np.zeros(10, int), np.arange(10), SequenceSettings(**{name: value}))

@@ -152,6 +152,10 @@ def likelihood(
     return like
 
 
+def _is_count(value: object, low: int) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool) and value >= low
+
+
 MAX_SPEED = 1000  # places per frame; the filter holds (2 max_speed + 1) x places beliefs
 
 
@@ -167,6 +171,8 @@ def check_settings(settings: SequenceSettings) -> None:
         "score_power": not settings.score_power > 0.0,
         "unlisted_likelihood": not settings.unlisted_likelihood > 0.0,
         "trust_mass": not 0.0 <= settings.trust_mass <= 1.0,
+        "verify_reach": settings.verify_reach is not None and not _is_count(settings.verify_reach, 0),
+        "verify_first": not _is_count(settings.verify_first, 1),
     }
     bad = [name for name, wrong in problems.items() if wrong]
     if bad:
@@ -175,7 +181,8 @@ def check_settings(settings: SequenceSettings) -> None:
             f"sequence setting {name}={getattr(settings, name)!r} is out of range "
             f"(max_speed an integer in 0..{MAX_SPEED}; speed_change, slip, jump_probability and trust_mass "
             "in [0, 1]; "
-            "score_power and unlisted_likelihood > 0)"
+            "score_power and unlisted_likelihood > 0; verify_reach an integer >= 0 or None, verify_first "
+            "an integer >= 1)"
         )
 
 
@@ -199,6 +206,7 @@ class PlaceFilter:
         """Forget the stream: a uniform belief, and no previous answer to have jumped from."""
         speeds = 2 * self.settings.max_speed + 1
         self._belief = np.full((speeds, self.num_places), 1.0 / (speeds * self.num_places))
+        self._prior: np.ndarray | None = None  # this frame's motion prior, once asked for
         self._last: int | None = None
 
     @property
@@ -212,12 +220,40 @@ class PlaceFilter:
         same_chain = self.chains.chain[pa] == self.chains.chain[pb]
         return bool(same_chain and abs(pa - pb) <= self.settings.max_speed)
 
+    def prior(self) -> np.ndarray:
+        """(2k + 1, N) the motion prior of the coming frame, in sorted order (computed once a frame)."""
+        if self._prior is None:
+            self._prior = predict(self._belief, self._moves, self.settings)
+        return self._prior
+
+    def plausible(self, candidate_places: np.ndarray) -> np.ndarray:
+        """(C,) bool: the candidates of the coming frame worth verifying, in their retrieval order.
+
+        Once the prior settles on a track (its mass within +-max_speed of its peak reaches trust_mass),
+        only candidates within `verify_reach` places of the peak on its chain, and the first
+        `verify_first` by retrieval (the way out of a wrong track), are; otherwise all are.
+        """
+        places = np.asarray(candidate_places, np.int64)
+        s, chains = self.settings, self.chains
+        if s.verify_reach is None:
+            return np.ones(places.size, bool)
+        marginal = self.prior().sum(axis=0)
+        peak = int(np.argmax(marginal))
+        lo = peak - min(s.max_speed, int(chains.before[peak]))
+        hi = peak + min(s.max_speed, int(chains.after[peak]))
+        if marginal[lo : hi + 1].sum() < s.trust_mass:
+            return np.ones(places.size, bool)
+        positions = chains.position[places]
+        keep = (chains.chain[positions] == chains.chain[peak]) & (np.abs(positions - peak) <= s.verify_reach)
+        keep[: s.verify_first] = True
+        return keep
+
     def update(self, candidate_places: np.ndarray, scores: np.ndarray) -> FilterStep:
         """Predict with the motion model, correct with this frame's shortlist, and answer."""
         places, scores = self._check(candidate_places, scores)
         s = self.settings
         positions = self.chains.position[places]
-        prior = predict(self._belief, self._moves, s)
+        prior, self._prior = self.prior(), None
         like = likelihood(self.num_places, positions, scores, s.score_power, s.unlisted_likelihood)
         posterior = prior * like
         total = posterior.sum()

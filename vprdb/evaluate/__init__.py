@@ -84,7 +84,7 @@ def evaluate(
         collected.global_correct,
         collected.queries,
         [storage_of(c.kept, view, place_ids, counts) for c in configs],
-        SequenceRows(view, judge, gt, sequence) if sequence is not None else None,
+        SequenceRows(view, judge, gt, sequence, localizer.calibration) if sequence is not None else None,
         collected.global_traces,
     )
     traces = {(c.matcher, c.mode, c.top_x): c.traces for c in configs}

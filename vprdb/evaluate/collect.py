@@ -26,6 +26,8 @@ class QueryTrace:
     scores: np.ndarray
     rank_scores: np.ndarray | None = None
     confidence: float = float("nan")
+    inliers: np.ndarray | None = None  # (C,) in ranked order, what the sequence filter's pruning re-ranks
+    distances: np.ndarray | None = None  # (C,) global distances, in ranked order
 
     @property
     def top_score(self) -> float:
@@ -162,6 +164,8 @@ def collect(
                     np.array([c.paper_score for c in ranked]),
                     np.array([c.score for c in ranked]),
                     localizer.confidence(ranked),
+                    np.array([c.inliers for c in ranked]),
+                    np.array([c.global_distance for c in ranked]),
                 )
             )
         out.queries += 1

@@ -72,9 +72,14 @@ def recall_at(correct: list[np.ndarray]) -> dict[int, float]:
 
 
 def filter_traces(
-    view: UtilityView, traces: Sequence[QueryTrace], settings: SequenceSettings
+    view: UtilityView,
+    traces: Sequence[QueryTrace],
+    settings: SequenceSettings,
+    calibration: scoring.Calibration = scoring.NEUTRAL,
 ) -> tuple[list[np.ndarray], np.ndarray]:
-    """Run the causal place filter over a query stream's shortlists, in stream order.
+    """Run the causal place filter over a query stream's shortlists, in stream order, as `vprdb query
+    --sequence` does: once the track is trusted, only the candidates it finds plausible count, ranked
+    anew among themselves (traces without inliers and distances are taken whole).
 
     Returns each frame's ranked answer (the filter's answer first, then the places of highest belief)
     and (Q,) the confidence of each answer (what `vprdb query --sequence` writes).
@@ -83,11 +88,22 @@ def filter_traces(
     out, confidences = [], []
     for trace in traces:
         rows = np.array([view.row[int(p)] for p in trace.place_ids], int)
-        step = place_filter.update(rows, trace.scores)
+        scores, frame_confidence = trace.scores, trace.confidence
+        if trace.inliers is not None and trace.distances is not None:
+            retrieval = np.argsort(trace.distances, kind="stable")
+            keep = retrieval[place_filter.plausible(rows[retrieval])]
+            if keep.size < rows.size:
+                inliers, distances = trace.inliers[keep], trace.distances[keep]
+                fused = scoring.fused_score(inliers, distances, calibration)
+                order = keep[scoring.rank_order(fused)]
+                rows, scores = rows[order], trace.scores[order]
+                top = int(np.argmax(fused))
+                frame_confidence = scoring.answer_confidence(fused[top], inliers[top], calibration)
+        step = place_filter.update(rows, scores)
         top = np.argsort(-place_filter.belief, kind="stable")[: max(RECALL_AT)]
         ranked = [step.answer, *[int(i) for i in top if i != step.answer]][: max(RECALL_AT)]
         out.append(view.place_ids[ranked])
-        frame_confidence = 0.0 if np.isnan(trace.confidence) else trace.confidence
+        frame_confidence = 0.0 if np.isnan(frame_confidence) else frame_confidence
         agrees = place_filter.within_reach(step.answer, int(rows[0]))
         confidences.append(
             scoring.sequence_confidence(step.mass, frame_confidence, step.trusted == "sequence", agrees)
@@ -145,10 +161,11 @@ class SequenceRows:
     judge: Correctness
     gt: GroundTruth
     settings: SequenceSettings
+    calibration: scoring.Calibration = scoring.NEUTRAL
 
     def score(self, traces: Sequence[QueryTrace]) -> tuple[dict[int, float], PrecisionRecall]:
         """Recall@N of the filtered answers, and precision-recall over their confidences."""
-        answers, confidences = filter_traces(self.view, traces, self.settings)
+        answers, confidences = filter_traces(self.view, traces, self.settings, self.calibration)
         flags = [
             self.judge.flags(self.gt.target(t.name), ids) for t, ids in zip(traces, answers, strict=True)
         ]

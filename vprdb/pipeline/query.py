@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -171,12 +171,25 @@ class Localizer:
         return features, self.matcher.match(features, reference, self.size)
 
     def localize(
-        self, image: np.ndarray, *, decode_ms: float = 0.0, keep_matches: bool = False
+        self,
+        image: np.ndarray,
+        *,
+        decode_ms: float = 0.0,
+        keep_matches: bool = False,
+        plausible: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> QueryResult:
+        """Answer one working-size image.
+
+        `plausible` maps the shortlist's place ids (C,) to a mask (C,) of those worth verifying (the
+        sequence filter's prior, see `TrajectoryTracker.plausible`); the others are left out of the answer.
+        """
         t0 = time.perf_counter()
         description, features, t = self.observe(image)
         t1 = time.perf_counter()
         ids, dists = self.shortlist(description)
+        if plausible is not None:
+            keep = plausible(ids)
+            ids, dists = ids[keep], dists[keep]
         t2 = time.perf_counter()
         refs = self.cache.get([int(i) for i in ids])
         t3 = time.perf_counter()
@@ -237,7 +250,10 @@ class KeptKeypointCache:
 
 
 def localize_frames(
-    localizer: Localizer, frames: Iterable[Frame], keep_matches: bool = False
+    localizer: Localizer,
+    frames: Iterable[Frame],
+    keep_matches: bool = False,
+    plausible: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> Iterator[tuple[Frame, QueryResult | None, str | None]]:
     """Stream frames through a localizer; a bad frame yields its error and the stream goes on."""
     for frame in frames:
@@ -248,4 +264,7 @@ def localize_frames(
             yield frame, None, str(exc)
             continue
         decode_ms = (time.perf_counter() - t0) * 1e3
-        yield frame, localizer.localize(image, decode_ms=decode_ms, keep_matches=keep_matches), None
+        result = localizer.localize(
+            image, decode_ms=decode_ms, keep_matches=keep_matches, plausible=plausible
+        )
+        yield frame, result, None

@@ -62,7 +62,8 @@ def answer_stream(
     keep_matches: bool = False,
 ) -> Iterator[StreamAnswer]:
     """Localize each frame; with a tracker each line gains "sequence" (the filtered trajectory's answer)."""
-    for frame, result, error in localize_frames(localizer, frames, keep_matches=keep_matches):
+    plausible = tracker.plausible if tracker is not None else None
+    for frame, result, error in localize_frames(localizer, frames, keep_matches, plausible):
         if error:
             yield StreamAnswer(frame, {"frame": frame.name, "error": error}, None)
             continue

@@ -37,11 +37,22 @@ class TrajectoryTracker:
         self.frames = 0
         self.last_time: float | None = None
 
+    def plausible(self, place_ids: np.ndarray) -> np.ndarray:
+        """(C,) which of the coming frame's shortlist (place ids, retrieval order) are worth verifying."""
+        view = self.localizer.view
+        if self._restarts_now(time.monotonic()):
+            return np.ones(len(place_ids), bool)
+        return self.filter.plausible(np.array([view.row[int(p)] for p in place_ids], int))
+
+    def _restarts_now(self, now: float) -> bool:
+        return bool(
+            (self.reset_every and self.frames and self.frames % self.reset_every == 0)
+            or (self.last_time is not None and now - self.last_time > self.reset_gap_s)
+        )
+
     def step(self, result: QueryResult, now: float | None = None) -> dict:
         now = time.monotonic() if now is None else now
-        restarted = (self.reset_every and self.frames and self.frames % self.reset_every == 0) or (
-            self.last_time is not None and now - self.last_time > self.reset_gap_s
-        )
+        restarted = self._restarts_now(now)
         if restarted:
             self.filter.reset()
         self.frames += 1
