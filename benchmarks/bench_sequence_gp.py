@@ -1,4 +1,5 @@
-"""Sequence filtering on a real query stream: forward, reversed, and with every 2nd frame dropped.
+"""Sequence filtering on a real query stream: forward, reversed, and with every 2nd frame dropped,
+verifying every candidate and (the default) only those a trusted track finds plausible.
 
 Per-frame shortlists and scores do not depend on the stream's order, so the queries are matched once
 (`vprdb.evaluate.evaluate`) and the causal filter then runs over the same traces in the three orders.
@@ -50,13 +51,18 @@ def main() -> None:
     rows_by = {
         (r.mode, r.top_x): r for r in report.rows + report.sweep if r.mode != "global" and not r.sequence
     }
+    pruned, verify_all = SequenceSettings(), SequenceSettings(verify_reach=None)
     for (_, mode, top_x), traces in report.traces.items():
+        if mode == "global":
+            continue
         for stream, order in (("forward", traces), ("reversed", traces[::-1]), ("every 2nd", traces[::2])):
             single = np.mean([judge.flags(gt.target(t.name), t.place_ids[:1])[0] for t in order])
-            answers, _ = filter_traces(view, order, SequenceSettings(), calibration)
-            filtered = np.mean(
-                [judge.flags(gt.target(t.name), a[:1])[0] for t, a in zip(order, answers, strict=True)]
-            )
+            filtered = {}
+            for name, settings in (("all", verify_all), ("pruned", pruned)):
+                answers, _ = filter_traces(view, order, settings, calibration)
+                filtered[name] = np.mean(
+                    [judge.flags(gt.target(t.name), a[:1])[0] for t, a in zip(order, answers, strict=True)]
+                )
             rows.append(
                 {
                     "mode": mode,
@@ -66,15 +72,22 @@ def main() -> None:
                     "stream": stream,
                     "frames": len(order),
                     "single_r1": float(single),
-                    "sequence_r1": float(filtered),
+                    "sequence_r1_verify_all": float(filtered["all"]),
+                    "sequence_r1": float(filtered["pruned"]),
                 }
             )
     print(f"{args.map} <- {args.queries} ({report.queries} queries, estimator {args.estimator or 'ransac'})")
-    print(f"{'mode':12s} {'storage':>7s} {'time':>5s} {'stream':10s} {'frames':>6s} single R@1  seq R@1")
+    print(
+        f"{'mode':12s} {'storage':>7s} {'time':>5s} {'stream':10s} {'frames':>6s} single R@1  "
+        "seq R@1 (verify all)  seq R@1 (default)"
+    )
     for r in rows:
         mode = r["mode"] + ("" if r["top_x"] is None else f" X={r['top_x']}")
         figures = f"{r['storage']:7.2f} {r['time']:5.2f} {r['stream']:10s} {r['frames']:6d}"
-        print(f"{mode:12s} {figures} {100 * r['single_r1']:10.1f} {100 * r['sequence_r1']:8.1f}")
+        print(
+            f"{mode:12s} {figures} {100 * r['single_r1']:10.1f} {100 * r['sequence_r1_verify_all']:21.1f} "
+            f"{100 * r['sequence_r1']:18.1f}"
+        )
     if args.out:
         args.out.write_text(json.dumps({"map": args.map, "rows": rows}, indent=2))
 

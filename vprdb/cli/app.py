@@ -183,6 +183,14 @@ FormatOpt = typer.Option(
 TrustOpt = Annotated[
     float, typer.Option(help="Sequence filter: belief mass above which the sequence answer is trusted.")
 ]
+VerifyAllOpt = Annotated[
+    bool,
+    typer.Option(
+        "--verify-all",
+        help="Sequence filter: verify every candidate of every frame (by default a trusted track verifies "
+        "only the candidates near it and the first few by retrieval, about half as many).",
+    ),
+]
 
 
 def fail(message: str, code: int = 1) -> None:

@@ -23,6 +23,7 @@ from .app import (
     ScoringOpt,
     SourceArg,
     TrustOpt,
+    VerifyAllOpt,
     app,
     check_new_file,
     check_port,
@@ -70,6 +71,7 @@ def query(
     max_speed: MaxSpeedOpt = SEQ_DEFAULTS.max_speed,
     jump_probability: JumpOpt = SEQ_DEFAULTS.jump_probability,
     trust_mass: TrustOpt = SEQ_DEFAULTS.trust_mass,
+    verify_all: VerifyAllOpt = False,
 ) -> None:
     """Localize a stream of frames: one JSON line per frame on stdout (a bad frame gives an error line).
 
@@ -87,7 +89,12 @@ def query(
             check_port(view_port, "--view-port")
         if reset_every < 0:
             raise VprdbError(f"--reset-every must be >= 0, 0 for never (got {reset_every})")
-        seq = SequenceSettings(max_speed=max_speed, jump_probability=jump_probability, trust_mass=trust_mass)
+        seq = SequenceSettings(
+            max_speed=max_speed,
+            jump_probability=jump_probability,
+            trust_mass=trust_mass,
+            verify_reach=None if verify_all else SEQ_DEFAULTS.verify_reach,
+        )
         if sequence:
             check_settings(seq)  # before the models load
         settings = QuerySettings(
@@ -190,12 +197,12 @@ def eval_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="Print the table as JSON on stdout.")] = False,
     csv_out: Annotated[Path | None, typer.Option("--csv", help="Write the table as CSV.")] = None,
     pr_png: Annotated[
-        Path | None, typer.Option(help="Plot precision-recall of trusting the top-1 by its score, as PNG.")
+        Path | None, typer.Option(help="Plot precision-recall of trusting answers by confidence, as PNG.")
     ] = None,
     recall_png: Annotated[Path | None, typer.Option(help="Plot Recall@N for N = 1..C as PNG.")] = None,
     per_query_csv: Annotated[
         Path | None,
-        typer.Option(help="Write one line per query and row: answer, correct, score, first correct rank."),
+        typer.Option(help="Write a line per query and row: answer, correct, score, confidence, first hit."),
     ] = None,
     force: Annotated[
         bool, typer.Option("--force", help="Overwrite the files --csv, --*-png and --*-csv name.")
@@ -208,11 +215,13 @@ def eval_cmd(
     max_speed: MaxSpeedOpt = SEQ_DEFAULTS.max_speed,
     jump_probability: JumpOpt = SEQ_DEFAULTS.jump_probability,
     trust_mass: TrustOpt = SEQ_DEFAULTS.trust_mass,
+    verify_all: VerifyAllOpt = False,
 ) -> None:
     """The paper's Table I on your data: Recall@1/5/10/20, storage and time per mode and matcher.
 
-    And when to trust an answer: over each query's top-1 score, the precision-recall AUC (average
-    precision), the recall at 100% precision and the score above which 99% of top-1 answers were right.
+    And when to trust an answer: over each answer's confidence (the one `vprdb query` writes per frame),
+    the precision-recall AUC (average precision), the recall at 100% precision and the confidence above
+    which 99% of the answers were right (single frame and, with --sequence, filtered).
     """
     from ..evaluate import evaluate_source, plot_pr, plot_recall, plot_sweep, write_csv, write_per_query
 
@@ -249,7 +258,10 @@ def eval_cmd(
                 estimator=estimator,
                 scoring=scoring,
                 sequence=SequenceSettings(
-                    max_speed=max_speed, jump_probability=jump_probability, trust_mass=trust_mass
+                    max_speed=max_speed,
+                    jump_probability=jump_probability,
+                    trust_mass=trust_mass,
+                    verify_reach=None if verify_all else SEQ_DEFAULTS.verify_reach,
                 )
                 if sequence
                 else None,
