@@ -88,8 +88,29 @@ def main() -> None:
             f"{mode:12s} {figures} {100 * r['single_r1']:10.1f} {100 * r['sequence_r1_verify_all']:21.1f} "
             f"{100 * r['sequence_r1']:18.1f}"
         )
+    print("the eval table's rows (+seq: the default pruning, forward stream), and when to trust them")
+    for r in report.rows + report.sweep:
+        d = r.as_dict()
+        name = r.mode + ("" if r.top_x is None else f" X={r.top_x}") + (" +seq" if r.sequence else "")
+        trust = "-" if r.pr is None else f"AUC {100 * d['pr_auc']:.1f} R@100%P {100 * d['recall@100p']:.1f}"
+        print(
+            f"  {name:16s} R@1 {100 * r.recall[1]:5.1f} storage {r.storage:.2f}  {trust}  "
+            f"99%P at {d.get('threshold@99p')}"
+        )
+    confidences = {
+        f"{mode} X={top_x}": [
+            {"query": t.name, "confidence": t.confidence, "correct": bool(c[:1].any())}
+            for t, c in zip(traces, report.correct[key], strict=True)
+        ]
+        for key, traces in report.traces.items()
+        for _, mode, top_x in [key]
+        if mode != "global"
+    }
     if args.out:
-        args.out.write_text(json.dumps({"map": args.map, "rows": rows}, indent=2))
+        table = [r.as_dict() for r in report.rows + report.sweep]
+        args.out.write_text(
+            json.dumps({"map": args.map, "rows": rows, "table": table, "confidences": confidences}, indent=2)
+        )
 
 
 if __name__ == "__main__":

@@ -122,10 +122,10 @@ class SequenceSettings:
     unlisted_likelihood: float = 1.0  # a place outside the shortlist, against a below-median candidate
     trust_mass: float = 0.3  # belief mass above which the sequence answer is trusted
     # Once the track is trusted, verify only the candidates within verify_reach places of it (None:
-    # verify all) and the first verify_first by retrieval, the way out of a wrong track: on GardensPoint
-    # about half of the 20 candidates were verified at the same recall (docs/sequence-tuning.md); with
-    # the first 3 only, a kidnapped stream took up to 27 frames to be found again instead of 20.
-    verify_reach: int | None = 6
+    # verify all) and the first verify_first by retrieval, the way out of a wrong track. On GardensPoint,
+    # Nordland and the synthetic street about 12 of the 20 candidates were verified, at a sequence
+    # Recall@1 within 0.7 of verifying all (docs/sequence-tuning.md).
+    verify_reach: int | None = 12
     verify_first: int = 5
 
 
