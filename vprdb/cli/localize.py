@@ -23,6 +23,7 @@ from .app import (
     ScoringOpt,
     SourceArg,
     TrustOpt,
+    VerifyAllOpt,
     app,
     check_new_file,
     check_port,
@@ -95,6 +96,7 @@ def query(
     max_speed: MaxSpeedOpt = SEQ_DEFAULTS.max_speed,
     jump_probability: JumpOpt = SEQ_DEFAULTS.jump_probability,
     trust_mass: TrustOpt = SEQ_DEFAULTS.trust_mass,
+    verify_all: VerifyAllOpt = False,
 ) -> None:
     """Localize a stream of frames: one JSON line per frame on stdout (a bad frame gives an error line).
 
@@ -119,7 +121,12 @@ def query(
             check_port(view_port, "--view-port")
         if reset_every < 0:
             raise VprdbError(f"--reset-every must be >= 0, 0 for never (got {reset_every})")
-        seq = SequenceSettings(max_speed=max_speed, jump_probability=jump_probability, trust_mass=trust_mass)
+        seq = SequenceSettings(
+            max_speed=max_speed,
+            jump_probability=jump_probability,
+            trust_mass=trust_mass,
+            verify_reach=None if verify_all else SEQ_DEFAULTS.verify_reach,
+        )
         if sequence:
             check_settings(seq)  # before the models load
         settings = QuerySettings(
@@ -255,12 +262,12 @@ def eval_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="Print the table as JSON on stdout.")] = False,
     csv_out: Annotated[Path | None, typer.Option("--csv", help="Write the table as CSV.")] = None,
     pr_png: Annotated[
-        Path | None, typer.Option(help="Plot precision-recall of trusting the top-1 by its score, as PNG.")
+        Path | None, typer.Option(help="Plot precision-recall of trusting answers by confidence, as PNG.")
     ] = None,
     recall_png: Annotated[Path | None, typer.Option(help="Plot Recall@N for N = 1..C as PNG.")] = None,
     per_query_csv: Annotated[
         Path | None,
-        typer.Option(help="Write one line per query and row: answer, correct, score, first correct rank."),
+        typer.Option(help="Write a line per query and row: answer, correct, score, confidence, first hit."),
     ] = None,
     force: Annotated[
         bool, typer.Option("--force", help="Overwrite the files --csv, --*-png and --*-csv name.")
@@ -273,11 +280,13 @@ def eval_cmd(
     max_speed: MaxSpeedOpt = SEQ_DEFAULTS.max_speed,
     jump_probability: JumpOpt = SEQ_DEFAULTS.jump_probability,
     trust_mass: TrustOpt = SEQ_DEFAULTS.trust_mass,
+    verify_all: VerifyAllOpt = False,
 ) -> None:
     """The paper's Table I on your data: Recall@1/5/10/20, storage and time per mode and matcher.
 
-    And when to trust an answer: over each query's top-1 score, the precision-recall AUC (average
-    precision), the recall at 100% precision and the score above which 99% of top-1 answers were right.
+    And when to trust an answer: over each answer's confidence (the one `vprdb query` writes per frame),
+    the precision-recall AUC (average precision), the recall at 100% precision and the confidence above
+    which 99% of the answers were right (single frame and, with --sequence, filtered).
     """
     from ..evaluate import evaluate_source, plot_pr, plot_recall, plot_sweep, write_csv, write_per_query
 
@@ -314,7 +323,10 @@ def eval_cmd(
                 estimator=estimator,
                 scoring=scoring,
                 sequence=SequenceSettings(
-                    max_speed=max_speed, jump_probability=jump_probability, trust_mass=trust_mass
+                    max_speed=max_speed,
+                    jump_probability=jump_probability,
+                    trust_mass=trust_mass,
+                    verify_reach=None if verify_all else SEQ_DEFAULTS.verify_reach,
                 )
                 if sequence
                 else None,
@@ -377,19 +389,28 @@ def _row_name(r) -> str:
 
 
 def trust_table(rows) -> Table:
-    """Per row: how far its top-1 score can be trusted (precision-recall over the top-1 scores)."""
-    table = Table(title="when to trust the top-1 (precision-recall over its score)")
-    for col in ("mode", "matcher", "PR AUC", "R@100%P", "score for 99%P"):
+    """Per row: how far its answers can be trusted (precision-recall over their confidence).
+
+    `vprdb query` writes the same confidence per frame; the global row has none and is ranked by distance.
+    """
+    table = Table(title="when to trust an answer (precision-recall over its confidence)")
+    for col in ("mode", "matcher", "PR AUC", "R@100%P", "confidence for 99%P"):
         table.add_column(col, justify="right" if col not in ("mode", "matcher") else "left")
     for r in rows:
         if r.pr is None:
             continue
         threshold = r.trust_threshold
+        if threshold is None:
+            cell = "not reached"
+        elif r.mode == "global":
+            cell = f"distance <= {-threshold:.4g}"
+        else:
+            cell = f">= {threshold:.4g}"
         table.add_row(
             _row_name(r),
             r.matcher,
             f"{100 * r.pr.average_precision:.1f}",
             f"{100 * r.pr.recall_at_full_precision:.1f}",
-            "not reached" if threshold is None else f">= {threshold:.4g}",
+            cell,
         )
     return table

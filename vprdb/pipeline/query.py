@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -31,7 +31,8 @@ class Candidate:
     """One shortlisted place after verification.
 
     score: what the ranking sorts by (the query's `scoring`); paper_score: inliers / (n_q + n_ref), the
-    scale-free evidence the sequence filter consumes whatever the ranking.
+    scale-free evidence the sequence filter consumes whatever the ranking; fused: the fused score, which
+    the answer's confidence is read from whatever the ranking.
     """
 
     place_id: int
@@ -40,6 +41,7 @@ class Candidate:
     inliers: int = 0
     kept_keypoints: int = 0
     paper_score: float = 0.0
+    fused: float = 0.0
 
 
 @dataclass
@@ -47,6 +49,7 @@ class QueryResult:
     candidates: list[Candidate]  # reranked: best first
     query_keypoints: int
     timings_ms: dict[str, float]
+    confidence: float = 0.0  # in [0, 1]: how likely the best candidate is right
     features: LocalFeatures | None = None
     matches: dict[int, MatchResult] | None = None  # place_id -> MatchResult (for the viewer)
 
@@ -142,16 +145,24 @@ class Localizer:
 
         Ties keep the global retrieval order.
         """
-        if self.query.scoring == "fused" and candidates:
+        if candidates:
             fused = scoring.fused_score(
                 np.array([c.inliers for c in candidates]),
                 np.array([c.global_distance for c in candidates]),
                 self.calibration,
             )
             for c, value in zip(candidates, fused, strict=True):
-                c.score = float(value)
+                c.fused = float(value)
+                if self.query.scoring == "fused":
+                    c.score = c.fused
         order = scoring.rank_order(np.array([c.score for c in candidates]))
         return [candidates[j] for j in order]
+
+    def confidence(self, ranked: list[Candidate]) -> float:
+        """In [0, 1]: how likely the top of a ranked shortlist is the right place (0 for no candidate)."""
+        if not ranked:
+            return 0.0
+        return scoring.answer_confidence(ranked[0].fused, ranked[0].inliers, self.calibration)
 
     def rematch(self, image: np.ndarray, place_id: int) -> tuple[LocalFeatures, MatchResult]:
         """The query's keypoints and their matches with one place's kept keypoints (what the view draws)."""
@@ -160,12 +171,25 @@ class Localizer:
         return features, self.matcher.match(features, reference, self.size)
 
     def localize(
-        self, image: np.ndarray, *, decode_ms: float = 0.0, keep_matches: bool = False
+        self,
+        image: np.ndarray,
+        *,
+        decode_ms: float = 0.0,
+        keep_matches: bool = False,
+        plausible: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> QueryResult:
+        """Answer one working-size image.
+
+        `plausible` maps the shortlist's place ids (C,) to a mask (C,) of those worth verifying (the
+        sequence filter's prior, see `TrajectoryTracker.plausible`); the others are left out of the answer.
+        """
         t0 = time.perf_counter()
         description, features, t = self.observe(image)
         t1 = time.perf_counter()
         ids, dists = self.shortlist(description)
+        if plausible is not None:
+            keep = plausible(ids)
+            ids, dists = ids[keep], dists[keep]
         t2 = time.perf_counter()
         refs = self.cache.get([int(i) for i in ids])
         t3 = time.perf_counter()
@@ -183,7 +207,14 @@ class Localizer:
             "total": decode_ms + (t5 - t0) * 1e3,
         }
         matches = {int(i): r for i, r in zip(ids, results, strict=True)} if keep_matches else None
-        return QueryResult(ranked, len(features), timings, features if keep_matches else None, matches)
+        return QueryResult(
+            ranked,
+            len(features),
+            timings,
+            self.confidence(ranked),
+            features if keep_matches else None,
+            matches,
+        )
 
 
 class KeptKeypointCache:
@@ -219,7 +250,10 @@ class KeptKeypointCache:
 
 
 def localize_frames(
-    localizer: Localizer, frames: Iterable[Frame], keep_matches: bool = False
+    localizer: Localizer,
+    frames: Iterable[Frame],
+    keep_matches: bool = False,
+    plausible: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> Iterator[tuple[Frame, QueryResult | None, str | None]]:
     """Stream frames through a localizer; a bad frame yields its error and the stream goes on."""
     for frame in frames:
@@ -230,4 +264,7 @@ def localize_frames(
             yield frame, None, str(exc)
             continue
         decode_ms = (time.perf_counter() - t0) * 1e3
-        yield frame, localizer.localize(image, decode_ms=decode_ms, keep_matches=keep_matches), None
+        result = localizer.localize(
+            image, decode_ms=decode_ms, keep_matches=keep_matches, plausible=plausible
+        )
+        yield frame, result, None

@@ -22,6 +22,7 @@ class StreamAnswer:
 def result_json(localizer: Localizer, frame: Frame, result: QueryResult, with_top: bool) -> dict:
     """One query's JSON line: the frame, the best place, its scores, and per-stage timings.
 
+    "confidence" in [0, 1] is how likely "place" is right (see `vprdb eval`'s threshold for 99% precision);
     "score" is what the ranking sorted by (fused: robust z units, higher is better; paper: equal to
     "paper_score", inliers / (query + candidate keypoints), in [0, 1]). A live source's frame also says
     "dropped": the frames it skipped since the one answered before.
@@ -31,6 +32,7 @@ def result_json(localizer: Localizer, frame: Frame, result: QueryResult, with_to
     out = {
         **_frame_head(frame),
         "place": meta(best.place_id),
+        "confidence": round(result.confidence, 4),
         "score": round(best.score, 5),
         "paper_score": round(best.paper_score, 5),
         "inliers": best.inliers,
@@ -66,7 +68,8 @@ def answer_stream(
     keep_matches: bool = False,
 ) -> Iterator[StreamAnswer]:
     """Localize each frame; with a tracker each line gains "sequence" (the filtered trajectory's answer)."""
-    for frame, result, error in localize_frames(localizer, frames, keep_matches=keep_matches):
+    plausible = tracker.plausible if tracker is not None else None
+    for frame, result, error in localize_frames(localizer, frames, keep_matches, plausible):
         if error:
             yield StreamAnswer(frame, {**_frame_head(frame), "error": error}, None)
             continue
