@@ -165,7 +165,7 @@ EstimatorOpt = Annotated[
     str | None,
     typer.Option(
         help="mnn-ransac's homography estimator: ransac (the paper's, default) or usac_accurate "
-        "(~20x faster verification; -3 R@1 on GardensPoint's hardest pair)."
+        "(~10x faster verification; -2.5 R@1 vanilla, -5 ES+PS on GardensPoint's hardest pair)."
     ),
 ]
 ScoringOpt = Annotated[

@@ -28,9 +28,10 @@ RANSAC_CONFIDENCE = 0.995
 MIN_HOMOGRAPHY_MATCHES = 4
 # The homography estimators on offer. Classic RANSAC (the paper's) runs all its iterations on a wrong
 # candidate: 31-60 ms per candidate on this CPU against 1.5-3.3 ms for OpenCV's USAC_ACCURATE. On
-# GardensPoint (benchmarks/bench_ransac.py, 100 queries) USAC kept Recall@1 on day_right -> night_right
-# (93.0 both) but lost 3 points on the hard day_left -> night_right pair (82.0 -> 79.0), so the paper's
-# RANSAC stays the default and USAC is the fast choice (`--estimator usac_accurate`).
+# GardensPoint with the fused ranking (benchmarks/bench_sequence_gp.py, 200 queries) USAC kept Recall@1
+# on day_right -> night_right (vanilla 94.0, ES+PS 94.0 -> 93.5) but lost on the held-out day_left ->
+# night_right pair (vanilla 80.0 -> 77.5, ES+PS 79.5 -> 74.5), so the paper's RANSAC stays the default
+# and USAC is the fast choice (`--estimator usac_accurate`).
 ESTIMATORS = {
     "ransac": cv2.RANSAC,
     "usac_accurate": cv2.USAC_ACCURATE,
