@@ -165,7 +165,7 @@ EstimatorOpt = Annotated[
     str | None,
     typer.Option(
         help="mnn-ransac's homography estimator: ransac (the paper's, default) or usac_accurate "
-        "(~20x faster verification; -3 R@1 on GardensPoint's hardest pair)."
+        "(~10x faster verification; -2.5 R@1 vanilla, -5 ES+PS on GardensPoint's hardest pair)."
     ),
 ]
 ScoringOpt = Annotated[
@@ -182,6 +182,14 @@ FormatOpt = typer.Option(
 )
 TrustOpt = Annotated[
     float, typer.Option(help="Sequence filter: belief mass above which the sequence answer is trusted.")
+]
+VerifyAllOpt = Annotated[
+    bool,
+    typer.Option(
+        "--verify-all",
+        help="Sequence filter: verify every candidate of every frame (by default a trusted track verifies "
+        "only the candidates near it and the first few by retrieval, about half as many).",
+    ),
 ]
 
 

@@ -22,14 +22,17 @@ class StreamAnswer:
 def result_json(localizer: Localizer, frame: Frame, result: QueryResult, with_top: bool) -> dict:
     """One query's JSON line: the frame, the best place, its scores, and per-stage timings.
 
+    "confidence" in [0, 1] is how likely "place" is right (see `vprdb eval`'s threshold for 99% precision);
     "score" is what the ranking sorted by (fused: robust z units, higher is better; paper: equal to
-    "paper_score", inliers / (query + candidate keypoints), in [0, 1]).
+    "paper_score", inliers / (query + candidate keypoints), in [0, 1]). A live source's frame also says
+    "dropped": the frames it skipped since the one answered before.
     """
     meta = localizer.place_meta
     best = result.best
     out = {
-        "frame": frame.name,
+        **_frame_head(frame),
         "place": meta(best.place_id),
+        "confidence": round(result.confidence, 4),
         "score": round(best.score, 5),
         "paper_score": round(best.paper_score, 5),
         "inliers": best.inliers,
@@ -51,6 +54,11 @@ def result_json(localizer: Localizer, frame: Frame, result: QueryResult, with_to
     return out
 
 
+def _frame_head(frame: Frame) -> dict:
+    """What names the frame in its line; "dropped" only for a live source's frames."""
+    return {"frame": frame.name} if frame.dropped is None else {"frame": frame.name, "dropped": frame.dropped}
+
+
 def answer_stream(
     localizer: Localizer,
     frames: Iterable[Frame],
@@ -60,9 +68,10 @@ def answer_stream(
     keep_matches: bool = False,
 ) -> Iterator[StreamAnswer]:
     """Localize each frame; with a tracker each line gains "sequence" (the filtered trajectory's answer)."""
-    for frame, result, error in localize_frames(localizer, frames, keep_matches=keep_matches):
+    plausible = tracker.plausible if tracker is not None else None
+    for frame, result, error in localize_frames(localizer, frames, keep_matches, plausible):
         if error:
-            yield StreamAnswer(frame, {"frame": frame.name, "error": error}, None)
+            yield StreamAnswer(frame, {**_frame_head(frame), "error": error}, None)
             continue
         line = result_json(localizer, frame, result, with_top)
         if tracker is not None:
