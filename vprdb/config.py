@@ -53,10 +53,13 @@ class MapSettings:
     jpeg_quality: int = 90
     vocabulary_frames: int = 200  # first-traverse frames the k-means vocabulary is fitted on
     seed: int = 0
-    # The exact engine (every sum exact, O(N) per new place) until the map holds `utility_switch_at`
-    # places (None: never), then the sampled estimator (O(samples) per place; vprdb/utility/estimator.py).
+    # The exact engine (every sum exact, O(N) per new place), or the sampled estimator (O(samples) per
+    # place; vprdb/utility/estimator.py). A map moves to the estimator only when asked: at
+    # `utility_switch_at` places if set, or on `vprdb utility --estimator sampled`. Grown place by place,
+    # the estimator's kept cluster sets agreed with the exact engine for none of a 10k synthetic map's
+    # places, so None (never) is the default.
     utility_estimator: UtilityEstimator = "exact"
-    utility_switch_at: int | None = 20_000
+    utility_switch_at: int | None = None
     utility_samples: int = 1024  # reservoir of the sampled estimator
 
     def __post_init__(self) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from pathlib import Path
 from typing import Annotated
@@ -55,29 +54,34 @@ def init(
         str | None,
         typer.Option(help="Engine the map starts with: 'exact' (default) or 'sampled' (bounded cost)."),
     ] = None,
-    switch_at: Annotated[
+    utility_switch_at: Annotated[
         int | None,
-        typer.Option(help="An exact map moves to the sampled estimator at this many places (default 20000)."),
+        typer.Option(
+            help="Opt in: an exact map moves to the sampled estimator when it reaches this many places "
+            "(default: never)."
+        ),
     ] = None,
-    never_switch: Annotated[
-        bool, typer.Option("--never-switch", help="Keep the exact engine however large the map grows.")
-    ] = False,
     utility_samples: Annotated[
         int | None, typer.Option(help="Reservoir size M of the sampled estimator (default 1024).")
     ] = None,
 ) -> None:
     """Create an empty map with its settings fixed (they are stored in the map).
 
-    Utility engines. `exact` keeps every ES/PS sum exact (equal to a batch recompute); each new place
-    costs O(N K D) and updates a row of every place it is a negative of, and an ingest re-reads all
-    sums at start: fine to ~20k places. `sampled` measures each new place's PS against a fixed
+    Utility engines. `exact` (the default) keeps every ES/PS sum exact (equal to a batch recompute); each
+    new place costs O(N K D) and updates a row of every place it is a negative of, and an ingest re-reads
+    all sums at start: fine to ~20k places. `sampled` measures each new place's PS against a fixed
     reservoir of M places (the M smallest seeded hashes of image content, so the same map gives the same
     reservoir whatever the order), corrected by the exact mean squared distance to all negatives (from
-    running sums); an insert costs O(M K D) and writes only its own rows. Against the exact engine on a
-    10k-place synthetic map and on GardensPoint: see the README ("How big can a map get") for the
-    measured agreement of kept cluster sets, ES bins and Recall@1. An exact map moves to `sampled` by
-    itself at --switch-at places, or on `vprdb utility MAP --estimator sampled`; the change is recorded
-    in the map (`vprdb utility MAP` shows it).
+    running sums); an insert costs O(M K D) and writes only its own rows.
+
+    The estimator is opt-in, and no map moves to it by itself: --utility-estimator sampled, or
+    --utility-switch-at N (an exact map moves at N places), or `vprdb utility MAP --estimator sampled`
+    later; the change is recorded in the map (`vprdb utility MAP` shows it). Measured on a 10k-place
+    synthetic map (M=1024), the fraction of places whose ES+PS kept cluster set equals the exact engine's:
+    0.984 with the whole map estimated at once (ES bins identical), but 0.000 on a map grown place by
+    place as ingest does (exact to 2k, then each place estimated when it came; ES bins differ): the
+    stored estimates go stale as the map grows. Re-estimate a grown map with `vprdb utility MAP
+    --estimator sampled`. README "How big can a map get" has the figures.
     """
     from ..store import MapStore
 
@@ -95,13 +99,9 @@ def init(
             positive_radius=radius,
             utility_distance=utility_distance,
             utility_estimator=utility_estimator,
-            utility_switch_at=switch_at,
+            utility_switch_at=utility_switch_at,
             utility_samples=utility_samples,
         )
-        if never_switch:
-            if switch_at is not None:
-                raise VprdbError("give --switch-at or --never-switch, not both")
-            settings = dataclasses.replace(settings, utility_switch_at=None)
         _check_models(settings)
         MapStore.create(map, settings).close()
     err.print(
