@@ -142,6 +142,21 @@ def test_a_map_of_the_first_release_upgrades_with_its_places_and_gains_a_calibra
         assert store.calibration() == {"noise_inliers": 12.0}
 
 
+def test_a_map_from_before_the_estimator_upgrades_to_the_exact_engine_and_never_switches(target):
+    store = MapStore.create(target, MapSettings(utility_switch_at=50))
+    with store.writer() as w:
+        w.ensure_traverse("day")
+    store.close()
+    downgrade_map(target, "0002")  # what a map of that release holds: no estimator in its settings
+    assert "utility_engine" not in columns(target)["map_meta"]
+    assert upgrade_map(target) == ("0002", migrate.head())
+    with MapStore.open(target, readonly=True) as store:
+        assert [t.name for t in store.traverses()] == ["day"]
+        assert store.settings.utility_estimator == "exact"
+        assert store.settings.utility_switch_at is None
+        assert store.utility_engine() == "exact"
+
+
 def test_a_map_from_a_newer_vprdb_is_refused(target, releases, monkeypatch):
     shipped, newer = releases
     path = target
