@@ -4,20 +4,31 @@ and a map that moves to it keeps every place and passes `vprdb utility --check`.
 from __future__ import annotations
 
 import hashlib
+import shutil
 
+import duckdb
 import numpy as np
 import pytest
-from conftest import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_utility import random_map
+from typer.testing import CliRunner
 
+from vprdb.cli import app
 from vprdb.config import map_settings
 from vprdb.pipeline import Ingestor, load_state, switch_estimator
 from vprdb.sources import open_source
 from vprdb.store import MapStore
 from vprdb.utility import batch_utility, ps_values
 from vprdb.utility.estimator import batch_sampled, content_rank, replay_sampled
+
+
+def cli(*args: str):
+    """`vprdb ...` in this process (the models and the map's engine are what is tested, not start-up)."""
+    result = CliRunner().invoke(app, list(args), env={"COLUMNS": "400"})
+    assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
+    assert "Traceback" not in result.stderr
+    return result
 
 
 def route_map(rng, n, k=6, d=8, radius=1.0):
@@ -91,47 +102,44 @@ def test_the_estimate_lies_within_its_bound_of_the_exact_ps(seed, n, size):
 
 @pytest.fixture(scope="module")
 def switched_map(street, tmp_path_factory):
-    """The synthetic street ingested into an exact map that moves to the estimator at 10 places."""
+    """Every 2nd frame of the synthetic street (12 places, small images) ingested 4 places a batch into
+    an exact map that moves to a 6-place reservoir estimator at 6 places: the batch that reaches 8 moves
+    it, the last batch is estimated against a reservoir smaller than the map."""
     path = tmp_path_factory.mktemp("estimator") / "street.vprdb"
     settings = map_settings(
         position_kind="frames",
-        max_keypoints=128,
-        width=320,
-        height=240,
-        utility_switch_at=10,
+        max_keypoints=64,
+        width=160,
+        height=120,
+        utility_switch_at=6,
         utility_samples=6,
     )
     events = []
     with MapStore.create(path, settings) as store:
-        report = Ingestor(store, events=lambda kind, payload: events.append((kind, payload))).run(
-            open_source(str(street.reference)), "reference"
-        )
+        report = Ingestor(
+            store, batch_size=4, events=lambda kind, payload: events.append((kind, payload))
+        ).run(open_source(str(street.reference), every=2), "reference")
     return path, report, events
 
 
 def test_a_map_that_moves_to_the_estimator_keeps_every_place_and_passes_the_check(switched_map, street):
     path, report, events = switched_map
-    frames = len(list(open_source(str(street.reference))))
-    assert report.ingested == frames
-    assert [p["places"] for kind, p in events if kind == "estimator"] == [
-        16
-    ]  # after the batch that crossed 10
+    frames = len(list(open_source(str(street.reference), every=2)))
+    assert report.ingested == frames == 12
+    assert [p["places"] for kind, p in events if kind == "estimator"] == [8]  # after the batch that crossed 6
     with MapStore.open(path, readonly=True) as store:
         assert store.place_count() == frames
         assert store.utility_engine() == "sampled"
         history = store.utility_history()
-        assert [(h["engine"], h["places"]) for h in history] == [("exact", 0), ("sampled", 16)]
+        assert [(h["engine"], h["places"]) for h in history] == [("exact", 0), ("sampled", 8)]
         assert len(store.utility_view()) == frames
-    proc = run_cli("utility", str(path), "--check", "--json")
-    assert '"estimator": "sampled"' in proc.stdout
-    assert "replayed vs stored state" in proc.stderr
+    result = cli("utility", str(path), "--check", "--json")
+    assert result.exit_code == 0, result.stderr
+    assert '"estimator": "sampled"' in result.stdout
+    assert "replayed vs stored state" in result.stderr
 
 
 def test_the_check_refuses_a_sampled_map_whose_sums_were_changed(switched_map, tmp_path):
-    import shutil
-
-    import duckdb
-
     path = tmp_path / "edited.vprdb"
     shutil.copy(switched_map[0], path)
     con = duckdb.connect(str(path))
@@ -139,15 +147,12 @@ def test_the_check_refuses_a_sampled_map_whose_sums_were_changed(switched_map, t
         "UPDATE place_clusters SET ps_sum = ps_sum * 1.01 WHERE place_id = (SELECT max(id) FROM places)"
     )
     con.close()
-    proc = run_cli("utility", str(path), "--check", check=False)
-    assert proc.returncode == 1
+    assert cli("utility", str(path), "--check").exit_code == 1
 
 
 def test_moving_back_to_exact_gives_the_batch_recompute_and_an_ingest_follows_the_engine(
     switched_map, tmp_path
 ):
-    import shutil
-
     path = tmp_path / "back.vprdb"
     shutil.copy(switched_map[0], path)
     with MapStore.open(path) as store:
@@ -155,19 +160,32 @@ def test_moving_back_to_exact_gives_the_batch_recompute_and_an_ingest_follows_th
         assert moved == {"changed": True, "engine": "exact", "from": "sampled", "places": store.place_count()}
         assert type(load_state(store)).__name__ == "MapUtilityState"
         assert store.moments() == (None, 0)
-    run_cli("utility", str(path), "--check")
-    proc = run_cli("utility", str(path), "--estimator", "sampled")
-    assert "moved exact -> sampled" in proc.stderr
-    run_cli("utility", str(path), "--check")
+    assert cli("utility", str(path), "--check").exit_code == 0
+    result = cli("utility", str(path), "--estimator", "sampled", "--check")  # moves, then checks
+    assert result.exit_code == 0, result.stderr
+    assert "moved exact -> sampled" in result.stderr
 
 
-def test_init_explains_and_stores_the_estimator(tmp_path):
-    assert "sampled" in run_cli("init", "--help").stdout
+def test_init_explains_the_estimator_is_opt_in_and_stores_it(tmp_path):
+    help_text = " ".join(cli("init", "--help").stdout.split())
+    assert "The estimator is opt-in, and no map moves to it by itself" in help_text
+    assert "0.984" in help_text and "0.000" in help_text
+    plain = tmp_path / "plain.vprdb"
+    assert cli("init", str(plain)).exit_code == 0
+    with MapStore.open(plain, readonly=True) as store:  # never moves unless asked
+        assert store.settings.utility_switch_at is None
+        assert store.utility_engine() == "exact"
     path = tmp_path / "big.vprdb"
-    run_cli("init", str(path), "--utility-estimator", "sampled", "--utility-samples", "256")
+    result = cli("init", str(path), "--utility-estimator", "sampled", "--utility-samples", "256")
+    assert result.exit_code == 0, result.stderr
     with MapStore.open(path, readonly=True) as store:
         assert store.settings.utility_estimator == "sampled"
         assert store.settings.utility_samples == 256
         assert store.utility_engine() == "sampled"
-    proc = run_cli("init", str(tmp_path / "bad.vprdb"), "--utility-estimator", "guess", check=False)
-    assert proc.returncode == 1 and "utility_estimator must be one of exact, sampled" in proc.stderr
+    moving = tmp_path / "moving.vprdb"
+    assert cli("init", str(moving), "--utility-switch-at", "5000").exit_code == 0
+    with MapStore.open(moving, readonly=True) as store:
+        assert store.settings.utility_switch_at == 5000
+        assert store.utility_engine() == "exact"
+    result = cli("init", str(tmp_path / "bad.vprdb"), "--utility-estimator", "guess")
+    assert result.exit_code == 1 and "utility_estimator must be one of exact, sampled" in result.stderr
