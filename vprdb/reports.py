@@ -8,6 +8,7 @@ import numpy as np
 
 from . import utility
 from .store import MapStore
+from .utility.estimator import batch_sampled, replay_sampled
 
 
 def map_info(target: str) -> dict:
@@ -33,6 +34,7 @@ def map_info(target: str) -> dict:
                 "low_clusters": [int(k) for k in np.flatnonzero(~view.es_high)] if n else [],
             },
             "clusters_per_place": float(view.presence.sum(1).mean()) if n else 0.0,
+            "utility_estimator": store.utility_engine(),
         }
 
 
@@ -41,12 +43,18 @@ def utility_report(target: str, recompute: bool = False) -> dict:
         view = store.utility_view()
         names = {t.id: t.name for t in store.traverses()}
         settings = store.settings
+        engine = store.utility_engine()
+        history = store.utility_history()
         if recompute:  # the descriptors only to recompute from them
             rows = store.utility_rows()
             es_sum, _ = store.es_state()
+            index = store.place_index() if engine == "sampled" else None
+            moments = store.moments()
     data = {
         "map": target,
         "places": len(view),
+        "estimator": engine,
+        "history": history,
         "clusters": [
             {
                 "cluster": k,
@@ -68,7 +76,9 @@ def utility_report(target: str, recompute: bool = False) -> dict:
             )
         ],
     }
-    if recompute:
+    if recompute and engine == "sampled":
+        data.update(_sampled_check(settings, view, rows, es_sum, index, moments, history))
+    elif recompute:
         slices = utility.distance_slices(rows.vlad, rows.residuals, settings.utility_distance)
         batch = utility.batch_utility(slices, rows.presence, rows.positions, settings.positive_radius)
         data["max_relative_difference"] = max(
@@ -77,6 +87,45 @@ def utility_report(target: str, recompute: bool = False) -> dict:
             _relative_difference(batch.neg_count.astype(float), rows.neg_count.astype(float)),
         )
     return data
+
+
+def _sampled_check(settings, view, rows, es_sum, index, moments, history) -> dict:
+    """A map under the estimator against its replay (`replay_sampled`: the estimator run again over the
+    places in commit order, from the size at which the map moved to it): `max_relative_difference`.
+
+    Each place's PS was estimated when it came, against the map as it was then; `drift` says how far
+    those estimates lie from estimating every place afresh against today's map, in the terms a query
+    sees (kept ES+PS cluster sets, ES bins). It is reported, not checked: `--estimator` again refreshes.
+    """
+    s = settings
+    slices = utility.distance_slices(rows.vlad, rows.residuals, s.utility_distance)
+    args = (rows.presence, rows.positions, s.positive_radius, s.utility_samples)
+    switched_at = next((h["places"] for h in reversed(history) if h.get("engine") == "sampled"), 0)
+    replay = replay_sampled(index.ranks, slices, *args, switched_at)
+    values, pairs = moments
+    stored_moments = np.zeros_like(replay.moments.to_array()) if values is None else values
+    difference = max(
+        _relative_difference(replay.state.ps_sum, rows.ps_sum),
+        _relative_difference(replay.state.neg_count.astype(float), rows.neg_count.astype(float)),
+        _relative_difference(replay.state.es_sum, es_sum),
+        _relative_difference(replay.moments.to_array(), stored_moments),
+        _relative_difference(np.array([float(replay.moments.negative_pairs)]), np.array([float(pairs)])),
+    )
+    fresh = batch_sampled(index.place_ids, index.ranks, slices, *args)
+    fresh_view = utility.UtilityView.build(
+        view.place_ids, view.traverse_ids, view.seq_index, view.positions, view.presence, fresh.state
+    )
+    every = np.arange(len(view))
+    same = (view.kept(every, "es+ps") == fresh_view.kept(every, "es+ps")).all(1)
+    stored_ps = np.nan_to_num(view.ps.astype(np.float64))
+    return {
+        "max_relative_difference": difference,
+        "drift": {
+            "kept_identical": float(same.mean()) if len(same) else 1.0,
+            "es_bins_identical": bool((view.es_high == fresh_view.es_high).all()),
+            "max_relative_ps": _relative_difference(np.nan_to_num(utility.ps_values(fresh.state)), stored_ps),
+        },
+    }
 
 
 def _relative_difference(a: np.ndarray, b: np.ndarray) -> float:

@@ -50,8 +50,39 @@ def init(
     utility_distance: Annotated[
         str | None, typer.Option(help="'official' (final VLAD slices) or 'raw' (residual sums).")
     ] = None,
+    utility_estimator: Annotated[
+        str | None,
+        typer.Option(help="Engine the map starts with: 'exact' (default) or 'sampled' (bounded cost)."),
+    ] = None,
+    utility_switch_at: Annotated[
+        int | None,
+        typer.Option(
+            help="Opt in: an exact map moves to the sampled estimator when it reaches this many places "
+            "(default: never)."
+        ),
+    ] = None,
+    utility_samples: Annotated[
+        int | None, typer.Option(help="Reservoir size M of the sampled estimator (default 1024).")
+    ] = None,
 ) -> None:
-    """Create an empty map with its settings fixed (they are stored in the map)."""
+    """Create an empty map with its settings fixed (they are stored in the map).
+
+    Utility engines. `exact` (the default) keeps every ES/PS sum exact (equal to a batch recompute); each
+    new place costs O(N K D) and updates a row of every place it is a negative of, and an ingest re-reads
+    all sums at start: fine to ~20k places. `sampled` measures each new place's PS against a fixed
+    reservoir of M places (the M smallest seeded hashes of image content, so the same map gives the same
+    reservoir whatever the order), corrected by the exact mean squared distance to all negatives (from
+    running sums); an insert costs O(M K D) and writes only its own rows.
+
+    The estimator is opt-in, and no map moves to it by itself: --utility-estimator sampled, or
+    --utility-switch-at N (an exact map moves at N places), or `vprdb utility MAP --estimator sampled`
+    later; the change is recorded in the map (`vprdb utility MAP` shows it). Measured on a 10k-place
+    synthetic map (M=1024), the fraction of places whose ES+PS kept cluster set equals the exact engine's:
+    0.984 with the whole map estimated at once (ES bins identical), but 0.000 on a map grown place by
+    place as ingest does (exact to 2k, then each place estimated when it came; ES bins differ): the
+    stored estimates go stale as the map grows. Re-estimate a grown map with `vprdb utility MAP
+    --estimator sampled`. README "How big can a map get" has the figures.
+    """
     from ..store import MapStore
 
     with user_errors():
@@ -67,6 +98,9 @@ def init(
             position_kind=position_kind,
             positive_radius=radius,
             utility_distance=utility_distance,
+            utility_estimator=utility_estimator,
+            utility_switch_at=utility_switch_at,
+            utility_samples=utility_samples,
         )
         _check_models(settings)
         MapStore.create(map, settings).close()
@@ -140,6 +174,11 @@ def ingest(
                 if kind == "bad":
                     bar.console.print(
                         styled("skipped", "yellow", payload["error"]), highlight=False, soft_wrap=True
+                    )
+                elif kind == "estimator":
+                    bar.console.print(
+                        f"the map reached {payload['places']} places: its utility now follows the "
+                        f"{payload['engine']} estimator (recorded in the map)"
                     )
                 elif kind == "vocabulary":
                     bar.console.print(
@@ -260,15 +299,43 @@ def utility_cmd(
     check: Annotated[
         bool,
         typer.Option(
-            help="With --recompute: compare with the stored incremental state; exit 1 above 1e-6 relative."
+            help="Compare the stored sums with a recompute under the map's engine (exact: a batch "
+            "recompute; sampled: the estimator replayed in commit order); exit 1 above 1e-6 relative. "
+            "Implies --recompute."
         ),
     ] = False,
+    estimator: Annotated[
+        str | None,
+        typer.Option(
+            help="Move the map to this engine ('exact' or 'sampled'), recomputing its sums in one "
+            "transaction; recorded in the map. 'sampled' on a sampled map re-estimates every place "
+            "against the map as it is now. Exact is O(N^2): for maps of up to some 20k places."
+        ),
+    ] = None,
+    samples: Annotated[
+        int | None, typer.Option(help="With --estimator sampled: a new reservoir size M for the map.")
+    ] = None,
     places: Annotated[int, typer.Option(help="How many places' rankings to show (all with --json).")] = 10,
 ) -> None:
-    """ES utility and bin per cluster, and per place its PS-ranked clusters."""
+    """ES utility and bin per cluster, and per place its PS-ranked clusters; the map's utility engine."""
     from ..reports import utility_report
 
+    recompute = recompute or check
     with user_errors():
+        if samples is not None and estimator is None:
+            raise VprdbError("--samples goes with --estimator sampled")
+        if estimator is not None:
+            from ..pipeline import switch_estimator
+            from ..store import MapStore
+
+            with MapStore.open(map) as store:
+                moved = switch_estimator(store, estimator, "vprdb utility --estimator", samples)
+            if moved["changed"]:
+                err.print(
+                    f"{map}: utility moved {moved['from']} -> {moved['engine']} ({moved['places']} places)"
+                )
+            else:
+                err.print(f"{map}: its utility already follows the {moved['engine']} engine")
         data = utility_report(map, recompute=recompute)
     if as_json:
         emit(data)
@@ -283,9 +350,21 @@ def utility_cmd(
         err.print(table)
         for p in data["rankings"][:places]:
             err.print(f"place {p['place_id']} ({p['traverse']} #{p['seq_index']}): {p['ranking']}")
+    if not as_json:
+        err.print(f"utility estimator: {data['estimator']}")
     if recompute:
         diff = data["max_relative_difference"]
-        err.print(f"batch recompute vs stored incremental state: max relative difference {diff:.2e}")
+        drift = data.get("drift")
+        if drift is None:
+            err.print(f"batch recompute vs stored incremental state: max relative difference {diff:.2e}")
+        else:
+            err.print(f"sampled estimator replayed vs stored state: max relative difference {diff:.2e}")
+            err.print(
+                f"stored estimates (each made when its place came) vs estimating every place today: "
+                f"{drift['kept_identical']:.3f} of places keep the same ES+PS clusters, ES bins "
+                f"{'identical' if drift['es_bins_identical'] else 'different'}, max relative PS change "
+                f"{drift['max_relative_ps']:.2e} (`--estimator sampled` again re-estimates all)"
+            )
         if check and diff > 1e-6:
             raise typer.Exit(1)
 

@@ -48,6 +48,10 @@ map_meta = sa.Table(
     sa.Column("es_sum", sa.LargeBinary, nullable=False),  # (K,) float64
     sa.Column("es_places", sa.BigInteger, nullable=False),  # places the ES sums cover
     sa.Column("calibration", sa.Text),  # JSON: the scoring's calibration on the map's own places
+    sa.Column("utility_engine", sa.Text),  # "exact" or "sampled": what the stored sums mean now
+    sa.Column("utility_history", sa.Text),  # JSON list: each change of engine (places, time, reason)
+    sa.Column("utility_moments", sa.LargeBinary),  # sampled: (K*D + K,) float64 running sums
+    sa.Column("negative_pairs", sa.BigInteger),  # sampled: ordered (place, negative) pairs, exact
 )
 
 traverses = sa.Table(
@@ -93,6 +97,15 @@ place_clusters = sa.Table(
     sa.Column("residual", sa.LargeBinary, nullable=False),  # (D,) float32 raw residual sum V_K
     sa.Column("ps_sum", sa.Double, nullable=False),
     sa.Column("num_keypoints", sa.Integer, nullable=False),
+)
+
+# The sampled estimator's reservoir order of every place: a seeded hash of its sha256 (a table of its
+# own: DuckDB cannot drop a column of a table others reference, so a downgrade drops the table).
+place_ranks = sa.Table(
+    "place_ranks",
+    metadata,
+    sa.Column("place_id", sa.BigInteger, primary_key=True, autoincrement=False),
+    sa.Column("rank", sa.BigInteger, nullable=False),
 )
 
 # Only clusters that own keypoints get a row; a query reads the rows of the clusters it keeps, by

@@ -7,6 +7,7 @@ connection; other backends use a multi-row INSERT and stage deltas through a tem
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -22,9 +23,19 @@ from ..errors import VprdbError
 from ..types import LocalFeatures
 from .blobs import from_blob, to_blob
 from .engine import utf8
-from .reads import utility_rows
-from .records import PlaceRecord, UtilityRows
-from .schema import KEY_STRIDE, keypoints, map_meta, place_clusters, place_id_seq, places, traverses, utc_now
+from .reads import place_index, slices_of, unranked_places, utility_rows
+from .records import PlaceIndex, PlaceRecord, UtilityRows
+from .schema import (
+    KEY_STRIDE,
+    keypoints,
+    map_meta,
+    place_clusters,
+    place_id_seq,
+    place_ranks,
+    places,
+    traverses,
+    utc_now,
+)
 
 _stage_names = count()
 
@@ -63,11 +74,46 @@ class MapWriter:
         """Store the scoring's calibration (a small JSON record; None forgets it)."""
         self._meta(calibration=None if record is None else json.dumps(dict(record), sort_keys=True))
 
+    def es_state(self) -> tuple[np.ndarray, int]:
+        blob, n = self._conn.execute(sa.select(map_meta.c.es_sum, map_meta.c.es_places)).one()
+        return from_blob(blob, "f8"), int(n)
+
     def set_es(self, es_sum: np.ndarray, n_places: int) -> None:
         es_sum = np.asarray(es_sum, np.float64)
         if es_sum.shape != (self._k,):
             raise VprdbError(f"ES sums must be ({self._k},), got shape {es_sum.shape}")
         self._meta(es_sum=to_blob(es_sum, "f8"), es_places=int(n_places))
+
+    def utility_engine(self) -> str:
+        """The engine the stored sums follow, as this transaction sees it."""
+        return self._conn.execute(sa.select(map_meta.c.utility_engine)).scalar_one() or "exact"
+
+    def set_utility_engine(self, engine: str, record: Mapping[str, object]) -> None:
+        """Move the map to `engine`, appending `record` (places, reason, ...) to its history."""
+        old = self._conn.execute(sa.select(map_meta.c.utility_history)).scalar_one()
+        history = [*json.loads(old or "[]"), {**record, "engine": engine, "at": utc_now().isoformat()}]
+        self._meta(utility_engine=engine, utility_history=json.dumps(history, sort_keys=True))
+
+    def moments(self) -> tuple[np.ndarray | None, int]:
+        """The sampled estimator's stored running sums (float64 vector) and ordered negative pairs."""
+        blob, pairs = self._conn.execute(
+            sa.select(map_meta.c.utility_moments, map_meta.c.negative_pairs)
+        ).one()
+        return (None if blob is None else from_blob(blob, "f8")), int(pairs or 0)
+
+    def set_moments(self, values: np.ndarray | None, negative_pairs: int | None) -> None:
+        self._meta(
+            utility_moments=None if values is None else to_blob(np.asarray(values, np.float64), "f8"),
+            negative_pairs=None if negative_pairs is None else int(negative_pairs),
+        )
+
+    def set_utility_samples(self, samples: int) -> MapSettings:
+        """Change the estimator's reservoir size, the one setting a map may change after creation (its
+        meaning is only the sampled estimator's, and moving to it recomputes every sum)."""
+        text = self._conn.execute(sa.select(map_meta.c.settings)).scalar_one()
+        settings = dataclasses.replace(MapSettings.from_json(text), utility_samples=samples)
+        self._meta(settings=settings.to_json())
+        return settings
 
     def _meta(self, **values) -> None:
         self._conn.execute(sa.update(map_meta).where(map_meta.c.id == 1).values(**values))
@@ -90,6 +136,21 @@ class MapWriter:
         """Places committed (by any writer) after `last_place_id`, as this transaction sees them."""
         return utility_rows(self._conn, self._k, last_place_id)
 
+    def place_index(self, after_id: int = 0) -> PlaceIndex:
+        return place_index(self._conn, after_id)
+
+    def slices_of(self, place_ids: Sequence[int], kind: str) -> tuple[np.ndarray, np.ndarray]:
+        """(ids in id order, (n, K, D) distance slices of `kind`) of the named places."""
+        return slices_of(self._conn, self._k, place_ids, kind)
+
+    def unranked_places(self) -> tuple[np.ndarray, list[str]]:
+        return unranked_places(self._conn)
+
+    def set_sample_ranks(self, place_ids: np.ndarray, ranks: np.ndarray) -> None:
+        """Give places their reservoir rank (places stored before ranks existed)."""
+        rows = [{"place_id": int(i), "rank": int(r)} for i, r in zip(place_ids, ranks, strict=True)]
+        insert_rows(self._conn, place_ranks, rows)
+
     def add_places(self, records: Sequence[PlaceRecord]) -> list[int]:
         """Store whole places (image, descriptions, cluster rows, keypoints by cluster); ids in order."""
         if not records:
@@ -106,6 +167,12 @@ class MapWriter:
             insert_rows(self._conn, place_clusters, cluster_rows)
             if keypoint_rows:
                 insert_rows(self._conn, keypoints, keypoint_rows)
+            ranks = [
+                {"place_id": pid, "rank": int(rec.sample_rank)}
+                for pid, rec in zip(ids, records, strict=True)
+                if rec.sample_rank is not None
+            ]
+            insert_rows(self._conn, place_ranks, ranks)
         except (sa.exc.IntegrityError, duckdb.ConstraintException) as e:
             reason = str(getattr(e, "orig", None) or e).splitlines()[0]
             raise VprdbError(
