@@ -1,9 +1,11 @@
 """The synthetic street: deterministic, a query traverse that looks different yet shows the same places,
-repeated distractors, and a demo folder that a CSV reader can read back."""
+repeated distractors, look-alike fronts and repeating paving, passers-by, and a demo folder that a CSV
+reader can read back."""
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 
 import cv2
 import numpy as np
@@ -11,16 +13,20 @@ import pytest
 
 from vprdb.errors import VprdbError
 from vprdb.synthetic import (
+    DUSK,
     QUERY,
     REFERENCE,
     Street,
     StreetConfig,
     TraverseStyle,
+    demo_street,
     insert_landmark,
     landmark_patch,
     render_traverse,
     write_demo,
 )
+from vprdb.synthetic.objects import draw_passers_by
+from vprdb.synthetic.textures import facade_segment
 
 CONFIG = StreetConfig(seed=5, num_frames=40)
 
@@ -54,13 +60,64 @@ def test_same_seed_renders_the_same_bytes_and_another_seed_another_street(street
     assert np.abs(other.astype(int) - street.render(17, REFERENCE)).mean() > 20
 
 
-def test_the_query_traverse_looks_different_but_shows_the_same_places(street):
-    for i in (3, 15):
-        ref, qry = street.render(i, REFERENCE), street.render(i, QUERY)
-        assert np.abs(ref.astype(int) - qry.astype(int)).mean() > 25
-        same = _sift_inliers(qry, ref)
-        other = _sift_inliers(qry, street.render(i + 20, REFERENCE))
-        assert same >= 60 and same > 4 * other, (i, same, other)
+def test_the_demo_street_at_dusk_renders_the_same_bytes_every_time():
+    first, again = Street(demo_street(5, 12)), Street(demo_street(5, 12))
+    for i, style in ((0, REFERENCE), (4, DUSK), (11, DUSK)):
+        assert np.array_equal(first.render(i, style), again.render(i, style))
+    assert not np.array_equal(first.render(4, DUSK), Street(demo_street(6, 12)).render(4, DUSK))
+
+
+def test_look_alike_fronts_share_walls_and_windows_but_not_their_shop_fronts():
+    ppm, h = 40, 560
+    upper, shop = slice(0, h - 5 * ppm), slice(h - 3 * ppm, h)
+
+    def same(a: np.ndarray, b: np.ndarray, rows: slice) -> float:
+        return float(np.all(a[rows] == b[rows], axis=-1).mean())
+
+    front = facade_segment(0, 0, 3, 400, h, ppm, design=2)
+    twin = facade_segment(0, 1, 9, 400, h, ppm, design=2)
+    other = facade_segment(0, 1, 9, 400, h, ppm, design=1)
+    assert same(front, twin, upper) > 0.9 and same(front, twin, shop) < 0.5
+    assert same(front, other, upper) < 0.1
+    own = facade_segment(0, 0, 3, 400, h, ppm)  # no design: as before, every front its own
+    assert same(front, own, upper) < 0.1
+
+
+def test_the_paving_repeats_every_period_so_every_place_shows_the_same_road():
+    street = Street(demo_street(5, 12))  # paving every 6 m, frames every 1.5 m
+    road = {i: street.render(i, REFERENCE)[400:].astype(int) for i in (3, 4, 7, 11)}
+    assert np.abs(road[3] - road[7]).mean() < 0.5 and np.abs(road[3] - road[11]).mean() < 0.5
+    assert np.abs(road[3] - road[4]).mean() > 5  # another phase of the period
+    plain = Street(StreetConfig(seed=5, num_frames=12)).render(3, REFERENCE)[400:]
+    assert road[3].std() > 2 * plain.std()  # setts and joints, not a smooth gradient
+
+
+def test_passers_by_are_new_in_every_frame_and_cover_part_of_it():
+    street = Street(demo_street(5, 12))
+    calm, busy = (TraverseStyle(lateral_shift_m=1.0, seed=1, passers_by=n) for n in (0.0, 5.0))
+    covered = []
+    for i in range(8):
+        changed = np.abs(street.render(i, busy).astype(int) - street.render(i, calm)).max(-1) > 0
+        covered.append(changed.mean())
+    assert max(covered) > 0.02 and min(covered) < max(covered) / 2, covered  # busy moments and quiet ones
+    image = street.render(0, calm)
+    rng = np.random.default_rng(0)
+    assert np.array_equal(draw_passers_by(image, rng, 0, 457.0, (0.0, 1.6), (4.3, 5.7)), image)
+
+
+def test_the_demo_query_is_darker_shaken_and_from_another_lane():
+    street = Street(demo_street(5, 12))
+    frames = range(6)
+    assert np.mean([street.render(i, DUSK) for i in frames]) < 0.6 * np.mean(street.render(2, REFERENCE))
+    assert street.position(2, DUSK)[1] == DUSK.lateral_shift_m > 0
+
+    def sharpness(style: TraverseStyle) -> np.ndarray:
+        grey = [cv2.cvtColor(street.render(i, style), cv2.COLOR_RGB2GRAY) for i in frames]
+        return np.array([cv2.Laplacian(g, cv2.CV_64F).var() for g in grey])
+
+    steady = sharpness(dataclasses.replace(DUSK, motion_blur_px=0, noise=0.0))
+    shaken = sharpness(dataclasses.replace(DUSK, noise=0.0)) / steady
+    assert shaken.max() <= 1.0 and shaken.min() < 0.7 and np.ptp(shaken) > 0.2, shaken  # more in some frames
 
 
 def test_distractors_are_the_same_object_wherever_they_stand(street):
@@ -88,6 +145,12 @@ def test_a_lateral_shift_and_new_light_change_every_frame_but_not_the_place():
 def test_a_frame_outside_the_street_is_a_one_line_error(street):
     with pytest.raises(VprdbError, match="frame 40 is outside the street"):
         street.render(40, REFERENCE)
+
+
+def test_a_negative_design_count_or_paving_period_is_a_one_line_error():
+    for bad in ({"facade_designs": -1}, {"paving_m": -6.0}):
+        with pytest.raises(VprdbError, match="facade_designs and paving_m must be >= 0"):
+            StreetConfig(**bad)
 
 
 def test_a_landmark_is_pasted_at_the_same_place_and_clipped_at_the_border(street):

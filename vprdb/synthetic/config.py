@@ -30,10 +30,14 @@ class StreetConfig:
     pixels_per_metre: int = 40
     far_m: float = 80.0  # haze is complete here
     tile_m: float = 48.0
+    facade_designs: int = 0  # 0: every building front its own; n: fronts share n designs (look-alikes)
+    paving_m: float = 0.0  # 0: a plain road; > 0: paving and road marks repeating every that many metres
 
     def __post_init__(self) -> None:
         if self.num_frames < 1 or self.step_m <= 0 or self.width < 16 or self.height < 16:
             raise VprdbError(f"bad StreetConfig: need frames >= 1, step > 0 and an image >= 16 px ({self})")
+        if self.facade_designs < 0 or self.paving_m < 0:
+            raise VprdbError(f"bad StreetConfig: facade_designs and paving_m must be >= 0 ({self})")
         if self.distractor_every_m <= 0 or self.kerb_offset_m >= self.facade_offset_m:
             raise VprdbError("bad StreetConfig: distractors need spacing > 0 and to stand before facades")
 
@@ -50,6 +54,8 @@ class TraverseStyle:
     yaw_jitter_deg: float = 0.0  # per-frame yaw drawn uniformly in +- this
     seed: int = 0
     blur: float = 0.0  # Gaussian sigma in pixels (0: none)
+    motion_blur_px: int = 0  # longest horizontal motion-blur streak; each frame draws 1..this (0: none)
+    passers_by: float = 0.0  # mean count of pedestrians and vehicles per frame, new in every frame
 
 
 REFERENCE = TraverseStyle()
@@ -62,6 +68,24 @@ QUERY = TraverseStyle(
     yaw_jitter_deg=1.5,
     seed=1,
 )
+# The demo's query: dusk from the other lane, the camera shaking, passers-by in every frame.
+DUSK = TraverseStyle(
+    lateral_shift_m=1.0,
+    brightness=0.65,
+    gamma=1.5,
+    colour_cast=(0.85, 0.92, 1.15),
+    noise=4.0,
+    yaw_jitter_deg=2.0,
+    seed=1,
+    motion_blur_px=6,
+    passers_by=5.0,
+)
+
+
+def demo_street(seed: int = 0, num_frames: int = 60) -> StreetConfig:
+    """The demo's street: look-alike building fronts (four designs) over paving and road marks that
+    repeat every 6 m, so much of every frame is seen at many places."""
+    return StreetConfig(seed=seed, num_frames=num_frames, facade_designs=4, paving_m=6.0)
 
 
 def seeded_rng(*keys: int) -> np.random.Generator:

@@ -1,7 +1,9 @@
-"""Kerb objects: the repeated distractors (car, lamp post, tree, bus-stop sign) and the pasted landmark.
+"""Street objects: the repeated kerb distractors (car, lamp post, tree, bus-stop sign), the passers-by of
+one traverse, and the pasted landmark.
 
 The distractors are identical every few metres, which is what environment-specific utility must learn to
-ignore; the landmark is one distinctive patch that the case study pastes into frames.
+ignore; passers-by (pedestrians, vehicles) are new in every frame, occluding the street and adding
+clutter that matches nothing; the landmark is one distinctive patch that the case study pastes into frames.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import math
 import cv2
 import numpy as np
 
-from .config import seeded_rng
+from .config import random_colour, seeded_rng
 from .textures import draw_poster
 
 
@@ -120,4 +122,80 @@ def insert_landmark(image: np.ndarray, patch: np.ndarray, xy: tuple[int, int]) -
     x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + w, image.shape[1]), min(y + h, image.shape[0])
     if x1 > x0 and y1 > y0:
         out[y0:y1, x0:x1] = patch[y0 - y : y1 - y, x0 - x : x1 - x]
+    return out
+
+
+def _person(img: np.ndarray, rng: np.random.Generator, foot: tuple[float, float], ppm: float) -> None:
+    """A pedestrian seen at `ppm` pixels per metre, feet at `foot` = (u, v)."""
+    u, v = foot
+    coat, legs = random_colour(rng, 10, 220), random_colour(rng, 10, 120)
+
+    def pt(x: float, z: float) -> tuple[int, int]:
+        return round(u + x * ppm), round(v - z * ppm)
+
+    stride = float(rng.uniform(-0.25, 0.25))
+    for dx in (-stride, stride):
+        cv2.line(img, pt(-0.05, 0.85), pt(-0.05 + dx, 0.0), legs, max(1, round(0.12 * ppm)), cv2.LINE_AA)
+    torso = np.array([pt(-0.22, 0.8), pt(0.22, 0.8), pt(0.18, 1.45), pt(-0.18, 1.45)])
+    cv2.fillConvexPoly(img, torso, coat, cv2.LINE_AA)
+    for side in (-1, 1):
+        hand = pt(side * (0.28 + 0.1 * rng.random()), 0.85 + 0.2 * rng.random())
+        cv2.line(img, pt(side * 0.18, 1.4), hand, coat, max(1, round(0.08 * ppm)), cv2.LINE_AA)
+    skin = random_colour(rng, 90, 230)
+    cv2.circle(img, pt(0, 1.58), max(1, round(0.11 * ppm)), skin, -1, cv2.LINE_AA)
+    if rng.random() < 0.5:  # a bag or a rucksack
+        cv2.rectangle(img, pt(0.2, 1.0), pt(0.42, 1.3), random_colour(rng, 10, 200), -1)
+
+
+def _vehicle(img: np.ndarray, rng: np.random.Generator, foot: tuple[float, float], ppm: float) -> None:
+    """A car, van or bus seen from behind or in front, `ppm` pixels per metre, wheels' base at `foot`."""
+    u, v = foot
+    width, height = float(rng.uniform(1.8, 2.5)), float(rng.uniform(1.4, 3.2))
+
+    def pt(x: float, z: float) -> tuple[int, int]:
+        return round(u + x * ppm), round(v - z * ppm)
+
+    half = width / 2
+    for side in (-1, 1):
+        cv2.rectangle(img, pt(side * (half - 0.45), 0.0), pt(side * (half - 0.1), 0.6), (15, 15, 15), -1)
+    cv2.rectangle(img, pt(-half, 0.25), pt(half, height), random_colour(rng, 20, 240), -1, cv2.LINE_AA)
+    cv2.rectangle(img, pt(-half + 0.15, height * 0.6), pt(half - 0.15, height - 0.12), (50, 65, 80), -1)
+    for side in (-1, 1):
+        lamp = random_colour(rng, 200, 256) if rng.random() < 0.5 else (200, 20, 20)
+        cv2.rectangle(img, pt(side * (half - 0.1), 0.6), pt(side * (half - 0.45), 0.8), lamp, -1)
+    plate = pt(-0.26, 0.35), pt(0.26, 0.5)
+    cv2.rectangle(img, *plate, (235, 235, 225), -1)
+    text = "".join(rng.choice(list("ABCDEFGHKLMNPRSTUVXYZ0123456789"), 6))
+    scale = 0.12 * ppm / 22
+    if scale > 0.15:
+        cv2.putText(img, text, pt(-0.24, 0.37), cv2.FONT_HERSHEY_SIMPLEX, scale, (20, 20, 20), 1, cv2.LINE_AA)
+
+
+def draw_passers_by(
+    image: np.ndarray,
+    rng: np.random.Generator,
+    count: int,
+    focal: float,
+    camera: tuple[float, float],
+    pavement_m: tuple[float, float],
+) -> np.ndarray:
+    """A copy of `image` with `count` pedestrians and vehicles at random distances, drawn far to near.
+
+    `camera` is its (lateral offset, height) in metres; pedestrians walk on either pavement, between
+    `pavement_m` = (near, far) lateral metres from the street's axis, and vehicles drive on the road.
+    """
+    out = image.copy()
+    h, w = out.shape[:2]
+    cam_y, cam_h = camera
+    items = []
+    for _ in range(count):
+        if rng.random() < 0.7:
+            lateral = float(rng.uniform(*pavement_m)) * (1 if rng.random() < 0.5 else -1)
+            items.append((float(rng.uniform(3.0, 16.0)), lateral, _person))
+        else:
+            items.append((float(rng.uniform(6.0, 25.0)), float(rng.uniform(-2.5, 2.5)), _vehicle))
+    for depth, lateral, draw in sorted(items, key=lambda item: -item[0]):
+        ppm = focal / depth
+        foot = ((w - 1) / 2 - (lateral - cam_y) * ppm, (h - 1) / 2 + cam_h * ppm)
+        draw(out, rng, foot, ppm)
     return out

@@ -67,8 +67,49 @@ def plane_maps(
     x = t * dx
     z = cam_h + t * dz
     valid = np.isfinite(t) & (t > 0) & (x < far_m) & (z >= 0) & (z <= height_m)
-    tx = np.where(valid, x * ppm, 0).astype(np.float32)
-    tz = np.where(valid, (height_m - z) * ppm, 0).astype(np.float32)
+    side = np.where(left, LEFT, RIGHT)
+    return _lookups(x * ppm, (height_m - z) * ppm, valid, side, xoff, yoff, np.hypot(x, lateral) / far_m)
+
+
+def ground_maps(
+    rays: np.ndarray,
+    cam_y: float,
+    cam_h: float,
+    half_width_m: float,
+    ppm: int,
+    xoff: np.ndarray,
+    yoff: np.ndarray,
+    far_m: float,
+) -> PlaneMaps:
+    """Intersect every pixel's ray with the ground (z = 0) between the facades (|y| <= half_width_m).
+
+    The ground's atlas row 0 is its left edge (y = +half_width_m).
+    """
+    dx, dy, dz = rays
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(dz < -1e-9, cam_h / -dz, np.inf)
+    x = t * dx
+    y = cam_y + t * dy
+    valid = np.isfinite(t) & (x < far_m) & (np.abs(y) <= half_width_m)
+    side = np.zeros(x.shape, np.int64)
+    return _lookups(
+        x * ppm, (half_width_m - y) * ppm, valid, side, xoff, yoff, np.hypot(x, y - cam_y) / far_m
+    )
+
+
+def _lookups(
+    tx: np.ndarray,
+    tz: np.ndarray,
+    valid: np.ndarray,
+    side: np.ndarray,
+    xoff: np.ndarray,
+    yoff: np.ndarray,
+    distance: np.ndarray,
+) -> PlaneMaps:
+    """Atlas lookups of the hit texels (tx along the street, tz down the strip, in level-0 pixels), each
+    from the rip-map level of its footprint; `distance` is in units of the haze's far distance."""
+    tx = np.where(valid, tx, 0).astype(np.float32)
+    tz = np.where(valid, tz, 0).astype(np.float32)
 
     def footprint(a: np.ndarray) -> np.ndarray:
         gu = np.abs(np.diff(a, axis=1, append=a[:, -1:]))
@@ -79,9 +120,8 @@ def plane_maps(
     lx = np.clip(np.round(np.log2(np.maximum(fx, 1e-6))), 0, X_LEVELS - 1).astype(np.int64)
     lz = np.clip(np.round(np.log2(np.maximum(fz, 1e-6))), 0, _Z_LEVELS - 1).astype(np.int64)
     sx, sz = (0.5**lx).astype(np.float32), (0.5**lz).astype(np.float32)
-    side = np.where(left, LEFT, RIGHT)
     base_x = np.where(valid, xoff[lx] + tx * sx - 0.5, -1e4).astype(np.float32)
     map_y = np.where(valid, yoff[side, lz] + tz * sz - 0.5, -1e4).astype(np.float32)
-    haze = np.clip(np.hypot(x, lateral) / far_m, 0, 1) ** 1.5
+    haze = np.clip(distance, 0, 1) ** 1.5
     vis = np.where(valid, 1 - haze, 0).astype(np.float32)
     return PlaneMaps(base_x, sx, map_y, vis)

@@ -21,15 +21,16 @@ import numpy as np
 
 from ..errors import VprdbError
 from .config import REFERENCE, StreetConfig, TraverseStyle, seeded_rng
-from .objects import distractors
-from .planes import LEFT, RIGHT, X_LEVELS, PlaneMaps, plane_maps, ripmap
-from .textures import facade_segment
+from .objects import distractors, draw_passers_by
+from .planes import LEFT, RIGHT, X_LEVELS, PlaneMaps, ground_maps, plane_maps, ripmap
+from .textures import facade_segment, ground_texture
 
 
 @dataclass
 class _Geometry:
     facades: PlaneMaps
     kerb: PlaneMaps
+    ground: PlaneMaps | None
     background: np.ndarray  # (H, W, 3) float32 sky and ground gradients
     margin: tuple[int, int]  # canvas margin (x, y) that a yaw warp may bring into view
     focal: float
@@ -42,6 +43,8 @@ class _Tile:
     facade_offsets: tuple[np.ndarray, np.ndarray]
     kerb: np.ndarray
     kerb_offsets: tuple[np.ndarray, np.ndarray]
+    ground: np.ndarray | None
+    ground_offsets: tuple[np.ndarray, np.ndarray] | None
 
 
 class Street:
@@ -52,9 +55,16 @@ class Street:
         c = config
         self.focal = c.width / 2 / math.tan(math.radians(c.hfov_deg) / 2)
         end_m = c.start_m + c.num_frames * c.step_m + c.tile_m + c.far_m + 2
-        self._segments = [self._layout(side, end_m) for side in (LEFT, RIGHT)]
+        layouts = [self._layout(side, end_m) for side in (LEFT, RIGHT)]
+        self._segments = [edges for edges, _ in layouts]
+        self._designs = [designs for _, designs in layouts]
         ppm = c.pixels_per_metre
         self._objects = distractors(c.seed, ppm, round(c.object_height_m * ppm))
+        self._paving = (
+            ground_texture(c.seed, c.paving_m, c.facade_offset_m, c.kerb_offset_m, ppm)
+            if c.paving_m
+            else None
+        )
         self._geometry: dict[tuple[float, int, int], _Geometry] = {}
         self._tile = lru_cache(maxsize=2)(self._make_tile)
         self._segment = lru_cache(maxsize=64)(self._make_segment)
@@ -74,12 +84,20 @@ class Street:
         tile = self._tile(int((x_m - c.start_m) // c.tile_m))
         shift = (x_m - tile.x0_m) * c.pixels_per_metre
         out = geo.background
-        for atlas, maps in ((tile.facades, geo.facades), (tile.kerb, geo.kerb)):
+        layers = [(tile.facades, geo.facades), (tile.kerb, geo.kerb)]
+        if tile.ground is not None and geo.ground is not None:
+            layers.insert(0, (tile.ground, geo.ground))
+        for atlas, maps in layers:
             mx = maps.base_x + np.float32(shift) * maps.scale_x
             rgba = cv2.remap(atlas, mx, maps.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
             w = rgba[..., 3] * (maps.visibility / 255)
             out = cv2.blendLinear(rgba[..., :3].astype(np.float32), out, w, 1 - w)
         image = self._view(out, geo, yaw)
+        if style.passers_by:  # a busy moment or a quiet one: the count varies frame to frame
+            camera = (cam_y, c.camera_height_m)
+            pavement = (c.kerb_offset_m + 0.3, c.facade_offset_m - 0.3)
+            count = int(rng.poisson(style.passers_by))
+            image = draw_passers_by(image, rng, count, self.focal, camera, pavement)
         return _light(image, style, rng)
 
     # -- internals
@@ -88,22 +106,30 @@ class Street:
         if not 0 <= frame_index < self.config.num_frames:
             raise VprdbError(f"frame {frame_index} is outside the street (0..{self.config.num_frames - 1})")
 
-    def _layout(self, side: int, end_m: float) -> list[tuple[int, int]]:
-        """Segment boundaries in level-0 pixels along one side of the street."""
-        rng = seeded_rng(self.config.seed, 3, side)
-        ppm, lo, hi = self.config.pixels_per_metre, *self.config.segment_width_m
-        edges, x = [], -int(rng.uniform(0, hi) * ppm)
+    def _layout(self, side: int, end_m: float) -> tuple[list[tuple[int, int]], list[int | None]]:
+        """Segment boundaries in level-0 pixels along one side of the street, and each one's design.
+
+        A design fixes its fronts' width too, so look-alike buildings line up like a terrace.
+        """
+        c = self.config
+        rng = seeded_rng(c.seed, 3, side)
+        ppm, lo, hi = c.pixels_per_metre, *c.segment_width_m
+        widths = seeded_rng(c.seed, 17).uniform(lo, hi, c.facade_designs) * ppm
+        edges, designs, x = [], [], -int(rng.uniform(0, hi) * ppm)
         while x < end_m * ppm:
-            w = int(rng.uniform(lo, hi) * ppm)
+            design = int(rng.integers(c.facade_designs)) if c.facade_designs else None
+            w = int(rng.uniform(lo, hi) * ppm) if design is None else int(widths[design])
             edges.append((x, x + w))
+            designs.append(design)
             x += w
-        return edges
+        return edges, designs
 
     def _make_segment(self, side: int, index: int) -> np.ndarray:
         a, b = self._segments[side][index]
         c = self.config
+        h_max = round(c.facade_height_m * c.pixels_per_metre)
         seg = facade_segment(
-            c.seed, side, index, b - a, round(c.facade_height_m * c.pixels_per_metre), c.pixels_per_metre
+            c.seed, side, index, b - a, h_max, c.pixels_per_metre, self._designs[side][index]
         )
         return np.ascontiguousarray(seg[:, ::-1]) if side == RIGHT else seg  # x runs right to left there
 
@@ -147,7 +173,11 @@ class Street:
         width = -(-round((c.tile_m + c.far_m + 2) * ppm) // align) * align
         facades, foff, fyoff = ripmap([self._facade_strip(s, x0, width) for s in (LEFT, RIGHT)])
         kerb, koff, kyoff = ripmap([self._kerb_strip(s, x0, width) for s in (LEFT, RIGHT)])
-        return _Tile(x0 / ppm, facades, (foff, fyoff), kerb, (koff, kyoff))
+        if self._paving is None:
+            return _Tile(x0 / ppm, facades, (foff, fyoff), kerb, (koff, kyoff), None, None)
+        period = self._paving.shape[1]
+        ground, goff, gyoff = ripmap([self._paving[:, (x0 + np.arange(width)) % period]])
+        return _Tile(x0 / ppm, facades, (foff, fyoff), kerb, (koff, kyoff), ground, (goff, gyoff))
 
     def _geometry_for(self, cam_y: float, yaw_range_deg: float) -> _Geometry:
         c = self.config
@@ -181,7 +211,12 @@ class Street:
                 *tile0.kerb_offsets,
                 c.far_m,
             )
-            self._geometry[key] = _Geometry(facades, kerb, _background(h, w), (mx, my), self.focal)
+            ground = None
+            if tile0.ground_offsets is not None:
+                ground = ground_maps(
+                    rays, cam_y, c.camera_height_m, c.facade_offset_m, ppm, *tile0.ground_offsets, c.far_m
+                )
+            self._geometry[key] = _Geometry(facades, kerb, ground, _background(h, w), (mx, my), self.focal)
         return self._geometry[key]
 
     def _view(self, canvas: np.ndarray, geo: _Geometry, yaw_deg: float) -> np.ndarray:
@@ -225,6 +260,10 @@ def _light(image: np.ndarray, style: TraverseStyle, rng: np.random.Generator) ->
         image = cv2.LUT(image, np.clip(lut, 0, 255).astype(np.uint8).reshape(256, 1, 3))
     if style.blur > 0:
         image = cv2.GaussianBlur(image, (0, 0), style.blur)
+    if style.motion_blur_px > 1:  # the camera shakes more in some frames than in others
+        length = int(rng.integers(1, style.motion_blur_px + 1))
+        streak = np.full((1, length), 1 / length, np.float32)
+        image = cv2.filter2D(image, -1, streak, borderType=cv2.BORDER_REPLICATE)
     if style.noise > 0:  # Gaussian noise drawn as random bytes through its inverse CDF: 5x cheaper
         lut = np.array([NormalDist(0, style.noise).inv_cdf((k + 0.5) / 256) for k in range(256)])
         noise = np.round(lut).astype(np.int16)[rng.integers(0, 256, image.shape, dtype=np.uint8)]

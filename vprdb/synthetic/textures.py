@@ -157,24 +157,33 @@ def _shop_front(img: np.ndarray, rng: np.random.Generator, y_sign: int, frame, p
             draw_poster(img, rng, (x0 + 10, y0 + 8, x0 + 10 + int(0.7 * ppm), y0 + 8 + int(1.0 * ppm)))
 
 
-def _upper_floors(img: np.ndarray, rng: np.random.Generator, top: int, y_sign: int, frame, ppm: int) -> None:
-    """A window grid, floor by floor up to the roof line, and a few posters and plaques."""
+def _upper_floors(
+    img: np.ndarray,
+    look: np.random.Generator,
+    own: np.random.Generator,
+    top: int,
+    y_sign: int,
+    frame,
+    ppm: int,
+) -> None:
+    """A window grid floor by floor up to the roof line (drawn from `look`), then a few posters and
+    plaques (drawn from `own`)."""
     w = img.shape[1]
-    floor = int(rng.uniform(2.8, 3.6) * ppm)
-    pitch = int(rng.uniform(1.5, 2.6) * ppm)
-    ww, wh = int(rng.uniform(0.5, 0.75) * pitch), int(rng.uniform(0.4, 0.6) * floor)
+    floor = int(look.uniform(2.8, 3.6) * ppm)
+    pitch = int(look.uniform(1.5, 2.6) * ppm)
+    ww, wh = int(look.uniform(0.5, 0.75) * pitch), int(look.uniform(0.4, 0.6) * floor)
     margin = (w % pitch) // 2 + (pitch - ww) // 2
     y = y_sign - floor
     while y > top + int(0.4 * ppm):
         for x0 in range(margin, w - ww, pitch):
-            _window(img, rng, (x0, y + (floor - wh) // 2, x0 + ww, y + (floor + wh) // 2), frame, ppm)
+            _window(img, look, (x0, y + (floor - wh) // 2, x0 + ww, y + (floor + wh) // 2), frame, ppm)
         cv2.line(img, (0, y), (w - 1, y), frame, max(1, ppm // 20))
         y -= floor
-    for _ in range(int(rng.integers(1, 4))):
-        pw, ph = int(rng.uniform(0.6, 1.6) * ppm), int(rng.uniform(0.8, 2.0) * ppm)
-        px = int(rng.integers(0, max(1, w - pw)))
-        py = int(rng.integers(max(top, y_sign - 2 * floor), max(top + 1, y_sign - ph)))
-        draw_poster(img, rng, (px, py, px + pw, py + ph))
+    for _ in range(int(own.integers(1, 4))):
+        pw, ph = int(own.uniform(0.6, 1.6) * ppm), int(own.uniform(0.8, 2.0) * ppm)
+        px = int(own.integers(0, max(1, w - pw)))
+        py = int(own.integers(max(top, y_sign - 2 * floor), max(top + 1, y_sign - ph)))
+        draw_poster(img, own, (px, py, px + pw, py + ph))
 
 
 def _graffiti(img: np.ndarray, rng: np.random.Generator, box: tuple[int, int, int, int]) -> None:
@@ -189,25 +198,86 @@ def _graffiti(img: np.ndarray, rng: np.random.Generator, box: tuple[int, int, in
     _text(img, rng, box, (*random_colour(rng, 0, 256), 255))
 
 
-def facade_segment(seed: int, side: int, index: int, w: int, h_max: int, ppm: int) -> np.ndarray:
-    """One building front, w px wide, h_max px tall (transparent above its roof line)."""
-    rng = seeded_rng(seed, 11, side, index)
+def facade_segment(
+    seed: int, side: int, index: int, w: int, h_max: int, ppm: int, design: int | None = None
+) -> np.ndarray:
+    """One building front, w px wide, h_max px tall (transparent above its roof line).
+
+    With a `design`, the walls, window grid, roof line and colours are that design's, shared by every
+    front of it; the shop front, posters and graffiti stay this front's own.
+    """
+    own = seeded_rng(seed, 11, side, index)
+    look = own if design is None else seeded_rng(seed, 13, design)
     img = np.zeros((h_max, w, 4), np.uint8)
-    top = h_max - int(rng.uniform(0.5, 1.0) * h_max)
-    img[top:, :, :3] = _wall(rng, h_max - top, w, ppm)
+    top = h_max - int(look.uniform(0.5, 1.0) * h_max)
+    img[top:, :, :3] = _wall(look, h_max - top, w, ppm)
     img[top:, :, 3] = 255
-    frame = (*random_colour(rng, 0, 256), 255)
-    y_sign = h_max - int(rng.uniform(3.4, 4.2) * ppm)
-    _shop_front(img, rng, y_sign, frame, ppm)
-    _upper_floors(img, rng, top, y_sign, frame, ppm)
-    for _ in range(int(rng.integers(0, 3))):
-        gx = int(rng.integers(0, max(1, w - 2 * ppm)))
-        _graffiti(img, rng, (gx, h_max - int(1.4 * ppm), gx + int(rng.uniform(1.0, 2.0) * ppm), h_max - 4))
-    pipe = int(rng.uniform(0.1, 0.9) * w)
+    frame = (*random_colour(look, 0, 256), 255)
+    y_sign = h_max - int(look.uniform(3.4, 4.2) * ppm)
+    _shop_front(img, own, y_sign, frame, ppm)
+    _upper_floors(img, look, own, top, y_sign, frame, ppm)
+    for _ in range(int(own.integers(0, 3))):
+        gx = int(own.integers(0, max(1, w - 2 * ppm)))
+        _graffiti(img, own, (gx, h_max - int(1.4 * ppm), gx + int(own.uniform(1.0, 2.0) * ppm), h_max - 4))
+    pipe = int(look.uniform(0.1, 0.9) * w)
     cv2.rectangle(
-        img, (pipe, top), (pipe + max(3, ppm // 10), h_max - 1), (*random_colour(rng, 40, 140), 255), -1
+        img, (pipe, top), (pipe + max(3, ppm // 10), h_max - 1), (*random_colour(look, 40, 140), 255), -1
     )
-    cornice = (*random_colour(rng, 40, 200), 255)
+    cornice = (*random_colour(look, 40, 200), 255)
     cv2.rectangle(img, (0, top), (w - 1, top + max(3, ppm // 4)), cornice, -1)
     cv2.line(img, (0, top), (0, h_max - 1), (30, 30, 30, 255), max(2, ppm // 12))  # gap to the neighbour
     return img
+
+
+def _tiling(
+    rng: np.random.Generator, y: np.ndarray, x: np.ndarray, size: tuple[float, float], stagger: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Stones of `size` = (along, across) metres laid over rows y and columns x (metres): each stone's
+    shade (about 1) and the joints between them, with every other row shifted half a stone if `stagger`."""
+    along, across = size
+    row = np.floor(y / across).astype(np.int64)
+    shifted = x[None, :] + (row[:, None] % 2) * (along / 2) * stagger
+    col = np.floor(shifted / along).astype(np.int64)
+    shades = rng.normal(1, 0.12, (row.max() - row.min() + 1, col.max() - col.min() + 1)).astype(np.float32)
+    shade = shades[row[:, None] - row.min(), col - col.min()]
+    joints = ((y / across) % 1 < 0.12)[:, None] | ((shifted / along) % 1 < 0.08)
+    return shade, joints
+
+
+def ground_texture(seed: int, period_m: float, half_width_m: float, kerb_m: float, ppm: int) -> np.ndarray:
+    """One period of the ground (RGBA, row 0 = the left facade's foot, column 0 = x 0 mod the period):
+    a road of granite setts with lane marks and a drain cover, kerb stones, pavements of slabs.
+
+    Every place shows the same ground at the same phase of the period: texture common to the whole route.
+    """
+    rng = seeded_rng(seed, 19)
+    w, h = round(period_m * ppm), round(2 * half_width_m * ppm)
+    y = half_width_m - (np.arange(h) + 0.5) / ppm  # metres left of the axis, per row
+    x = (np.arange(w) + 0.5) / ppm
+    fit = period_m / np.maximum(1, np.round(period_m / np.array([0.24, 0.75, 1.5])))  # stones tile the period
+    road = np.abs(y) < kerb_m - 0.15
+    kerb = ~road & (np.abs(y) < kerb_m + 0.15)
+    grain = 1 + 0.12 * _value_noise(rng, h, w, (6, 1))[..., None]
+    img = np.zeros((h, w, 4), np.float32)
+    for mask, size, stagger, lo, hi in (
+        (road, (fit[0], 0.12), True, 60, 110),
+        (~(road | kerb), (fit[1], 0.75), False, 120, 190),
+        (kerb, (fit[2], 0.3), False, 150, 210),
+    ):
+        shade, joints = _tiling(rng, y[mask], x, size, stagger)
+        colour = np.array(random_colour(rng, lo, hi), np.float32)
+        img[mask, :, :3] = colour * (shade * np.where(joints, 0.55, 1.0))[..., None] * grain[mask]
+    white = np.array([225, 225, 215], np.float32)
+    centre = (np.abs(y) < 0.06)[:, None] & (x < period_m / 2)[None, :]  # dashes, half the period
+    edges = (np.abs(np.abs(y) - (kerb_m - 0.45)) < 0.06)[:, None] & np.ones(w, bool)[None, :]
+    img[centre | edges, :3] = white * grain[centre | edges]
+    cover = (int(rng.uniform(0.2, 0.8) * w), int((half_width_m - rng.choice([-1, 1]) * 2.0) * ppm))
+    half = int(0.3 * ppm)
+    cv2.rectangle(
+        img, (cover[0] - half, cover[1] - half), (cover[0] + half, cover[1] + half), (45, 45, 50, 0), -1
+    )
+    for k in range(-3, 4):  # the drain cover's bars
+        bar = cover[1] + int(k * 0.08 * ppm)
+        cv2.line(img, (cover[0] - half, bar), (cover[0] + half, bar), (110, 110, 115, 0), 2)
+    img[..., 3] = 255
+    return np.clip(img, 0, 255).astype(np.uint8)

@@ -53,13 +53,16 @@ def write_traverse(street: Street, style: TraverseStyle, folder: Path, name: str
     return out
 
 
-def write_demo(folder: Path, config: StreetConfig = StreetConfig()) -> DemoPaths:
-    """The embedded demo: folder/reference, folder/query (same route, shifted camera, other light) and
-    folder/ground_truth.csv (query_image, reference_index: query frame i shows reference place i)."""
+def write_demo(
+    folder: Path, config: StreetConfig = StreetConfig(), query_style: TraverseStyle = QUERY
+) -> DemoPaths:
+    """A reference and a query traverse of one street: folder/reference, folder/query (same route seen in
+    `query_style`) and folder/ground_truth.csv (query_image, reference_index: query frame i shows
+    reference place i)."""
     folder = Path(folder)
     street = Street(config)
     reference = write_traverse(street, REFERENCE, folder, "reference")
-    query = write_traverse(street, QUERY, folder, "query")
+    query = write_traverse(street, query_style, folder, "query")
     gt = folder / "ground_truth.csv"
     with open(gt, "w", newline="") as f:
         writer = csv.writer(f)
