@@ -139,6 +139,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"encoder": "netvlad-vgg16", "extractor": "superpoint", "matcher": "mnn-ransac"},
 }
 
+# How the embedded demo verifies its candidates (vprdb/demo.py says why).
+DEMO_QUERY = QuerySettings(top_c=10, estimator="usac_accurate")
+
 
 def from_dict(cls: type, values: dict[str, Any]) -> Any:
     """Build a settings dataclass, refusing unknown keys with a clear message."""

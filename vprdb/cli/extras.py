@@ -9,6 +9,7 @@ import typer
 from rich.table import Table
 from rich.text import Text
 
+from ..config import DEMO_QUERY
 from .app import app, err, progress_bar, user_errors, visible
 from .localize import eval_table
 
@@ -65,8 +66,22 @@ def demo(
     ),
     frames: Annotated[int, typer.Option(help="Frames per traverse.")] = 60,
     seed: Annotated[int, typer.Option(help="Seed of the synthetic street.")] = 0,
+    top_c: Annotated[
+        int, typer.Option(help="Candidates verified per query (the paper's 20 takes about twice as long).")
+    ] = DEMO_QUERY.top_c,
+    estimator: Annotated[
+        str | None,
+        typer.Option(help="Homography estimator: usac_accurate, or ransac (the paper's, ~3x slower)."),
+    ] = DEMO_QUERY.estimator,
 ) -> None:
-    """The whole job on an embedded synthetic street: build a map, query the second traverse, evaluate."""
+    """The whole job on an embedded synthetic street: map it by day, query it at dusk, evaluate.
+
+    The street is hard the way field data is: look-alike buildings and paving seen at every place, and a
+    query traverse from another lane at dusk with camera shake and passers-by. So its table shows what each
+    stage adds: global retrieval alone against local verification, the storage ES/PS utility saves, and
+    the sequence filter (+seq rows) over single frames. The same seed gives the same frames, recall and
+    storage.
+    """
     from ..demo import run_demo
 
     with user_errors(), progress_bar() as bar:
@@ -78,12 +93,16 @@ def demo(
             out,
             frames=frames,
             seed=seed,
+            top_c=top_c,
+            estimator=estimator,
             log=bar.console.print,
             progress=lambda stage, done, total: bar.update(tasks[stage], completed=done, total=total),
         )
     err.print(
         eval_table(
-            result.report.rows, f"synthetic street: {result.report.queries} queries, tolerance 2 frames, C=20"
+            result.report.rows,
+            f"synthetic street at dusk: {result.report.queries} queries, tolerance 2 frames, "
+            f"C={result.top_c}, {result.estimator or 'ransac'}",
         )
     )
     err.print(
