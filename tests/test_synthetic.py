@@ -36,6 +36,12 @@ def street() -> Street:
     return Street(CONFIG)
 
 
+@pytest.fixture(scope="module")
+def hard_street() -> Street:
+    """The demo's kind of street: look-alike fronts, paving every 6 m (frames every 1.5 m)."""
+    return Street(demo_street(5, 12))
+
+
 def _sift_inliers(a: np.ndarray, b: np.ndarray) -> int:
     """RANSAC-homography (3 px) inliers of ratio-tested SIFT matches between two RGB images."""
     sift = cv2.SIFT_create(2000)
@@ -60,11 +66,11 @@ def test_same_seed_renders_the_same_bytes_and_another_seed_another_street(street
     assert np.abs(other.astype(int) - street.render(17, REFERENCE)).mean() > 20
 
 
-def test_the_demo_street_at_dusk_renders_the_same_bytes_every_time():
-    first, again = Street(demo_street(5, 12)), Street(demo_street(5, 12))
+def test_the_demo_street_at_dusk_renders_the_same_bytes_every_time(hard_street):
+    again = Street(demo_street(5, 12))
     for i, style in ((0, REFERENCE), (4, DUSK), (11, DUSK)):
-        assert np.array_equal(first.render(i, style), again.render(i, style))
-    assert not np.array_equal(first.render(4, DUSK), Street(demo_street(6, 12)).render(4, DUSK))
+        assert np.array_equal(hard_street.render(i, style), again.render(i, style))
+    assert not np.array_equal(hard_street.render(4, DUSK), Street(demo_street(6, 12)).render(4, DUSK))
 
 
 def test_look_alike_fronts_share_walls_and_windows_but_not_their_shop_fronts():
@@ -83,17 +89,16 @@ def test_look_alike_fronts_share_walls_and_windows_but_not_their_shop_fronts():
     assert same(front, own, upper) < 0.1
 
 
-def test_the_paving_repeats_every_period_so_every_place_shows_the_same_road():
-    street = Street(demo_street(5, 12))  # paving every 6 m, frames every 1.5 m
-    road = {i: street.render(i, REFERENCE)[400:].astype(int) for i in (3, 4, 7, 11)}
+def test_the_paving_repeats_every_period_so_every_place_shows_the_same_road(hard_street):
+    road = {i: hard_street.render(i, REFERENCE)[400:].astype(int) for i in (3, 4, 7, 11)}
     assert np.abs(road[3] - road[7]).mean() < 0.5 and np.abs(road[3] - road[11]).mean() < 0.5
     assert np.abs(road[3] - road[4]).mean() > 5  # another phase of the period
     plain = Street(StreetConfig(seed=5, num_frames=12)).render(3, REFERENCE)[400:]
     assert road[3].std() > 2 * plain.std()  # setts and joints, not a smooth gradient
 
 
-def test_passers_by_are_new_in_every_frame_and_cover_part_of_it():
-    street = Street(demo_street(5, 12))
+def test_passers_by_are_new_in_every_frame_and_cover_part_of_it(hard_street):
+    street = hard_street
     calm, busy = (TraverseStyle(lateral_shift_m=1.0, seed=1, passers_by=n) for n in (0.0, 5.0))
     covered = []
     for i in range(8):
@@ -105,8 +110,8 @@ def test_passers_by_are_new_in_every_frame_and_cover_part_of_it():
     assert np.array_equal(draw_passers_by(image, rng, 0, 457.0, (0.0, 1.6), (4.3, 5.7)), image)
 
 
-def test_the_demo_query_is_darker_shaken_and_from_another_lane():
-    street = Street(demo_street(5, 12))
+def test_the_demo_query_is_darker_shaken_and_from_another_lane(hard_street):
+    street = hard_street
     frames = range(6)
     assert np.mean([street.render(i, DUSK) for i in frames]) < 0.6 * np.mean(street.render(2, REFERENCE))
     assert street.position(2, DUSK)[1] == DUSK.lateral_shift_m > 0
