@@ -176,7 +176,13 @@ def eval_cmd(
     ] = "",
     top_c: Annotated[int, typer.Option(help="Candidates per query.")] = QUERY_DEFAULTS.top_c,
     traverse: Annotated[
-        str | None, typer.Option(help="Reference traverse for reference_index GT (default: the first).")
+        str | None,
+        typer.Option(
+            help="The traverse whose frames an index GT counts (default: the first), or 'all': a map of "
+            "aligned traverses (frame i of each taken at the same place, e.g. two passes of one route "
+            "ingested with --frame-positions), where index i is right on every traverse, each within "
+            "the tolerance. Traverses that end at different frames are refused: name one."
+        ),
     ] = None,
     sweep_csv: Annotated[Path | None, typer.Option(help="Write the top-X sweep (PS, ES+PS) as CSV.")] = None,
     sweep_png: Annotated[Path | None, typer.Option(help="Plot the top-X sweep as PNG.")] = None,

@@ -207,6 +207,37 @@ def default_tolerance(truth: GroundTruth, settings: MapSettings) -> float:
     return 2.0 if truth.kind == "index" else settings.positive_radius
 
 
+ALL_TRAVERSES = "all"  # --traverse all: an index names the same place on every aligned traverse
+
+
+def _reference_places(
+    store: MapStore, traverse_ids: np.ndarray, seq_index: np.ndarray, reference: str | None
+) -> np.ndarray:
+    """(N,) bool: the places an index ground truth's reference indices count.
+
+    One traverse (by name; None: the first), or with `ALL_TRAVERSES` every traverse, which must then be
+    aligned: frame i of each taken at the same place. Sequence indices keep a frame's rank in its source
+    (a skipped frame leaves a gap), so aligned traverses end at the same index; where their last indices
+    differ, index i may be a different place on each (another frame rate, another start) and the map is
+    refused.
+    """
+    traverses = [t for t in store.traverses() if t.place_count]
+    if reference != ALL_TRAVERSES:
+        name = reference or store.traverses()[0].name
+        match = [t for t in store.traverses() if t.name == name]
+        if not match:
+            raise VprdbError(f"{store.target}: no traverse named {name!r}")
+        return traverse_ids == match[0].id
+    last = {t.name: int(seq_index[traverse_ids == t.id].max()) for t in traverses}
+    if len(set(last.values())) > 1:
+        ends = ", ".join(f"{name} at frame {end}" for name, end in last.items())
+        raise VprdbError(
+            f"{store.target}: --traverse all needs aligned traverses (frame i of each at the same place), "
+            f"but they end at different frames ({ends}); name one traverse instead"
+        )
+    return np.ones(len(traverse_ids), bool)
+
+
 class Correctness:
     """Decides whether a map place is a correct answer for a query's ground truth."""
 
@@ -217,13 +248,10 @@ class Correctness:
         self.positions = rows.positions
         self.gt = gt
         self.tolerance = tolerance
-        traverses = store.traverses()
         if gt.kind == "index":
-            name = reference_traverse or traverses[0].name
-            match = [t for t in traverses if t.name == name]
-            if not match:
-                raise VprdbError(f"{store.target}: no traverse named {name!r}")
-            self.in_reference = rows.traverse_ids == match[0].id
+            self.in_reference = _reference_places(
+                store, rows.traverse_ids, rows.seq_index, reference_traverse
+            )
         if gt.kind == "latlon":
             from ..geo import latlon_to_local
 
