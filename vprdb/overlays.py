@@ -133,6 +133,31 @@ def side_by_side(left: np.ndarray, right: np.ndarray, gap: int | None = None) ->
     return canvas
 
 
+def _draw_matches(
+    canvas: np.ndarray,
+    a_keypoints: np.ndarray,
+    a_shift: float,
+    b_keypoints: np.ndarray,
+    b_shift: float,
+    matches: np.ndarray,
+    inliers: np.ndarray,
+    colour: tuple[int, int, int] = GREEN,
+    draw_outliers: bool = False,
+) -> None:
+    """A line per inlier match from a keypoint of image a to one of image b, each at its x offset."""
+    matches = np.asarray(matches, np.int64).reshape(-1, 2)
+    inliers = np.asarray(inliers, bool)
+    for (ai, bi), good in zip(matches, inliers, strict=True):
+        if not (good or draw_outliers):
+            continue
+        a = tuple(int(v) for v in np.round(a_keypoints[ai] + (a_shift, 0.0)))
+        b = tuple(int(v) for v in np.round(b_keypoints[bi] + (b_shift, 0.0)))
+        cv2.line(canvas, a, b, colour if good else RED, 1, cv2.LINE_AA)
+        if good:
+            cv2.circle(canvas, a, 2, colour, -1, cv2.LINE_AA)
+            cv2.circle(canvas, b, 2, colour, -1, cv2.LINE_AA)
+
+
 def match_lines(
     query: np.ndarray,
     reference: np.ndarray,
@@ -149,27 +174,54 @@ def match_lines(
     """
     gap = default_conf["gap"] if gap is None else gap
     canvas = side_by_side(query, reference, gap)
-    shift = np.array([query.shape[1] + gap, 0], np.float64)
-    matches = np.asarray(matches, np.int64).reshape(-1, 2)
-    inliers = np.asarray(inliers, bool)
-    for (qi, ri), good in zip(matches, inliers, strict=True):
-        if not (good or draw_outliers):
-            continue
-        a = tuple(int(v) for v in np.round(query_keypoints[qi]))
-        b = tuple(int(v) for v in np.round(reference_keypoints[ri] + shift))
-        colour, width = (GREEN, 1) if good else (RED, 1)
-        cv2.line(canvas, a, b, colour, width, cv2.LINE_AA)
-        if good:
-            cv2.circle(canvas, a, 2, colour, -1, cv2.LINE_AA)
-            cv2.circle(canvas, b, 2, colour, -1, cv2.LINE_AA)
+    shift = query.shape[1] + gap
+    _draw_matches(
+        canvas, query_keypoints, 0, reference_keypoints, shift, matches, inliers, draw_outliers=draw_outliers
+    )
+    return canvas
+
+
+def match_panels(
+    left: np.ndarray,
+    query: np.ndarray,
+    right: np.ndarray,
+    query_keypoints: np.ndarray,
+    left_matches: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    right_matches: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    colours: tuple[tuple[int, int, int], tuple[int, int, int]] = (RED, GREEN),
+    gap: int | None = None,
+) -> np.ndarray:
+    """left | query | right on one canvas; each side's inlier matches drawn as lines to the query.
+
+    A side's matches are (its keypoints, (M, 2) indices into the query's and its keypoints, (M,) inliers),
+    or None to draw no lines to it; `colours` are the left and the right side's line colours.
+    """
+    gap = default_conf["gap"] if gap is None else gap
+    canvas = side_by_side(side_by_side(left, query, gap), right, gap)
+    query_x = left.shape[1] + gap
+    sides = ((left_matches, 0, colours[0]), (right_matches, query_x + query.shape[1] + gap, colours[1]))
+    for found, x, colour in sides:
+        if found is not None:
+            keypoints, matches, inliers = found
+            _draw_matches(canvas, query_keypoints, query_x, keypoints, x, matches, inliers, colour)
     return canvas
 
 
 def caption(image: np.ndarray, text: str) -> np.ndarray:
     """The image with a white strip on top holding one line of text."""
+    return caption_columns(image, [(0, image.shape[1], text)])
+
+
+def caption_columns(image: np.ndarray, columns: Sequence[tuple[int, int, str]]) -> np.ndarray:
+    """The image with a white strip on top holding one line of text per (x, width, text) column, each
+    cut to fit its width."""
     image = _rgb(image)
     strip = np.full((24, image.shape[1], 3), 255, np.uint8)
-    cv2.putText(strip, text, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, INK, 1, cv2.LINE_AA)
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.5
+    for x, width, text in columns:
+        while text and cv2.getTextSize(text, font, scale, 1)[0][0] > width - 12:
+            text = text[:-1]
+        cv2.putText(strip, text, (x + 6, 17), font, scale, INK, 1, cv2.LINE_AA)
     return np.concatenate([strip, image], axis=0)
 
 

@@ -203,8 +203,25 @@ def eval_cmd(
         Path | None,
         typer.Option(help="Write one line per query and row: answer, correct, score, first correct rank."),
     ] = None,
+    report_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--report",
+            help="Write image strips of the worst queries into this folder: wrong answer | query | first "
+            "correct candidate, each place's inlier matches drawn to the query (red: the wrong answer's, "
+            "green: the correct place's; a correct place retrieval missed is the one nearest the truth), "
+            "listed in index.html and index.csv. Worst: wrong answers only, the first correct candidate "
+            "ranked deepest first (none in the shortlist deepest of all), then the highest-scored mistakes.",
+        ),
+    ] = None,
+    report_count: Annotated[int, typer.Option(help="With --report: at most this many strips.")] = 20,
+    report_mode: Annotated[
+        str | None,
+        typer.Option(help="With --report: the row shown (default: es+ps if among --modes, else the first)."),
+    ] = None,
     force: Annotated[
-        bool, typer.Option("--force", help="Overwrite the files --csv, --*-png and --*-csv name.")
+        bool,
+        typer.Option("--force", help="Overwrite the files --csv, --*-png, --*-csv and --report name."),
     ] = False,
     every: Annotated[int, typer.Option(help="Keep every N-th query frame.")] = 1,
     reverse: Annotated[bool, typer.Option(help="Feed the query stream in reverse order.")] = False,
@@ -220,7 +237,15 @@ def eval_cmd(
     And when to trust an answer: over each query's top-1 score, the precision-recall AUC (average
     precision), the recall at 100% precision and the score above which 99% of top-1 answers were right.
     """
-    from ..evaluate import evaluate_source, plot_pr, plot_recall, plot_sweep, write_csv, write_per_query
+    from ..evaluate import (
+        FailureReport,
+        evaluate_source,
+        plot_pr,
+        plot_recall,
+        plot_sweep,
+        write_csv,
+        write_per_query,
+    )
 
     with user_errors():
         outputs = {
@@ -233,6 +258,10 @@ def eval_cmd(
         }
         for option, path in outputs.items():
             check_new_file(path, force, option)
+        failures = None
+        if report_dir is not None:
+            failures = FailureReport(report_dir, report_count, report_mode)
+            check_new_file(report_dir / "index.csv", force, "--report")
         if tolerance is not None and not 0 <= tolerance < float("inf"):
             raise VprdbError(f"--tolerance must be a finite number >= 0 (got {tolerance})")
         with progress_bar() as bar:
@@ -252,6 +281,7 @@ def eval_cmd(
                 top_c=top_c,
                 clusters=parse_clusters(clusters),
                 reference_traverse=traverse,
+                report=failures,
                 estimator=estimator,
                 scoring=scoring,
                 sequence=SequenceSettings(
@@ -277,6 +307,8 @@ def eval_cmd(
             plot_recall(report.rows, report.correct, recall_png)
         if per_query_csv:
             write_per_query(report.rows, report.traces, report.correct, report.places, per_query_csv)
+        if report_dir is not None:
+            err.print(f"report: {len(report.strips)} strips of wrong answers in {report_dir} (index.html)")
     if as_json:
         emit(
             {

@@ -21,6 +21,7 @@ from ..pipeline import Localizer, build_matcher
 from ..sources import Frame, open_source
 from ..store import MapStore
 from .collect import QueryTrace, collect, plan_configs, sweep_modes
+from .failures import FailureReport, worst_queries, write_failure_report
 from .ground_truth import Correctness, GroundTruth, default_tolerance, load_ground_truth
 from .outputs import plot_pr, plot_recall, plot_sweep, write_csv, write_per_query
 from .precision import PrecisionRecall, first_correct_rank, precision_recall, recall_curve
@@ -38,6 +39,7 @@ class EvalReport:
     # per (matcher, mode, top X), ("-", "global", None) included: each query's flags down its ranked list
     correct: dict[tuple[str, str, int | None], list[np.ndarray]] = field(default_factory=dict)
     places: dict[int, tuple[str, int]] = field(default_factory=dict)  # answered place -> (traverse, index)
+    strips: list[Path] = field(default_factory=list)  # what --report wrote
 
 
 def evaluate(
@@ -125,6 +127,7 @@ def evaluate_source(
     sweep: str = "",
     sweep_all: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    report: FailureReport | None = None,
     **options,
 ) -> tuple[EvalReport, float]:
     """`vprdb eval`: open the map read-only, read the ground truth and the queries, evaluate.
@@ -132,8 +135,10 @@ def evaluate_source(
     `gt_path` None reads the ground truth from the query layout (`fmt`, see `load_ground_truth`);
     `tolerance` None takes the ground truth's default; `matchers` ['all'] means every shipped matcher
     that accepts the map's descriptors; `sweep` is the --sweep-x text (all of 1..K when `sweep_all` and
-    empty); `options` go to `evaluate`. Returns the report and the tolerance used.
+    empty); `report` asks for the strips of the worst queries (`write_failure_report`); `options` go to
+    `evaluate`. Returns the report and the tolerance used.
     """
+    report_mode = report.pick_mode(options.get("modes", TABLE_MODES)) if report is not None else None
     with MapStore.open(target, readonly=True) as store:
         truth = load_ground_truth(gt_path, query_source, fmt)
         tol = tolerance if tolerance is not None else default_tolerance(truth, store.settings)
@@ -143,7 +148,7 @@ def evaluate_source(
         frames = list(open_source(query_source, every=every))
         if reverse:
             frames.reverse()
-        report = evaluate(
+        result = evaluate(
             store,
             frames,
             truth,
@@ -153,7 +158,20 @@ def evaluate_source(
             progress=(lambda n: progress(n, len(frames))) if progress else None,
             **options,
         )
-    return report, tol
+        if report is not None:
+            settings = QuerySettings(
+                mode=report_mode,
+                matcher=names[0] if names else None,
+                estimator=options.get("estimator"),
+                top_c=options.get("top_c", QuerySettings.top_c),
+                scoring=options.get("scoring", QuerySettings.scoring),
+            )
+            key = (settings.matcher or store.settings.matcher, report_mode, None)
+            judge = Correctness(store, truth, tol, options.get("reference_traverse"))
+            result.strips = write_failure_report(
+                store, frames, judge, result.traces[key], result.correct[key], settings, report
+            )
+    return result, tol
 
 
 __all__ = [
@@ -161,6 +179,7 @@ __all__ = [
     "Correctness",
     "EvalReport",
     "EvalRow",
+    "FailureReport",
     "PrecisionRecall",
     "GroundTruth",
     "QueryTrace",
@@ -177,6 +196,8 @@ __all__ = [
     "recall_curve",
     "recall_at",
     "sweep_modes",
+    "worst_queries",
+    "write_failure_report",
     "write_csv",
     "write_per_query",
 ]
