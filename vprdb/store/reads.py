@@ -90,7 +90,7 @@ def utility_rows(
     """
     k = num_clusters
     place_cols = [places.c[c] for c in ("id", "traverse_id", "seq_index", "x", "y", "neg_count")]
-    cluster_cols = [place_clusters.c.present, place_clusters.c.ps_sum]
+    cluster_cols = [place_clusters.c.place_id, place_clusters.c.present, place_clusters.c.ps_sum]
     if slices:
         place_cols.append(places.c.vlad)
         cluster_cols.append(place_clusters.c.residual)
@@ -102,13 +102,19 @@ def utility_rows(
     ids, tids, seqs, xs, ys, negs, *vlads = columns(
         conn, sa.select(*place_cols).where(which).order_by(places.c.id)
     )
-    present, ps, *residuals = columns(
+    owners, present, ps, *residuals = columns(
         conn,
         sa.select(*cluster_cols)
         .where(which_clusters)
         .order_by(place_clusters.c.place_id, place_clusters.c.cluster),
     )
+    # The two reads are two snapshots where the database reads committed data (PostgreSQL): a place
+    # another writer commits between them has cluster rows but no place row here, and is left out.
     n = len(ids)
+    mine = np.isin(np.asarray(owners, np.int64), np.asarray(ids, np.int64))
+    if not mine.all():
+        present, ps = np.asarray(present)[mine], np.asarray(ps)[mine]
+        residuals = [[r for r, keep in zip(residuals[0], mine, strict=True) if keep]] if residuals else []
     if len(present) != n * k:
         raise VprdbError(f"the map holds {len(present)} cluster rows for {n} places of {k} clusters")
     dim = len(residuals[0][0]) // 4 if slices and n else 0
