@@ -144,6 +144,10 @@ def test_confidence_grows_with_how_far_the_answer_stands_out_of_its_shortlist_an
     noisy = scoring.Calibration(level=np.log1p(100), spread=0.5, floor=np.log1p(200), pairs=120)
     assert scoring.answer_confidence(8.0, 120, noisy) < scoring.answer_confidence(8.0, 120, cal)
     assert np.isfinite(scoring.answer_confidence(1e9, 1e9, cal))
+    # without a calibration the inliers have no scale and do not count
+    assert scoring.answer_confidence(8.0, 5, scoring.NEUTRAL) == scoring.answer_confidence(
+        8.0, 5000, scoring.NEUTRAL
+    )
 
 
 def test_a_trusted_sequence_answer_adds_the_frames_confidence_only_where_the_frame_agrees():

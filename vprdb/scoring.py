@@ -159,7 +159,9 @@ def answer_confidence(
     chance). A shortlist can be flat and its best still unverified, so both are needed.
     """
     a, b, c = conf.confidence_weights
-    logit = a * top_fused + b * verified_z(top_inliers, calibration) + c
+    # a map never calibrated (no wrong pairs) has no scale for inliers: the fused score alone speaks
+    verified = verified_z(top_inliers, calibration) if calibration.pairs else 0.0
+    logit = a * top_fused + b * verified + c
     return float(1.0 / (1.0 + np.exp(-np.clip(logit, -50.0, 50.0))))
 
 
