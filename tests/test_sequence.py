@@ -7,7 +7,7 @@ import pytest
 
 from vprdb.config import SequenceSettings
 from vprdb.errors import VprdbError
-from vprdb.sequence import PlaceFilter
+from vprdb.sequence import AlignedFilter, PlaceFilter
 
 TOLERANCE = 2  # places along the chain, as GardensPoint's +-2 frames
 SETTINGS = SequenceSettings()
@@ -290,3 +290,50 @@ def test_verifying_only_plausible_candidates_keeps_the_track_and_still_recovers_
 def test_out_of_range_pruning_settings_are_refused_by_name(name, value):
     with pytest.raises(VprdbError, match=name):
         PlaceFilter(np.zeros(10, int), np.arange(10), SequenceSettings(**{name: value}))
+
+
+def aligned_stream(route: Route, filt, frames: range, seed: int) -> np.ndarray:
+    """Frames whose true place shows up as either traverse's copy of it (a night query that matches
+    day_left on one frame and day_right on the next); correct: the answer's spot within tolerance."""
+    rng = np.random.default_rng(seed)
+    ok = []
+    for i in frames:
+        step = filt.update(*noisy_frame(route, route.place(int(rng.integers(2)), i), rng))
+        ok.append(abs(route.seq[step.answer] // 10 - i) <= TOLERANCE)
+    return np.array(ok)
+
+
+def test_aligned_traverses_add_evidence_to_one_track_instead_of_splitting_it():
+    route = Route([200, 200], seed=5)
+    chains, aligned = [], []
+    for seed in SEEDS:
+        chains.append(aligned_stream(route, PlaceFilter(route.traverse, route.seq), range(20, 180), seed))
+        aligned.append(aligned_stream(route, AlignedFilter(route.seq), range(20, 180), seed))
+    chains_ok, aligned_ok = np.mean(chains), np.mean(aligned)
+    assert aligned_ok >= 0.9 and aligned_ok > chains_ok + 0.05, (aligned_ok, chains_ok)
+
+
+def test_an_aligned_filter_over_one_traverse_is_the_place_filter():
+    route = Route([120])
+    plain, aligned = PlaceFilter(route.traverse, route.seq), AlignedFilter(route.seq)
+    rng = np.random.default_rng(2)
+    for i in range(100):
+        frame = noisy_frame(route, route.place(0, i), rng)
+        np.testing.assert_array_equal(plain.plausible(frame[0]), aligned.plausible(frame[0]))
+        assert plain.update(*frame) == aligned.update(*frame)
+    np.testing.assert_allclose(plain.belief, aligned.belief)
+
+
+def test_a_settled_aligned_track_verifies_both_copies_of_its_spot_and_no_far_place():
+    route = Route([100, 100], seed=4)
+    filt = AlignedFilter(route.seq)
+    for i in range(31):  # the stream walks the route, matched on one traverse or the other
+        far = [route.place(0, j) for j in range(50, 68)]
+        filt.update(np.array([route.place(i % 2, i), *far]), np.r_[0.03, np.full(len(far), 0.004)])
+    first = [route.place(t, j) for t in (0, 1) for j in (28, 29, 30)][: SETTINGS.verify_first]
+    rest = [route.place(0, 80), route.place(0, 31), route.place(1, 31), route.place(1, 90)]
+    keep = filt.plausible(np.array(first + rest))
+    assert keep[: len(first)].all()  # the first by retrieval are always verified
+    assert keep[len(first) :].tolist() == [False, True, True, False]  # spot 31 on either traverse
+    assert filt.within_reach(route.place(0, 30), route.place(1, 31))
+    assert not filt.within_reach(route.place(0, 30), route.place(1, 60))

@@ -92,6 +92,12 @@ class MapSettings:
         if self.utility_switch_at is not None:
             _check_int("utility_switch_at", self.utility_switch_at, 1, 10**12)
 
+    @property
+    def aligned_traverses(self) -> bool:
+        """Frame positions put frame i of every traverse at position i: the map's traverses are aligned
+        (its utility already counts them as one place), so the sequence filter runs one chain of spots."""
+        return self.position_kind == "frames"
+
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 

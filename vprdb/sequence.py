@@ -34,6 +34,7 @@ held out; docs/sequence-tuning.md has the figures. The ones not tuned, and why:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -250,7 +251,7 @@ class PlaceFilter:
 
     def update(self, candidate_places: np.ndarray, scores: np.ndarray) -> FilterStep:
         """Predict with the motion model, correct with this frame's shortlist, and answer."""
-        places, scores = self._check(candidate_places, scores)
+        places, scores = check_shortlist(candidate_places, scores, self.num_places)
         s = self.settings
         positions = self.chains.position[places]
         prior, self._prior = self.prior(), None
@@ -277,20 +278,80 @@ class PlaceFilter:
         answer = place if trusted == "sequence" else frame_place
         return FilterStep(place, mass, speed, frame_place, trusted, answer, bool(jumped))
 
-    def _check(self, candidate_places: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        places = np.asarray(candidate_places)
-        scores = np.asarray(scores, dtype=np.float64)
-        if places.ndim != 1 or places.shape != scores.shape or places.size == 0:
-            raise VprdbError(
-                f"candidate_places and scores must be equal-length non-empty 1-D arrays "
-                f"(got shapes {places.shape} and {scores.shape})"
-            )
-        if not np.issubdtype(places.dtype, np.integer):
-            raise VprdbError(f"candidate_places must be integer place indices (got dtype {places.dtype})")
-        if places.min() < 0 or places.max() >= self.num_places:
-            raise VprdbError(f"candidate_places must lie in 0..{self.num_places - 1}")
-        if np.unique(places).size != places.size:
-            raise VprdbError("candidate_places must be distinct")
-        if not (np.isfinite(scores).all() and (scores >= 0).all()):
-            raise VprdbError("scores must be finite and >= 0")
-        return places, scores
+
+def check_shortlist(
+    candidate_places: np.ndarray, scores: np.ndarray, num_places: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """A frame's shortlist as (distinct place indices in 0..num_places-1, finite scores >= 0)."""
+    places = np.asarray(candidate_places)
+    scores = np.asarray(scores, dtype=np.float64)
+    if places.ndim != 1 or places.shape != scores.shape or places.size == 0:
+        raise VprdbError(
+            f"candidate_places and scores must be equal-length non-empty 1-D arrays "
+            f"(got shapes {places.shape} and {scores.shape})"
+        )
+    if not np.issubdtype(places.dtype, np.integer):
+        raise VprdbError(f"candidate_places must be integer place indices (got dtype {places.dtype})")
+    if places.min() < 0 or places.max() >= num_places:
+        raise VprdbError(f"candidate_places must lie in 0..{num_places - 1}")
+    if np.unique(places).size != places.size:
+        raise VprdbError("candidate_places must be distinct")
+    if not (np.isfinite(scores).all() and (scores >= 0).all()):
+        raise VprdbError("scores must be finite and >= 0")
+    return places, scores
+
+
+class AlignedFilter:
+    """The place filter over a map of aligned traverses: place i of every traverse stands at one spot.
+
+    A frames map says so itself (every traverse's frame i has position i). Filtering each traverse as
+    its own chain split the belief, and each frame's evidence, between copies of one route; here the
+    spots form one chain and a spot's likelihood is its best-scoring place in the shortlist, so another
+    traverse adds evidence instead. Same interface and `FilterStep` as `PlaceFilter`, in place indices:
+    a spot answers with its place that scored best this frame (its first place if none was listed).
+    """
+
+    def __init__(self, seq_index: np.ndarray, settings: SequenceSettings = SequenceSettings()) -> None:
+        seq_index = np.asarray(seq_index)
+        self.spots, self._first, self.spot_of = np.unique(seq_index, return_index=True, return_inverse=True)
+        self.filter = PlaceFilter(np.zeros(len(self.spots), np.int64), self.spots, settings)
+        self.num_places = seq_index.size
+
+    def reset(self) -> None:
+        self.filter.reset()
+
+    @property
+    def belief(self) -> np.ndarray:
+        """(N,) each place's spot belief (the twins of a spot share it)."""
+        return self.filter.belief[self.spot_of]
+
+    def within_reach(self, a: int, b: int) -> bool:
+        """Whether places a and b (map indices) stand within max_speed spots of each other."""
+        return self.filter.within_reach(int(self.spot_of[a]), int(self.spot_of[b]))
+
+    def plausible(self, candidate_places: np.ndarray) -> np.ndarray:
+        """(C,) bool: the candidates worth verifying, as `PlaceFilter.plausible` says of their spots."""
+        return self.filter.plausible(self.spot_of[np.asarray(candidate_places, np.int64)])
+
+    def update(self, candidate_places: np.ndarray, scores: np.ndarray) -> FilterStep:
+        places, scores = check_shortlist(candidate_places, scores, self.num_places)
+        spots = self.spot_of[places]
+        order = np.lexsort((-scores, spots))  # by spot, best score first within each
+        first = order[np.r_[True, spots[order][1:] != spots[order][:-1]]]
+        step = self.filter.update(spots[first], scores[first])
+        best = dict(zip(spots[first].tolist(), places[first].tolist(), strict=True))
+
+        def place_at(spot: int) -> int:
+            return best.get(spot, int(self._first[spot]))
+
+        frame_place = int(places[np.argmax(scores)])
+        place = place_at(step.place)
+        answer = place if step.trusted == "sequence" else frame_place
+        return dataclasses.replace(step, place=place, frame_place=frame_place, answer=answer)
+
+
+def build_filter(
+    traverse_ids: np.ndarray, seq_index: np.ndarray, settings: SequenceSettings, aligned: bool
+) -> PlaceFilter | AlignedFilter:
+    """The filter of a map: one chain of spots when its traverses are aligned, else one per traverse."""
+    return AlignedFilter(seq_index, settings) if aligned else PlaceFilter(traverse_ids, seq_index, settings)

@@ -86,7 +86,9 @@ def evaluate(
         collected.global_correct,
         collected.queries,
         [storage_of(c.kept, view, place_ids, counts) for c in configs],
-        SequenceRows(view, judge, gt, sequence, localizer.calibration) if sequence is not None else None,
+        SequenceRows(view, judge, gt, sequence, localizer.calibration, store.settings.aligned_traverses)
+        if sequence is not None
+        else None,
         collected.global_traces,
     )
     traces = {(c.matcher, c.mode, c.top_x): c.traces for c in configs}

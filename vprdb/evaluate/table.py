@@ -10,7 +10,7 @@ import numpy as np
 
 from .. import scoring
 from ..config import PER_PLACE_MODES, SequenceSettings
-from ..sequence import PlaceFilter
+from ..sequence import build_filter
 from ..utility import UtilityView
 from .collect import EvalConfig, QueryTrace
 from .ground_truth import Correctness, GroundTruth
@@ -76,6 +76,7 @@ def filter_traces(
     traces: Sequence[QueryTrace],
     settings: SequenceSettings,
     calibration: scoring.Calibration = scoring.NEUTRAL,
+    aligned: bool = False,
 ) -> tuple[list[np.ndarray], np.ndarray]:
     """Run the causal place filter over a query stream's shortlists, in stream order, as `vprdb query
     --sequence` does: once the track is trusted, only the candidates it finds plausible count, ranked
@@ -84,7 +85,7 @@ def filter_traces(
     Returns each frame's ranked answer (the filter's answer first, then the places of highest belief)
     and (Q,) the confidence of each answer (what `vprdb query --sequence` writes).
     """
-    place_filter = PlaceFilter(view.traverse_ids, view.seq_index, settings)
+    place_filter = build_filter(view.traverse_ids, view.seq_index, settings, aligned)
     out, confidences = [], []
     for trace in traces:
         rows = np.array([view.row[int(p)] for p in trace.place_ids], int)
@@ -162,10 +163,11 @@ class SequenceRows:
     gt: GroundTruth
     settings: SequenceSettings
     calibration: scoring.Calibration = scoring.NEUTRAL
+    aligned: bool = False  # the map's traverses are (`MapSettings.aligned_traverses`)
 
     def score(self, traces: Sequence[QueryTrace]) -> tuple[dict[int, float], PrecisionRecall]:
         """Recall@N of the filtered answers, and precision-recall over their confidences."""
-        answers, confidences = filter_traces(self.view, traces, self.settings, self.calibration)
+        answers, confidences = filter_traces(self.view, traces, self.settings, self.calibration, self.aligned)
         flags = [
             self.judge.flags(self.gt.target(t.name), ids) for t, ids in zip(traces, answers, strict=True)
         ]

@@ -9,7 +9,7 @@ import numpy as np
 from .. import scoring
 from ..config import SequenceSettings
 from ..errors import VprdbError
-from ..sequence import PlaceFilter
+from ..sequence import build_filter
 from .query import Localizer, QueryResult
 
 
@@ -31,7 +31,8 @@ class TrajectoryTracker:
             raise VprdbError(f"reset_every must be an integer >= 0, 0 for never (got {reset_every!r})")
         self.localizer = localizer
         view = localizer.view
-        self.filter = PlaceFilter(view.traverse_ids, view.seq_index, settings)
+        aligned = localizer.settings.aligned_traverses
+        self.filter = build_filter(view.traverse_ids, view.seq_index, settings, aligned)
         self.reset_every = reset_every
         self.reset_gap_s = reset_gap_s
         self.frames = 0
