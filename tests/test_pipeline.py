@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 
 from vprdb.config import QuerySettings
 from vprdb.images import decode_image, to_working
 from vprdb.pipeline import KeptKeypointCache, Localizer, TrajectoryTracker
+from vprdb.sequence import AlignedFilter
 from vprdb.store import MapStore
 
 
@@ -64,3 +67,33 @@ def test_the_tracker_restarts_every_n_frames_and_after_a_pause(store, small_map)
     assert [s["reset"] for s in steps] == [False, False, True, True]
     assert all(0 < s["mass"] <= 1 and s["trusted"] in ("sequence", "frame") for s in steps)
     assert steps[0]["answer"]["traverse"] == "reference"
+
+
+@pytest.fixture(scope="module")
+def two_traverse_map(small_map, tmp_path_factory):
+    """The small map with six frames of a second, aligned traverse (the query route at dusk)."""
+    from vprdb.pipeline import Ingestor
+    from vprdb.sources import open_source
+
+    path = tmp_path_factory.mktemp("two-traverses") / "street.vprdb"
+    shutil.copyfile(small_map, path)
+    with MapStore.open(path) as store:
+        Ingestor(store).run(open_source(str(small_map.parent / "query"), every=2), "dusk")
+    return path
+
+
+def test_each_traverse_brings_its_own_c_candidates_and_the_tracker_follows_one_route(
+    two_traverse_map, small_map
+):
+    with MapStore.open(two_traverse_map, readonly=True) as store:
+        localizer = Localizer(store, QuerySettings(mode="vanilla", top_c=4))
+        try:
+            result = localizer.localize(query_image(small_map, 6))
+            tracker = TrajectoryTracker(localizer)
+            step = tracker.step(result)
+        finally:
+            localizer.close()
+    assert len(result.candidates) == 8  # 4 per traverse, of 18 places
+    assert {localizer.place_meta(c.place_id)["traverse"] for c in result.candidates} == {"reference", "dusk"}
+    assert isinstance(tracker.filter, AlignedFilter)  # frame positions: the traverses are aligned
+    assert step["answer"]["traverse"] in ("reference", "dusk")

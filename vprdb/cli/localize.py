@@ -58,7 +58,11 @@ def query(
     estimator: EstimatorOpt = None,
     scoring: ScoringOpt = QUERY_DEFAULTS.scoring,
     top_c: Annotated[
-        int, typer.Option(help="Candidates retrieved by the global descriptor.")
+        int,
+        typer.Option(
+            help="Candidates retrieved by the global descriptor, per traverse of the map (a map of T "
+            "traverses verifies T x C)."
+        ),
     ] = QUERY_DEFAULTS.top_c,
     top_x: Annotated[
         int | None, typer.Option(help="Clusters kept by ps / es+ps (default 10 / X'-1).")
@@ -246,7 +250,9 @@ def eval_cmd(
             help="Cluster set for the Cluster Consistency row (default: top 10 by map-mean PS utility)."
         ),
     ] = "",
-    top_c: Annotated[int, typer.Option(help="Candidates per query.")] = QUERY_DEFAULTS.top_c,
+    top_c: Annotated[
+        int, typer.Option(help="Candidates per query and traverse of the map (T traverses: T x C).")
+    ] = QUERY_DEFAULTS.top_c,
     traverse: Annotated[
         str | None,
         typer.Option(

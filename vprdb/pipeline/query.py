@@ -71,6 +71,12 @@ class Localizer:
         self.extractor = build_extractor(self.settings)
         self.matcher = build_matcher(query.matcher or self.settings.matcher, self.settings, query.estimator)
         self.index = store.global_index()
+        # Each traverse is a condition the map has seen. One budget of C for the whole map split it
+        # between copies of the same route: a map of day_left + day_right answered GardensPoint's night
+        # frames worse than day_right alone (91.5 against 94.0 Recall@1); C per traverse lets each copy
+        # bring as many candidates as its own map would.
+        traverses = sum(1 for t in store.traverses() if t.place_count)
+        self.top_c = query.top_c * max(1, traverses)
         self.view = store.utility_view()
         stored = store.calibration()  # measured at ingest; a map from before calibration has none
         self.calibration = scoring.Calibration.from_dict(stored) if stored else scoring.NEUTRAL
@@ -119,7 +125,7 @@ class Localizer:
     def shortlist(
         self, description: GlobalDescription, top_c: int | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        ids, dists = self.index.search(description.vlad, top_c or self.query.top_c)
+        ids, dists = self.index.search(description.vlad, top_c or self.top_c)
         return ids[0], dists[0]
 
     def verify(
