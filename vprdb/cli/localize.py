@@ -299,7 +299,11 @@ def eval_cmd(
     ] = None,
     force: Annotated[
         bool,
-        typer.Option("--force", help="Overwrite the files --csv, --*-png, --*-csv and --report name."),
+        typer.Option(
+            "--force",
+            help="Overwrite the files that --csv, --sweep-csv, --per-query-csv, the three PNG options and "
+            "--report name.",
+        ),
     ] = False,
     every: Annotated[int, typer.Option(help="Keep every N-th query frame.")] = 1,
     reverse: Annotated[bool, typer.Option(help="Feed the query stream in reverse order.")] = False,
