@@ -1,12 +1,14 @@
-"""`vprdb query` speed, old and new defaults side by side: frames/s and per-stage medians per frame.
+"""`vprdb query` speed, the defaults beside the alternatives: frames/s and per-stage medians per frame.
 
-    python -m benchmarks.bench_stream MAP QUERY_FOLDER [--frames 200] [--out FILE.json]
+    python -m benchmarks.bench_stream [MAP QUERY_FOLDER] [--frames 200] [--quick] [--out FILE.json]
 
-Each configuration streams the same frames through `answer_stream` (what `vprdb query` runs), after one
-warm-up frame, in alternation with the others so that a busy machine slows them alike: single frame
-and `--sequence`, with RANSAC (the paper's) and USAC_ACCURATE, verifying all candidates or (with
-`--sequence`) only those a trusted track finds plausible. Rates are frames over wall time; "verified"
-is the mean number of candidates matched per frame.
+Without MAP and QUERY_FOLDER: bench_pipeline's cached GardensPoint day_right map (built on first use)
+and its night_right frames, or the synthetic street without the real data. Each configuration streams
+the same frames through `answer_stream` (what `vprdb query` runs), after one warm-up frame, in
+alternation with the others so that a busy machine slows them alike: single frame and `--sequence`,
+with the default estimator and with USAC_ACCURATE, verifying all candidates or (with `--sequence`)
+only those a trusted track finds plausible. Rates are frames over wall time; "verified" is the mean
+number of candidates matched per frame. The default rows are judged against the real-time targets.
 """
 
 from __future__ import annotations
@@ -19,29 +21,47 @@ from pathlib import Path
 import numpy as np
 
 from vprdb.config import QuerySettings, SequenceSettings
+from vprdb.models.matchers import DEFAULT_ESTIMATOR
 from vprdb.pipeline import Localizer, TrajectoryTracker, answer_stream
 from vprdb.sources import open_source
 from vprdb.store import MapStore
 
-from .common import machine, write_json
+from .bench_pipeline import dataset, reference_map
+from .common import machine, print_targets, target, write_json
 
 STAGES = ("decode", "global", "local", "retrieve", "load", "match", "score", "total")
 
 
 @dataclass(frozen=True)
 class StreamConfig:
-    name: str
     estimator: str
     sequence: bool
     verify_all: bool = False
 
+    @property
+    def default(self) -> bool:
+        """What `vprdb query` (with or without --sequence) runs when given no tuning flag."""
+        return self.estimator == DEFAULT_ESTIMATOR and not self.verify_all
 
-CONFIGS = (
-    StreamConfig("single, ransac", "ransac", False),
-    StreamConfig("single, usac", "usac_accurate", False),
-    StreamConfig("sequence, ransac, verify all", "ransac", True, verify_all=True),
-    StreamConfig("sequence, usac, verify all", "usac_accurate", True, verify_all=True),
-    StreamConfig("sequence, usac (default)", "usac_accurate", True),
+    @property
+    def name(self) -> str:
+        words = ["sequence" if self.sequence else "single", self.estimator]
+        if self.verify_all:
+            words.append("verify all")
+        return ", ".join(words) + (" (default)" if self.default else "")
+
+
+CONFIGS = tuple(
+    dict.fromkeys(
+        (
+            StreamConfig(DEFAULT_ESTIMATOR, False),
+            StreamConfig("usac_accurate", False),
+            StreamConfig(DEFAULT_ESTIMATOR, True),
+            StreamConfig(DEFAULT_ESTIMATOR, True, verify_all=True),
+            StreamConfig("usac_accurate", True),
+            StreamConfig("usac_accurate", True, verify_all=True),
+        )
+    )
 )
 
 
@@ -74,12 +94,20 @@ def stream_chunk(store: MapStore, config: StreamConfig, frames: list, tracker_st
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("map")
-    ap.add_argument("queries")
+    ap.add_argument("map", nargs="?", help="default: bench_pipeline's cached map")
+    ap.add_argument("queries", nargs="?", help="default: that map's query frames")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--chunk", type=int, default=20, help="frames each configuration runs before the next")
+    ap.add_argument("--quick", action="store_true", help="20 frames: a smoke run")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
+    if (args.map is None) != (args.queries is None):
+        ap.error("give both MAP and QUERY_FOLDER, or neither")
+    if args.map is None:
+        data = dataset(args.quick)
+        args.map, args.queries = str(reference_map(data)[0]), str(data["query"])
+    if args.quick:
+        args.frames, args.chunk = min(args.frames, 20), min(args.chunk, 10)
 
     frames = list(open_source(args.queries))[: args.frames]
     runs = {c.name: Run() for c in CONFIGS}
@@ -111,7 +139,17 @@ def main() -> None:
     for r in rows:
         stages = " ".join(f"{r['median_ms'][s]:8.1f}" for s in STAGES)
         print(f"{r['config']:32s} {r['fps']:6.2f} {r['verified']:8.1f} {stages}")
-    write_json({"machine": machine(), "map": args.map, "rows": rows}, args.out)
+    by_name = {r["config"]: r for r in rows}
+    single = by_name[StreamConfig(DEFAULT_ESTIMATOR, False).name]
+    sequence = by_name[StreamConfig(DEFAULT_ESTIMATOR, True).name]
+    targets = [
+        target("query --sequence, default: frames/s", sequence["fps"], 10.0, "fps", higher_is_better=True),
+        target("query --sequence, default: median ms a frame", sequence["median_ms"]["total"], 100.0, "ms"),
+        target("query, default single frame: frames/s", single["fps"], 6.0, "fps", higher_is_better=True),
+    ]
+    print()
+    print_targets(targets)
+    write_json({"machine": machine(), "map": args.map, "rows": rows, "targets": targets}, args.out)
 
 
 if __name__ == "__main__":

@@ -1,14 +1,15 @@
 """The fuzzing harness on a long budget (`make fuzz`): hostile input against `vprdb`, each run a process.
 
     python -m benchmarks.fuzz [--minutes 10] [--seed 0] [--kind all|numbers|damaged|sources|gt|live|
-                               interrupt|pipe|images|csv] [--cases N] [--out FILE.json]
+                               eval-outputs|interrupt|pipe|images|csv] [--cases N] [--out FILE.json]
 
 Round after round, one case of each kind: hostile option values, damaged map files read by every command
 that reads maps, hostile file names, image bytes, manifests, stdin lines and symlinks ingested and
-queried, hostile ground truths, cameras and stream URLs that are not there, a Ctrl-C at a random moment
-of an ingest, a reader of stdout that goes away. Every run is held to the rules of tests/fuzzing.py
-(exit code 0/1/2/130, one closing error line, no traceback, no other library's log lines, no run past
-its bound, committed places intact and the utility equal to a batch recompute after every write).
+queried, hostile ground truths, eval output options (report folders, traverses, files to keep), cameras
+and stream URLs that are not there, a Ctrl-C at a random moment of an ingest, a reader of stdout that
+goes away. Every run is held to the rules of tests/fuzzing.py (exit code 0/1/2/130, one closing error
+line, no traceback, no other library's log lines, no run past its bound, committed places intact and
+the utility equal to a batch recompute after every write).
 Prints each finding with the seed that replays it, then how many runs of each kind were made; exits 1
 when there is a finding.
 """
@@ -101,7 +102,7 @@ def run_kind(kind: str, rng: random.Random, world: World, i: int) -> tuple[int, 
     return len(cases), found
 
 
-KINDS = ("numbers", "damaged", "sources", "gt", "live", "interrupt", "pipe", "images", "csv")
+KINDS = ("numbers", "damaged", "sources", "gt", "live", "eval-outputs", "interrupt", "pipe", "images", "csv")
 
 
 def main() -> None:

@@ -416,6 +416,7 @@ class Case:
     stdin: str | None = None
     writes: Path | None = None
     creates: Path | None = None  # a map the run may make: whole if it is there
+    keeps: Path | None = None  # a file the run must leave as it was
     bound_s: float = 60.0
     interrupt_s: float | None = None
     notes: str = ""
@@ -601,6 +602,54 @@ def gt_case(rng: random.Random, world: World, i: int) -> Case:
     )
 
 
+def eval_output_case(rng: random.Random, world: World, i: int) -> Case:
+    """`vprdb eval` of a good map and ground truth with hostile output options: report folders that are
+    files or cannot be made, counts and modes that do not fit, a traverse the map lacks, files to keep."""
+    gt = world.root / f"good_gt{i}.csv"
+    gt.write_text(
+        "query_image,reference_index\n" + "".join(f"{f.name},{n}\n" for n, f in enumerate(world.frames))
+    )
+    blocker = world.root / f"file{i}"
+    blocker.write_text("not a folder")
+    kept = world.root / f"kept{i}.png"
+    kept.write_bytes(b"someone's figure")
+    places = {
+        "dir": str(world.root / f"report{i}"),
+        "file": str(blocker),
+        "under a file": str(blocker / "report"),
+        "hostile": str(world.root / (safe_file_name(hostile_name(rng, ext="")) or f"x{i}")),
+        "empty": "",
+    }
+    argv = [
+        "eval",
+        str(world.good_map),
+        str(world.route),
+        "--gt",
+        str(gt),
+        "--modes",
+        "vanilla",
+        "--top-c",
+        "2",
+    ]
+    if rng.random() < 0.7:
+        argv += ["--report", places[rng.choice(sorted(places))]]
+    for option in rng.sample(
+        ["--report-count", "--report-mode", "--traverse", "--per-query-csv", "--pr-png"], 2
+    ):
+        if option == "--report-count":
+            argv += [option, hostile_value(rng)]
+        elif option == "--report-mode":
+            argv += [option, rng.choice(["vanilla", "es+ps", "global", "", "[red]x", "es"])]
+        elif option == "--traverse":
+            argv += [option, rng.choice(["all", "day", "night", "", "ALL", "\x1b[31mday", "all,day"])]
+        else:
+            argv += [option, rng.choice([str(kept), str(blocker / "x.csv"), places["dir"] + ".out"])]
+    if rng.random() < 0.3:
+        argv.append("--force")
+    keeps = None if "--force" in argv else kept
+    return Case("eval/outputs", argv, keeps=keeps, notes=f"{len(world.frames)} frames")
+
+
 def csv_findings(rng: random.Random, world: World) -> list[str]:
     """The table readers on hostile CSV text, in this process: only one-line VprdbErrors may leave."""
     from vprdb.errors import VprdbError
@@ -655,12 +704,14 @@ CASE_KINDS: dict[str, Callable] = {
     "sources": source_case,
     "gt": gt_case,
     "live": live_case,
+    "eval-outputs": eval_output_case,
 }
 
 
 def check_case(case: Case, runner: Callable[..., Run]) -> list[str]:
     """Run one case and list every rule it broke, prefixed with what it was."""
     before = snapshot(str(case.writes)) if case.writes is not None else None
+    kept = case.keeps.read_bytes() if case.keeps is not None else None
     kwargs = {"bound_s": case.bound_s}
     if case.interrupt_s is not None:
         kwargs["interrupt_s"] = case.interrupt_s
@@ -670,6 +721,8 @@ def check_case(case: Case, runner: Callable[..., Run]) -> list[str]:
         problems += map_state_problems(str(case.writes), before)
     if case.creates is not None and case.creates.exists():
         problems += map_state_problems(str(case.creates), {})
+    if kept is not None and case.keeps.read_bytes() != kept:
+        problems.append(f"{case.keeps.name} was overwritten without --force")
     shown = " ".join(repr(a) if any(c in a for c in " \x00\n") else a for a in case.argv)[:300]
     return [
         f"{case.name}: {p} [vprdb {shown}]{' (' + case.notes + ')' if case.notes else ''}" for p in problems

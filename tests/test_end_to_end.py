@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import csv
 import json
+import math
 import shutil
 
 from conftest import run_cli
@@ -157,3 +159,44 @@ def test_a_manifest_with_positions_builds_a_metric_map(street, tmp_path):
     data = json.loads(run_cli("info", str(path), "--json").stdout)
     assert data["settings"]["position_kind"] == "metres"
     assert data["places"] == 8
+
+
+def test_eval_with_lat_lon_ground_truth_judges_in_the_maps_metres(street_map, street, tmp_path):
+    """A GPS map evaluated with lat,lon ground truth: the targets are compared in the map's local metres,
+    so the global row is the one the same frames give with their index ground truth."""
+    from vprdb.synthetic import StreetConfig
+
+    step = StreetConfig().step_m
+    metres_per_degree = 111_320.0
+    lat0, lon0 = 48.0, 11.0
+
+    def latlon(x: float, y: float) -> tuple[float, float]:
+        return lat0 + y / metres_per_degree, lon0 + x / (metres_per_degree * math.cos(math.radians(lat0)))
+
+    with open(street.reference / "positions.csv") as f:
+        rows = list(csv.DictReader(f))
+    points = [latlon(float(r["x"]), float(r["y"])) for r in rows]
+    positions = tmp_path / "gps.csv"
+    positions.write_text(
+        "path,lat,lon\n"
+        + "".join(f"{street.reference / r['path']},{a},{b}\n" for r, (a, b) in zip(rows, points, strict=True))
+    )
+    gps_map = tmp_path / "gps.vprdb"
+    run_cli("ingest", str(gps_map), str(positions), "--traverse", "reference", "--allow-outside")
+    truth = tmp_path / "gt_latlon.csv"
+    truth.write_text(
+        "query_image,lat,lon\n"
+        + "".join(f"{r['path']},{a},{b}\n" for r, (a, b) in zip(rows, points, strict=True))
+    )
+
+    def recall(map_path, gt, tolerance):
+        proc = run_cli(
+            "eval", str(map_path), str(street.query), "--gt", str(gt), "--tolerance", str(tolerance),
+            "--modes", "vanilla", "--top-c", "10", "--sequence", "--json",
+        )  # fmt: skip
+        return {(r["mode"], r["sequence"]): r["recall@1"] for r in json.loads(proc.stdout)["rows"]}
+
+    by_index = recall(street_map, street.ground_truth, 2)
+    by_latlon = recall(gps_map, truth, 2 * step + 0.01)
+    assert by_latlon[("global", False)] == by_index[("global", False)] > 3 * 5 / 24
+    assert by_latlon[("vanilla", False)] > 3 * 5 / 24 and by_latlon[("vanilla", True)] > 3 * 5 / 24

@@ -19,6 +19,7 @@ from fuzzing import (
     check_case,
     csv_findings,
     damaged_map_case,
+    eval_output_case,
     gt_case,
     image_findings,
     live_case,
@@ -77,6 +78,7 @@ def test_hostile_manifests_and_ground_truths_read_or_give_one_line(world):
         ("sources", source_case, 10, 4),
         ("gt", gt_case, 4, 1),
         ("live", live_case, 4, 8),
+        ("eval-outputs", eval_output_case, 6, 4),
     ],
 )
 def test_hostile_runs_keep_every_rule(world, kind, make, budget_s, least):

@@ -75,7 +75,7 @@ def evaluate(
         configs = plan_configs(
             view, names, modes, clusters=clusters, sweep=sweep, num_clusters=store.settings.num_clusters
         )
-        collected = collect(localizer, frames, gt, judge, configs, matcher_objs, progress)
+        collected = collect(localizer, frames, judge, configs, matcher_objs, progress)
     finally:
         localizer.close()
     if collected.queries == 0:
@@ -86,7 +86,7 @@ def evaluate(
         collected.global_correct,
         collected.queries,
         [storage_of(c.kept, view, place_ids, counts) for c in configs],
-        SequenceRows(view, judge, gt, sequence, localizer.calibration, store.settings.aligned_traverses)
+        SequenceRows(view, judge, sequence, localizer.calibration, store.settings.aligned_traverses)
         if sequence is not None
         else None,
         collected.global_traces,

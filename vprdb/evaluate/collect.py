@@ -13,7 +13,7 @@ from ..pipeline import Localizer, prepare_frame
 from ..sources import Frame
 from ..types import LocalFeatures
 from ..utility import DEFAULT_TOP_X, UtilityView, keypoint_mask
-from .ground_truth import Correctness, GroundTruth
+from .ground_truth import Correctness
 
 
 @dataclass
@@ -123,7 +123,6 @@ class Collected:
 def collect(
     localizer: Localizer,
     frames: Iterable[Frame],
-    gt: GroundTruth,
     judge: Correctness,
     configs: Sequence[EvalConfig],
     matchers: Mapping[str, object],
@@ -133,7 +132,7 @@ def collect(
     store, view = localizer.store, localizer.view
     out = Collected()
     for frame in frames:
-        target = gt.target(frame.name)
+        target = judge.target(frame.name)
         if target is None:
             out.skipped.append(f"{frame.name}: not in the ground truth")
             continue

@@ -173,7 +173,7 @@ def _columns(localizer: Localizer, prefix: str, panel: Panel) -> dict[str, objec
 def _nearest_correct(judge: Correctness, name: str) -> int | None:
     """A correct place retrieval missed: of all the map's correct places, the one nearest the truth."""
     ids = np.array(sorted(judge.row), np.int64)
-    target = judge.gt.target(name)
+    target = judge.target(name)
     ok = ids[judge.flags(target, ids)]
     if not len(ok):
         return None

@@ -262,6 +262,10 @@ class Correctness:
                 "metric", {k: np.array(latlon_to_local(v[0], v[1], origin)) for k, v in gt.targets.items()}
             )
 
+    def target(self, name: str) -> np.ndarray | None:
+        """A query's target in the map's terms (lat/lon ground truth as the map's local metres)."""
+        return self.gt.target(name)
+
     def flags(self, target: np.ndarray, place_ids: Sequence[int]) -> np.ndarray:
         idx = np.array([self.row[int(p)] for p in place_ids], int)
         if self.gt.kind == "index":

@@ -13,7 +13,7 @@ from ..config import PER_PLACE_MODES, SequenceSettings
 from ..sequence import build_filter
 from ..utility import UtilityView
 from .collect import EvalConfig, QueryTrace
-from .ground_truth import Correctness, GroundTruth
+from .ground_truth import Correctness
 from .precision import PrecisionRecall, precision_recall
 
 TRUST_PRECISION = 0.99  # the precision whose confidence threshold eval prints
@@ -160,7 +160,6 @@ class SequenceRows:
 
     view: UtilityView
     judge: Correctness
-    gt: GroundTruth
     settings: SequenceSettings
     calibration: scoring.Calibration = scoring.NEUTRAL
     aligned: bool = False  # the map's traverses are (`MapSettings.aligned_traverses`)
@@ -169,6 +168,6 @@ class SequenceRows:
         """Recall@N of the filtered answers, and precision-recall over their confidences."""
         answers, confidences = filter_traces(self.view, traces, self.settings, self.calibration, self.aligned)
         flags = [
-            self.judge.flags(self.gt.target(t.name), ids) for t, ids in zip(traces, answers, strict=True)
+            self.judge.flags(self.judge.target(t.name), ids) for t, ids in zip(traces, answers, strict=True)
         ]
         return recall_at(flags), precision_recall(confidences, np.array([bool(f[:1].any()) for f in flags]))
