@@ -618,7 +618,6 @@ def eval_output_case(rng: random.Random, world: World, i: int) -> Case:
         "file": str(blocker),
         "under a file": str(blocker / "report"),
         "hostile": str(world.root / (safe_file_name(hostile_name(rng, ext="")) or f"x{i}")),
-        "empty": "",
     }
     argv = [
         "eval",

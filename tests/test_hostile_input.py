@@ -472,6 +472,41 @@ def test_render_and_eval_refuse_to_overwrite_a_file_without_force(tmp_path, tiny
     assert code == 1 and "--csv" in one_error(lines) and table.read_text() == "mine"
 
 
+@pytest.mark.parametrize("where", ["under a file", "in a missing folder"])
+def test_outputs_that_cannot_be_written_are_refused_before_the_work(tmp_path, tiny_map, route, where):
+    blocker = tmp_path / "notes.txt"
+    blocker.write_text("a file, not a folder")
+    parent = blocker if where == "under a file" else tmp_path / "missing"
+    reason = f"{blocker} is a file, not a folder" if where == "under a file" else f"the folder {parent}"
+    gt = tmp_path / "gt.csv"
+    gt.write_text("query_image,reference_index\nframe_0000.jpg,0\n")
+    eval_cmd = ("eval", tiny_map, route, "--gt", str(gt), "--modes", "vanilla")
+    for option in ("--csv", "--per-query-csv", "--pr-png", "--recall-png", "--sweep-csv"):
+        code, lines = cli(*eval_cmd, option, str(parent / "out.x"))
+        assert code == 1 and one_error(lines).startswith(f"error: {option} {parent / 'out.x'}: "), lines
+        assert reason in lines[-1]
+    code, lines = cli("render", tiny_map, "--place", "1", "--out", str(parent / "p.png"))
+    assert code == 1 and reason in one_error(lines)
+    if where == "under a file":  # a missing report or demo folder is made
+        code, lines = cli(*eval_cmd, "--report", str(parent / "report"))
+        assert code == 1 and one_error(lines).startswith(f"error: --report {parent / 'report'}: ")
+        code, lines = cli("demo", "--out", str(blocker))
+        assert code == 1 and one_error(lines) == f"error: --out {blocker}: is a file; give a folder"
+    assert blocker.read_text() == "a file, not a folder" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "gt.csv",
+        "notes.txt",
+    ]
+
+
+def test_png_outputs_are_png_whatever_their_name_says(tmp_path, tiny_map, route):
+    gt = tmp_path / "gt.csv"
+    gt.write_text("query_image,reference_index\nframe_0000.jpg,0\n")
+    figure = tmp_path / "pr.figure"
+    code, lines = cli("eval", tiny_map, route, "--gt", str(gt), "--modes", "vanilla", "--pr-png", str(figure))
+    assert code == 0, lines
+    assert figure.read_bytes().startswith(b"\x89PNG")
+
+
 # --------------------------------------------------------------------------------- what the fuzzer found
 
 

@@ -200,7 +200,8 @@ def fail(message: str, code: int = 1) -> None:
 
 @contextmanager
 def user_errors() -> Iterator[None]:
-    """Turn a VprdbError into one line on stderr and a non-zero exit; never a traceback."""
+    """Turn a VprdbError, or a file the system refused, into one line on stderr and a non-zero exit;
+    never a traceback."""
     try:
         yield
     except VprdbError as exc:
@@ -210,6 +211,12 @@ def user_errors() -> Iterator[None]:
         raise typer.Exit(130) from None
     except BrokenPipeError:
         raise typer.Exit(stdout_gone()) from None
+    except OSError as exc:
+        if exc.filename is None:
+            raise
+        # a file the run was writing or reading when the system refused it (full disk, a path through a
+        # file, no permission): the file and the reason, as for every other bad input
+        fail(f"{exc.filename}: {exc.strerror or exc}")
 
 
 def check_port(port: int, option: str = "--port") -> None:
@@ -219,13 +226,34 @@ def check_port(port: int, option: str = "--port") -> None:
 
 
 def check_new_file(path: Path | None, force: bool, option: str) -> None:
-    """An output file is not overwritten unless asked to (--force); checked before the work starts."""
+    """An output file can be written where it is named and is not overwritten unless asked to (--force);
+    checked before the work starts, so that a long run does not fail at its end."""
     if path is None:
         return
     if path.is_dir():
         raise VprdbError(f"{option} {path}: is a folder; give a file name")
     if path.exists() and not force:
         raise VprdbError(f"{option} {path} already exists; add --force to overwrite it")
+    _check_writable_folder(path.parent, option, path, create=False)
+
+
+def check_new_folder(path: Path, option: str) -> None:
+    """An output folder is one, or can be made (its nearest existing parent is a writable folder)."""
+    if path.exists() and not path.is_dir():
+        raise VprdbError(f"{option} {path}: is a file; give a folder")
+    _check_writable_folder(path, option, path, create=True)
+
+
+def _check_writable_folder(folder: Path, option: str, named: Path, create: bool) -> None:
+    existing = folder
+    while create and not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if existing.exists() and not existing.is_dir():
+        raise VprdbError(f"{option} {named}: {existing} is a file, not a folder")
+    if not existing.exists():
+        raise VprdbError(f"{option} {named}: the folder {folder} does not exist")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise VprdbError(f"{option} {named}: cannot write in {existing}")
 
 
 def progress_bar() -> Progress:

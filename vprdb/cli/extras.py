@@ -10,7 +10,7 @@ from rich.table import Table
 from rich.text import Text
 
 from ..config import DEMO_QUERY
-from .app import app, err, progress_bar, user_errors, visible
+from .app import app, check_new_folder, err, progress_bar, user_errors, visible
 from .localize import eval_table
 
 # ---------------------------------------------------------------------------------------------- models
@@ -84,6 +84,8 @@ def demo(
     """
     from ..demo import run_demo
 
+    with user_errors():
+        check_new_folder(out, "--out")
     with user_errors(), progress_bar() as bar:
         tasks = {
             "ingest": bar.add_task("ingest reference", total=frames, rate=""),

@@ -26,6 +26,7 @@ from .app import (
     VerifyAllOpt,
     app,
     check_new_file,
+    check_new_folder,
     check_port,
     emit,
     err,
@@ -345,7 +346,9 @@ def eval_cmd(
         failures = None
         if report_dir is not None:
             failures = FailureReport(report_dir, report_count, report_mode)
-            check_new_file(report_dir / "index.csv", force, "--report")
+            check_new_folder(report_dir, "--report")
+            if report_dir.is_dir():
+                check_new_file(report_dir / "index.csv", force, "--report")
         if tolerance is not None and not 0 <= tolerance < float("inf"):
             raise VprdbError(f"--tolerance must be a finite number >= 0 (got {tolerance})")
         with progress_bar() as bar:
