@@ -92,6 +92,12 @@ class MapSettings:
         if self.utility_switch_at is not None:
             _check_int("utility_switch_at", self.utility_switch_at, 1, 10**12)
 
+    @property
+    def aligned_traverses(self) -> bool:
+        """Frame positions put frame i of every traverse at position i: the map's traverses are aligned
+        (its utility already counts them as one place), so the sequence filter runs one chain of spots."""
+        return self.position_kind == "frames"
+
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
@@ -107,7 +113,7 @@ class QuerySettings:
     mode: SelectionMode = "es+ps"
     matcher: str | None = None  # None: the map's matcher
     estimator: str | None = None  # mnn-ransac's homography estimator; None: RANSAC, the paper's
-    top_c: int = 20
+    top_c: int = 20  # per traverse of the map: a map of T traverses shortlists T x C places
     top_x: int | None = None  # None: 10 for ps, X'-1 for es+ps
     clusters: tuple[int, ...] = ()  # for mode "clusters" (the Cluster Consistency baseline)
     threads: int = 2  # candidates verified in parallel (OpenCV releases the GIL)

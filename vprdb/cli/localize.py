@@ -26,6 +26,7 @@ from .app import (
     VerifyAllOpt,
     app,
     check_new_file,
+    check_new_folder,
     check_port,
     emit,
     err,
@@ -58,7 +59,11 @@ def query(
     estimator: EstimatorOpt = None,
     scoring: ScoringOpt = QUERY_DEFAULTS.scoring,
     top_c: Annotated[
-        int, typer.Option(help="Candidates retrieved by the global descriptor.")
+        int,
+        typer.Option(
+            help="Candidates retrieved by the global descriptor, per traverse of the map (a map of T "
+            "traverses verifies T x C)."
+        ),
     ] = QUERY_DEFAULTS.top_c,
     top_x: Annotated[
         int | None, typer.Option(help="Clusters kept by ps / es+ps (default 10 / X'-1).")
@@ -246,7 +251,9 @@ def eval_cmd(
             help="Cluster set for the Cluster Consistency row (default: top 10 by map-mean PS utility)."
         ),
     ] = "",
-    top_c: Annotated[int, typer.Option(help="Candidates per query.")] = QUERY_DEFAULTS.top_c,
+    top_c: Annotated[
+        int, typer.Option(help="Candidates per query and traverse of the map (T traverses: T x C).")
+    ] = QUERY_DEFAULTS.top_c,
     traverse: Annotated[
         str | None,
         typer.Option(
@@ -293,7 +300,11 @@ def eval_cmd(
     ] = None,
     force: Annotated[
         bool,
-        typer.Option("--force", help="Overwrite the files --csv, --*-png, --*-csv and --report name."),
+        typer.Option(
+            "--force",
+            help="Overwrite the files that --csv, --sweep-csv, --per-query-csv, the three PNG options and "
+            "--report name.",
+        ),
     ] = False,
     every: Annotated[int, typer.Option(help="Keep every N-th query frame.")] = 1,
     reverse: Annotated[bool, typer.Option(help="Feed the query stream in reverse order.")] = False,
@@ -335,7 +346,9 @@ def eval_cmd(
         failures = None
         if report_dir is not None:
             failures = FailureReport(report_dir, report_count, report_mode)
-            check_new_file(report_dir / "index.csv", force, "--report")
+            check_new_folder(report_dir, "--report")
+            if report_dir.is_dir():
+                check_new_file(report_dir / "index.csv", force, "--report")
         if tolerance is not None and not 0 <= tolerance < float("inf"):
             raise VprdbError(f"--tolerance must be a finite number >= 0 (got {tolerance})")
         with progress_bar() as bar:
