@@ -1,20 +1,24 @@
 """How big a map can get: the exact utility engine against the sampled estimator.
 
     python -m benchmarks.bench_scale [--out FILE.json] [--sizes 10000,100000] [--sampled-sizes 1000000]
+                                     [--refresh 0,2] [--grown-refresh 0,1,2,4]
                                      [--agreement 10000] [--store 10000] [--quick]
 
 (a) insert: the utility work of one new place into a map already holding N places (synthetic places
     with real shapes, benchmarks/synthetic_vlad.py: K=16, D=112, one place a frame, P=2): median wall
-    and CPU ms, and the peak RSS of a process that holds that state (each (engine, N) in its own
-    process). The exact engine is given the persisted sums (no O(N^2) recompute); the estimator its
-    positions, running sums and reservoir (M=1024), pre-filled in bulk.
+    and CPU ms, the places whose rows it writes, and the peak RSS of a process that holds that state
+    (each (engine, N, R) in its own process). The exact engine is given the persisted sums (no O(N^2)
+    recompute); the estimator its positions, running sums and reservoir (M=1024), pre-filled in bulk,
+    with R (`--refresh`) re-estimates of the stalest places after each insert.
 (b) agreement at N synthetic places against the exact batch recompute: the fraction of places whose
     ES+PS kept cluster set is identical, whether the ES bins are, and the PS error; for the estimator
     run over the whole map at once (what `vprdb utility --estimator sampled` stores) and grown as an
-    ingest grows it (exact up to N/5 places, then each place estimated when it comes).
+    ingest grows it (exact up to N/5 places, then each place estimated when it comes), with each R of
+    `--grown-refresh`, and as before refresh existed (R=0, ES from the sum of PS values).
 (c) store: a DuckDB map of N filler places (bench_pipeline's real shapes, 128 keypoints a place) under
     each engine: the start-up of an ingest (its utility state), of a query (utility view, global
-    index), one 8-place batch's utility transaction, and the map file size per place.
+    index), one 8-place batch's utility transaction, the places each batch wrote, and the map file
+    size per place.
 """
 
 from __future__ import annotations
@@ -55,10 +59,11 @@ def positions_of(start: int, stop: int) -> np.ndarray:
 # ----------------------------------------------------------------------------------------- (a) insert
 
 
-def one_insert_run(engine: str, n: int, repeats: int) -> dict:
+def one_insert_run(engine: str, n: int, repeats: int, refresh: int = 0) -> dict:
     """In this process: pre-fill the state of an n-place map, time `repeats` inserts, report RSS."""
     gen = SyntheticVlad()
     probe = slices_of(gen, n, n + repeats)
+    written = []
     t0 = time.perf_counter()
     if engine == "exact":
         slices = np.concatenate([slices_of(gen, s, min(n, s + CHUNK)) for s in range(0, n, CHUNK)])
@@ -69,7 +74,8 @@ def one_insert_run(engine: str, n: int, repeats: int) -> dict:
         del slices
 
         def insert(i: int) -> None:
-            state.add(probe[i], np.ones(K, bool), positions_of(n + i, n + i + 1)[0])
+            update = state.add(probe[i], np.ones(K, bool), positions_of(n + i, n + i + 1)[0])
+            written.append(1 + len(update.touched))
     else:
         moments = Moments.empty(K, D)
         best = (np.zeros(0, np.int64), np.zeros((0, K, D)))
@@ -82,15 +88,23 @@ def one_insert_run(engine: str, n: int, repeats: int) -> dict:
             best = (ranks[keep], np.concatenate([best[1], part])[keep])
         moments.n = n
         reservoir = reservoir_of(best[0], best[0], positions_of(0, len(best[0])) + 1e9, best[1], SAMPLES)
-        state = SampledUtility(K, RADIUS, positions_of(0, n), moments, reservoir)
-        tail = {i: s for i, s in zip(range(n - 8, n), slices_of(gen, n - 8, n), strict=True)}
+        state = SampledUtility(K, RADIUS, positions_of(0, n), moments, reservoir, None, refresh)
+        # what the ingest reads from the map: the places within 2P of a new one, the places it
+        # refreshes (all estimated at n: rows 0, 1, ... come due first) and theirs
+        known = {i: s for i, s in zip(range(n - 8, n), slices_of(gen, n - 8, n), strict=True)}
+        front = min(n, refresh * repeats + 8)
+        known.update(zip(range(front), slices_of(gen, 0, front), strict=True))
+        known.update((n + i, p) for i, p in enumerate(probe))
 
         def insert(i: int) -> None:
             pos = positions_of(n + i, n + i + 1)[0]
-            near = state.near(pos)  # what the ingest reads from the map: the few places within 2P
-            near_slices = np.stack([tail[j] if j in tail else probe[j - n] for j in near])
-            state.add(int(ranks_of(n + i, n + i + 1)[0]), probe[i], np.ones(K, bool), pos, near_slices)
-            tail[n + i] = probe[i]
+            near_slices = np.stack([known[j] for j in state.near(pos)])
+            rank = int(ranks_of(n + i, n + i + 1)[0])
+            _, _, due = state.add(rank, probe[i], np.ones(K, bool), pos, near_slices)
+            for row in due:
+                near = np.stack([known[j] for j in state.near(state.positions[row])])
+                state.estimate(row, known[int(row)], np.ones(K, bool), near)
+            written.append(1 + len(due))
 
     fill_s = time.perf_counter() - t0
     wall, cpu = [], []
@@ -102,6 +116,8 @@ def one_insert_run(engine: str, n: int, repeats: int) -> dict:
     return {
         "engine": engine,
         "n": n,
+        "refresh": refresh,
+        "places_written_per_insert": float(np.mean(written)),
         "median_ms": 1e3 * float(np.median(wall)),
         "median_cpu_ms": 1e3 * float(np.median(cpu)),
         "repeats": repeats,
@@ -110,20 +126,23 @@ def one_insert_run(engine: str, n: int, repeats: int) -> dict:
     }
 
 
-def inserts(sizes: list[int], sampled_sizes: list[int]) -> list[dict]:
-    runs = [(e, n) for n in sizes for e in ("exact", "sampled")] + [("sampled", n) for n in sampled_sizes]
+def inserts(sizes: list[int], sampled_sizes: list[int], refresh: list[int]) -> list[dict]:
+    runs = [(e, n, r) for n in sizes for e, r in [("exact", 0)] + [("sampled", r) for r in refresh]]
+    runs += [("sampled", n, r) for n in sampled_sizes for r in refresh]
     out = []
-    for engine, n in runs:
+    for engine, n, r in runs:
+        repeats = max(10, min(50, 500_000 // n))
         code = (
             "import json, sys; from benchmarks.bench_scale import one_insert_run; "
-            f"print(json.dumps(one_insert_run({engine!r}, {n}, {max(10, min(50, 500_000 // n))})))"
+            f"print(json.dumps(one_insert_run({engine!r}, {n}, {repeats}, {r})))"
         )
         proc = subprocess.run(
             [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True
         )
         out.append(json.loads(proc.stdout.splitlines()[-1]))
         print(
-            f"  insert {engine} N={n}: {out[-1]['median_ms']:.2f} ms, {out[-1]['peak_rss_mb']:.0f} MB",
+            f"  insert {engine} N={n} R={r}: {out[-1]['median_ms']:.2f} ms, "
+            f"{out[-1]['places_written_per_insert']:.1f} places written, {out[-1]['peak_rss_mb']:.0f} MB",
             flush=True,
         )
     return out
@@ -136,7 +155,7 @@ def kept(ps: np.ndarray, presence: np.ndarray, high: np.ndarray) -> np.ndarray:
     return select_clusters_rows("es+ps", ps_ranking(ps, presence), presence, high)
 
 
-def agreement(n: int) -> dict:
+def agreement(n: int, grown_refresh: list[int]) -> dict:
     slices = slices_of(SyntheticVlad(), 0, n).astype(np.float64)
     presence = np.ones((n, K), bool)
     positions, ranks = positions_of(0, n), ranks_of(0, n)
@@ -146,30 +165,32 @@ def agreement(n: int) -> dict:
     ps_exact = ps_values(exact)
     high = es_bins(es_values(exact))
     kept_exact = kept(ps_exact, presence, high)
-    rows = {}
-    for name, run in (
+    args = (ranks, slices, presence, positions, RADIUS, SAMPLES, n // 5)
+    runs = [
         (
             "whole map at once",
             lambda: batch_sampled(np.arange(n), ranks, slices, presence, positions, RADIUS, SAMPLES),
         ),
-        (
-            "grown (exact to N/5)",
-            lambda: replay_sampled(ranks, slices, presence, positions, RADIUS, SAMPLES, n // 5),
-        ),
-    ):
+        ("grown, before refresh (R=0, ES from PS values)", lambda: replay_sampled(*args, 0, n)),
+    ]
+    runs += [(f"grown, R={r}", lambda r=r: replay_sampled(*args, r)) for r in grown_refresh]
+    rows = {}
+    for name, run in runs:
         t0 = time.perf_counter()
         est = run()
         seconds = time.perf_counter() - t0
         ps = ps_values(est.state)
-        es_est = est.state.es_sum * est.moments.negative_pairs / n / (n * (n - 1.0))
+        es_est = est.state.es_sum / (n * (n - 1.0))
         high_est = es_bins(es_est)
         rows[name] = {
             "seconds": seconds,
             "kept_identical": float((kept(ps, presence, high_est) == kept_exact).all(1).mean()),
+            "kept_identical_exact_bins": float((kept(ps, presence, high) == kept_exact).all(1).mean()),
             "es_bins_identical": bool((high_est == high).all()),
             "mean_relative_ps_error": float(np.mean(np.abs(ps - ps_exact)) / np.mean(ps_exact)),
             "max_relative_ps_error": float(np.max(np.abs(ps - ps_exact) / ps_exact)),
             "max_relative_es_error": float(np.max(np.abs(es_est - es_values(exact)) / es_values(exact))),
+            "oldest_estimate_fraction": float(est.estimated_at.min() / n),
         }
         print(f"  agreement {name}: {rows[name]}", flush=True)
     return {"n": n, "samples": SAMPLES, "exact_batch_s": exact_s, "estimator": rows}
@@ -209,7 +230,7 @@ def store_run(n: int, folder: Path) -> dict:
             t0 = time.perf_counter()
             state = cls.load(store)
             load_s = time.perf_counter() - t0
-            commits = []
+            commits, written = [], []
             for b in range(3):
                 records = filler_records(
                     filler,
@@ -219,9 +240,12 @@ def store_run(n: int, folder: Path) -> dict:
                     jpeg,
                     rng,
                 )
+                before = state.n
                 t0 = time.perf_counter()
                 state.commit(store, records)
                 commits.append(time.perf_counter() - t0)
+                if engine == "sampled":  # the places whose estimate this batch made
+                    written.append(int((store.place_index().estimated_at > before).sum()))
             t0 = time.perf_counter()
             view = store.utility_view()
             view_s = time.perf_counter() - t0
@@ -234,16 +258,17 @@ def store_run(n: int, folder: Path) -> dict:
                 "query_utility_view_s": view_s,
                 "query_global_index_s": index_s,
                 "view_ps_bytes": int(view.ps.nbytes),
+                "places_written_per_batch": written,
             }
             print(f"  store {engine} N={n}: {out[engine]}", flush=True)
     return out
 
 
-def main(sizes, sampled_sizes, agreement_n, store_n) -> dict:
+def main(sizes, sampled_sizes, refresh, agreement_n, grown_refresh, store_n) -> dict:
     result = {"benchmark": "scale", "machine": machine()}
-    result["insert"] = inserts(sizes, sampled_sizes)
+    result["insert"] = inserts(sizes, sampled_sizes, refresh)
     if agreement_n:
-        result["agreement"] = agreement(agreement_n)
+        result["agreement"] = agreement(agreement_n, grown_refresh)
     if store_n:
         CACHE.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=CACHE) as tmp:
@@ -258,20 +283,24 @@ def print_table(result: dict) -> None:
         f"utility at scale; {m['cpu']}, {m['cores']} cores, "
         f"load {m['load_avg']} -> {result['machine_after']['load_avg']}"
     )
-    print(f"{'engine':>8} {'N':>9} {'insert ms':>10} {'(cpu ms)':>9} {'peak RSS MB':>12}")
+    print(
+        f"{'engine':>8} {'N':>9} {'R':>3} {'insert ms':>10} {'(cpu ms)':>9} {'places written':>15} "
+        f"{'peak RSS MB':>12}"
+    )
     for r in result["insert"]:
         print(
-            f"{r['engine']:>8} {r['n']:>9} {r['median_ms']:10.2f} {r['median_cpu_ms']:9.2f} "
-            f"{r['peak_rss_mb']:12.0f}"
+            f"{r['engine']:>8} {r['n']:>9} {r['refresh']:>3} {r['median_ms']:10.2f} "
+            f"{r['median_cpu_ms']:9.2f} {r['places_written_per_insert']:15.1f} {r['peak_rss_mb']:12.0f}"
         )
     if "agreement" in result:
         a = result["agreement"]
         print(f"agreement with the exact engine at {a['n']} places (M={a['samples']}):")
         for name, r in a["estimator"].items():
             print(
-                f"  {name:22s} kept ES+PS sets identical {r['kept_identical']:.4f}, ES bins "
+                f"  {name:46s} kept ES+PS sets identical {r['kept_identical']:.4f}, ES bins "
                 f"{'identical' if r['es_bins_identical'] else 'DIFFERENT'}, PS error mean "
-                f"{r['mean_relative_ps_error']:.2e} max {r['max_relative_ps_error']:.2e}"
+                f"{r['mean_relative_ps_error']:.2e} max {r['max_relative_ps_error']:.2e}, oldest "
+                f"estimate at {r['oldest_estimate_fraction']:.2f} N"
             )
     if "store" in result:
         s = result["store"]
@@ -283,6 +312,7 @@ def print_table(result: dict) -> None:
                 f"{r['batch_commit_ms_median']:.0f} ms; query utility view "
                 f"{r['query_utility_view_s']:.2f} s, "
                 f"global index {r['query_global_index_s']:.2f} s"
+                + (f"; places written a batch {r['places_written_per_batch']}" if engine == "sampled" else "")
             )
 
 
@@ -290,13 +320,22 @@ if __name__ == "__main__":
     p = parser(__doc__)
     p.add_argument("--sizes", default="10000,100000", help="N for both engines in (a)")
     p.add_argument("--sampled-sizes", default="1000000", help="N for the estimator only in (a)")
+    p.add_argument("--refresh", default="0,2", help="R of the estimator's inserts in (a)")
     p.add_argument("--agreement", type=int, default=10_000, help="N of (b); 0 leaves it out")
+    p.add_argument("--grown-refresh", default="0,1,2,4", help="R of the grown maps in (b)")
     p.add_argument("--store", type=int, default=10_000, help="N of (c); 0 leaves it out")
     args = p.parse_args()
     ints = lambda text: [int(v) for v in text.split(",") if v]  # noqa: E731
     if args.quick:
-        res = main([2000], [], 1000, 600)
+        res = main([2000], [], [0, 2], 1000, [0, 2], 600)
     else:
-        res = main(ints(args.sizes), ints(args.sampled_sizes), args.agreement, args.store)
+        res = main(
+            ints(args.sizes),
+            ints(args.sampled_sizes),
+            ints(args.refresh),
+            args.agreement,
+            ints(args.grown_refresh),
+            args.store,
+        )
     print_table(res)
     write_json(res, args.out)

@@ -55,7 +55,7 @@ def test_a_map_the_reservoir_holds_gets_the_exact_ps_and_negative_counts():
     np.testing.assert_array_equal(est.state.neg_count, exact.neg_count)
     np.testing.assert_allclose(est.state.ps_sum, exact.ps_sum, rtol=1e-9, atol=1e-12)
     assert est.moments.negative_pairs == exact.neg_count.sum()
-    replay = replay_sampled(ranks_of(n), slices, presence, positions, 1.0, n, switched_at=0)
+    replay = replay_sampled(ranks_of(n), slices, presence, positions, 1.0, n, switched_at=0, refresh=2)
     # grown place by place, the last place was estimated against the whole map: exact too
     np.testing.assert_allclose(replay.state.ps_sum[-1], exact.ps_sum[-1], rtol=1e-9, atol=1e-12)
 

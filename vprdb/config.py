@@ -55,12 +55,13 @@ class MapSettings:
     seed: int = 0
     # The exact engine (every sum exact, O(N) per new place), or the sampled estimator (O(samples) per
     # place; vprdb/utility/estimator.py). A map moves to the estimator only when asked: at
-    # `utility_switch_at` places if set, or on `vprdb utility --estimator sampled`. Grown place by place,
-    # the estimator's kept cluster sets agreed with the exact engine for none of a 10k synthetic map's
-    # places, so None (never) is the default.
+    # `utility_switch_at` places if set, or on `vprdb utility --estimator sampled`. Grown place by place
+    # (with 2 refreshes an insert), its kept cluster sets agreed with the exact engine for 0.74 of a 10k
+    # synthetic map's places (README "How big can a map get"), so None (never) is the default.
     utility_estimator: UtilityEstimator = "exact"
     utility_switch_at: int | None = None
     utility_samples: int = 1024  # reservoir of the sampled estimator
+    utility_refresh: int = 2  # stalest places the estimator re-estimates after each new place
 
     def __post_init__(self) -> None:
         if self.num_clusters not in (8, 16, 32, 64, 128):
@@ -75,6 +76,7 @@ class MapSettings:
             ("jpeg_quality", 1, 100),
             ("vocabulary_frames", 1, 1_000_000),
             ("utility_samples", 1, 1_000_000),
+            ("utility_refresh", 0, 64),
         ):
             _check_int(name, getattr(self, name), low, high)
         for name in ("encoder", "extractor", "matcher"):

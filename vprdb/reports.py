@@ -8,7 +8,7 @@ import numpy as np
 
 from . import utility
 from .store import MapStore
-from .utility.estimator import batch_sampled, replay_sampled
+from .utility.estimator import batch_sampled, replay_sampled, staleness_bound
 
 
 def map_info(target: str) -> dict:
@@ -91,17 +91,19 @@ def utility_report(target: str, recompute: bool = False) -> dict:
 
 def _sampled_check(settings, view, rows, es_sum, index, moments, history) -> dict:
     """A map under the estimator against its replay (`replay_sampled`: the estimator run again over the
-    places in commit order, from the size at which the map moved to it): `max_relative_difference`.
+    places in commit order, from the size at which the map moved to it, with its refreshes):
+    `max_relative_difference`.
 
-    Each place's PS was estimated when it came, against the map as it was then; `drift` says how far
-    those estimates lie from estimating every place afresh against today's map, in the terms a query
-    sees (kept ES+PS cluster sets, ES bins). It is reported, not checked: `--estimator` again refreshes.
+    Each place's PS was estimated at some map size (`estimated_at`), at least the refresh bound;
+    `drift` says how far the stored estimates lie from estimating every place afresh against today's
+    map, in the terms a query sees (kept ES+PS cluster sets, ES bins). It is reported, not checked:
+    `--estimator sampled` again re-estimates every place.
     """
     s = settings
     slices = utility.distance_slices(rows.vlad, rows.residuals, s.utility_distance)
     args = (rows.presence, rows.positions, s.positive_radius, s.utility_samples)
-    switched_at = next((h["places"] for h in reversed(history) if h.get("engine") == "sampled"), 0)
-    replay = replay_sampled(index.ranks, slices, *args, switched_at)
+    switched_at, refresh_from = replay_points(history)
+    replay = replay_sampled(index.ranks, slices, *args, switched_at, s.utility_refresh, refresh_from)
     values, pairs = moments
     stored_moments = np.zeros_like(replay.moments.to_array()) if values is None else values
     difference = max(
@@ -110,6 +112,7 @@ def _sampled_check(settings, view, rows, es_sum, index, moments, history) -> dic
         _relative_difference(replay.state.es_sum, es_sum),
         _relative_difference(replay.moments.to_array(), stored_moments),
         _relative_difference(np.array([float(replay.moments.negative_pairs)]), np.array([float(pairs)])),
+        _relative_difference(replay.estimated_at.astype(float), index.estimated_at.astype(float)),
     )
     fresh = batch_sampled(index.place_ids, index.ranks, slices, *args)
     fresh_view = utility.UtilityView.build(
@@ -118,14 +121,31 @@ def _sampled_check(settings, view, rows, es_sum, index, moments, history) -> dic
     every = np.arange(len(view))
     same = (view.kept(every, "es+ps") == fresh_view.kept(every, "es+ps")).all(1)
     stored_ps = np.nan_to_num(view.ps.astype(np.float64))
+    n = len(view)
     return {
         "max_relative_difference": difference,
         "drift": {
             "kept_identical": float(same.mean()) if len(same) else 1.0,
             "es_bins_identical": bool((view.es_high == fresh_view.es_high).all()),
             "max_relative_ps": _relative_difference(np.nan_to_num(utility.ps_values(fresh.state)), stored_ps),
+            "oldest_estimate": int(index.estimated_at.min()) if n else 0,
+            "refresh_bound": staleness_bound(n, s.utility_refresh),
         },
     }
+
+
+def replay_points(history: list[dict]) -> tuple[int, int | None]:
+    """(map size of the last re-estimate of every place, size at which an upgrade kept the estimates
+    it found after that, or None) from a map's utility history."""
+    switched_at, refresh_from = 0, None
+    for h in history:
+        if h.get("engine") != "sampled":
+            continue
+        if h.get("kept"):
+            refresh_from = h["places"] if refresh_from is None else refresh_from
+        else:
+            switched_at, refresh_from = h["places"], None
+    return switched_at, refresh_from
 
 
 def _relative_difference(a: np.ndarray, b: np.ndarray) -> float:

@@ -64,6 +64,13 @@ def init(
     utility_samples: Annotated[
         int | None, typer.Option(help="Reservoir size M of the sampled estimator (default 1024).")
     ] = None,
+    utility_refresh: Annotated[
+        int | None,
+        typer.Option(
+            help="Sampled estimator: stalest places re-estimated after each new place, R (default 2; "
+            "0 never). Every estimate then dates from a map at least R/(R+1) of today's."
+        ),
+    ] = None,
 ) -> None:
     """Create an empty map with its settings fixed (they are stored in the map).
 
@@ -76,12 +83,14 @@ def init(
 
     The estimator is opt-in, and no map moves to it by itself: --utility-estimator sampled, or
     --utility-switch-at N (an exact map moves at N places), or `vprdb utility MAP --estimator sampled`
-    later; the change is recorded in the map (`vprdb utility MAP` shows it). Measured on a 10k-place
-    synthetic map (M=1024), the fraction of places whose ES+PS kept cluster set equals the exact engine's:
-    0.984 with the whole map estimated at once (ES bins identical), but 0.000 on a map grown place by
-    place as ingest does (exact to 2k, then each place estimated when it came; ES bins differ): the
-    stored estimates go stale as the map grows. Re-estimate a grown map with `vprdb utility MAP
-    --estimator sampled`. README "How big can a map get" has the figures.
+    later; the change is recorded in the map (`vprdb utility MAP` shows it). As the map grows, each
+    insert also re-estimates the R stalest places against today's map (--utility-refresh), so no
+    estimate dates from a map smaller than R/(R+1) of today's. Measured on a 10k-place synthetic map
+    (M=1024), the fraction of places whose ES+PS kept cluster set equals the exact engine's: 0.984 with
+    the whole map estimated at once, and grown place by place as ingest does (exact to 2k places, then
+    each place estimated when it came) 0.74 with R=2 (0.54 with R=0), ES bins identical in each case.
+    Re-estimate a grown map with `vprdb utility MAP --estimator sampled`. README "How big can a map
+    get" has the figures.
     """
     from ..store import MapStore
 
@@ -101,6 +110,7 @@ def init(
             utility_estimator=utility_estimator,
             utility_switch_at=utility_switch_at,
             utility_samples=utility_samples,
+            utility_refresh=utility_refresh,
         )
         _check_models(settings)
         MapStore.create(map, settings).close()
@@ -360,7 +370,8 @@ def utility_cmd(
         else:
             err.print(f"sampled estimator replayed vs stored state: max relative difference {diff:.2e}")
             err.print(
-                f"stored estimates (each made when its place came) vs estimating every place today: "
+                f"stored estimates (the oldest made at {drift['oldest_estimate']} places, refresh bound "
+                f"{drift['refresh_bound']} of {data['places']}) vs estimating every place today: "
                 f"{drift['kept_identical']:.3f} of places keep the same ES+PS clusters, ES bins "
                 f"{'identical' if drift['es_bins_identical'] else 'different'}, max relative PS change "
                 f"{drift['max_relative_ps']:.2e} (`--estimator sampled` again re-estimates all)"

@@ -1,10 +1,11 @@
 """The sampled utility estimator in a map: its ingest state, and moving a map between engines.
 
 `SampledMapState` is the estimator's counterpart of `MapUtilityState`: it holds the places' ids,
-positions (for the negatives of a new place) and the reservoir, never a utility row of an old place;
-each batch reads the running sums from the map, the slices of the places within 2P of the new ones, and
-writes the new places, the sums and the ES sums. `switch_estimator` recomputes the whole map under the
-other engine in one transaction and records the change in the map.
+positions (for the negatives of a new place), the map size each estimate was made at and the
+reservoir, never a utility row of an old place; each batch reads the running sums from the map, the
+slices of the places within 2P of the new ones and of the up to R stalest places it re-estimates, and
+writes the new places, those places' rows, the sums and the ES sums. `switch_estimator` recomputes
+the whole map under the other engine in one transaction and records the change in the map.
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ def description_slices(settings: MapSettings, d: GlobalDescription) -> np.ndarra
 
 
 class SampledMapState:
-    """What an ingest under the sampled estimator keeps in memory: O(N) ids and positions, the reservoir."""
+    """What an ingest under the sampled estimator keeps in memory: O(N) ids, positions and estimate
+    sizes, the refresh queue, the reservoir."""
 
     def __init__(self, store: MapStore) -> None:
         self.settings = s = store.settings
@@ -40,7 +42,13 @@ class SampledMapState:
         self._ids = np.zeros(max(16, 2 * len(index.place_ids)), np.int64)
         self._ids[: len(index.place_ids)] = index.place_ids
         self.engine = SampledUtility(
-            s.num_clusters, s.positive_radius, index.positions, Moments.empty(s.num_clusters, 0), reservoir
+            s.num_clusters,
+            s.positive_radius,
+            index.positions,
+            Moments.empty(s.num_clusters, 0),
+            reservoir,
+            index.estimated_at,
+            s.utility_refresh,
         )
 
     @classmethod
@@ -62,7 +70,8 @@ class SampledMapState:
         self._ids[start : self.n] = ids
 
     def _catch_up(self, w: MapWriter) -> None:
-        """Places other writers committed meanwhile: their positions, and the reservoir's newcomers."""
+        """Places other writers committed meanwhile: their positions, the refreshes they made (the
+        schedule is the map's, so it is followed here too), and the reservoir's newcomers."""
         foreign = w.place_index(self.last_id)
         if not len(foreign.place_ids):
             return
@@ -81,18 +90,6 @@ class SampledMapState:
                 self.engine.reservoir.offer(int(rank), pos, slices[int(pid)])
         self._append_ids(foreign.place_ids)
 
-    def _near_slices(
-        self, w: MapWriter, rows: np.ndarray, stored: int, batch: list[np.ndarray]
-    ) -> np.ndarray:
-        """Slices of the places at `rows` of the engine: from the map, or this batch's own."""
-        old = rows[rows < stored]
-        out = []
-        if old.size:  # ascending rows hold ascending ids: the read's id order is theirs
-            out.append(w.slices_of(self._ids[old], self.settings.utility_distance)[1])
-        out += [batch[r - stored][None] for r in rows[rows >= stored]]
-        k = self.settings.num_clusters
-        return np.concatenate(out) if out else np.zeros((0, k, 0))
-
     def commit(
         self,
         store: MapStore,
@@ -100,7 +97,8 @@ class SampledMapState:
         traverse: tuple[str, str] | None = None,
         origin: tuple[float, float] | None = None,
     ) -> None:
-        """Store a batch of places with their estimated utility in one transaction (see module doc)."""
+        """Store a batch of places with their estimated utility, and the places the batch refreshed, in
+        one transaction (see module doc)."""
         k = self.settings.num_clusters
         with store.writer() as w:
             prepare_batch(w, store, records, traverse, origin)
@@ -114,25 +112,94 @@ class SampledMapState:
             stored = self.n
             if values is not None:  # the map's sums, whoever wrote last
                 self.engine.moments = Moments.from_array(values, k, stored, pairs)
-            batch: list[np.ndarray] = []
+            batch = _Batch(self, w, stored, records)
+            refreshed: dict[int, tuple[np.ndarray, int, int]] = {}  # row -> (ps_sum, m, map size)
             for rec in records:
                 x = description_slices(self.settings, rec.description)
                 if self.engine.moments.s1.shape[1] != x.shape[1]:  # the map's first place
                     self.engine.moments = Moments.empty(k, x.shape[1])
                 pos = np.array([rec.x, rec.y], float)
-                near = self._near_slices(w, self.engine.near(pos), stored, batch)
+                near = batch.slices(self.engine.near(pos))
                 if rec.sample_rank is None:
                     rec.sample_rank = content_rank(rec.sha256, self.settings.seed)
-                rank = rec.sample_rank
-                ps, m = self.engine.add(rank, x, rec.description.presence, pos, near)
+                ps, m, due = self.engine.add(rec.sample_rank, x, rec.description.presence, pos, near)
                 ps = np.nan_to_num(ps, nan=0.0)
-                rec.ps_sum, rec.neg_count = ps * m, int(m)
-                es_sum = es_sum + ps
-                batch.append(x)
+                rec.ps_sum, rec.neg_count, rec.estimated_at = ps * m, int(m), self.n
+                es_sum = es_sum + 2 * m * ps  # the pairs it adds, both ways (module doc of the estimator)
+                batch.append(x, rec.description.presence)
+                for row in due:
+                    near = batch.slices(self.engine.near(self.engine.positions[row]))
+                    fresh, m = self.engine.estimate(row, *batch.place(row), near)
+                    refreshed[int(row)] = (np.nan_to_num(fresh, nan=0.0) * m, int(m), self.n)
+            for row, (ps_sum, m, size) in refreshed.items():
+                if row >= stored:  # a place of this batch, not stored yet
+                    rec = records[row - stored]
+                    rec.ps_sum, rec.neg_count, rec.estimated_at = ps_sum, m, size
             ids = w.add_places(records)
             self._append_ids(np.asarray(ids, np.int64))
+            old = sorted(r for r in refreshed if r < stored)
+            by_size: dict[int, list[int]] = {}
+            for row in old:
+                by_size.setdefault(refreshed[row][2], []).append(row)
+            for size, rows in by_size.items():
+                w.set_estimates(
+                    self._ids[rows],
+                    np.stack([refreshed[r][0] for r in rows]),
+                    np.array([refreshed[r][1] for r in rows], np.int64),
+                    size,
+                )
             w.set_es(es_sum, self.n)
             w.set_moments(self.engine.moments.to_array(), self.engine.moments.negative_pairs)
+
+
+class _Batch:
+    """The slices (and presence) of the engine's rows during a commit: this batch's own from memory,
+    stored places read from the map once each (the places the batch will refresh and their
+    neighbours up front, in two queries)."""
+
+    def __init__(self, state: SampledMapState, w: MapWriter, stored: int, records: list[PlaceRecord]):
+        self._state, self._w, self._stored = state, w, stored
+        self._new: list[tuple[np.ndarray, np.ndarray]] = []
+        self._slices: dict[int, np.ndarray] = {}
+        self._presence: dict[int, np.ndarray] = {}
+        engine = state.engine
+        ahead = engine.queue.front(engine.refresh * len(records))  # what the batch refreshes, mostly
+        self._read_places(ahead)
+        if len(ahead):
+            self._read_slices(np.concatenate([engine.near(engine.positions[r]) for r in ahead]))
+
+    def append(self, slices: np.ndarray, presence: np.ndarray) -> None:
+        self._new.append((slices, np.asarray(presence, bool)))
+
+    def _read_places(self, rows: np.ndarray) -> None:
+        need = sorted({int(r) for r in rows if r < self._stored} - set(self._presence))
+        if need:  # ascending rows hold ascending ids: the read's id order is theirs
+            s = self._state
+            got = self._w.rows_of(s._ids[need])
+            cut = utility.distance_slices(got.vlad, got.residuals, s.settings.utility_distance)
+            self._slices.update(zip(need, cut, strict=True))
+            self._presence.update(zip(need, got.presence, strict=True))
+
+    def _read_slices(self, rows: np.ndarray) -> None:
+        need = sorted({int(r) for r in rows if r < self._stored} - set(self._slices))
+        if need:
+            s = self._state
+            _, cut = self._w.slices_of(s._ids[need], s.settings.utility_distance)
+            self._slices.update(zip(need, cut, strict=True))
+
+    def slices(self, rows: np.ndarray) -> np.ndarray:
+        """(T, K, D) slices of the rows, in their order."""
+        self._read_slices(rows)
+        out = [self._new[r - self._stored][0] if r >= self._stored else self._slices[int(r)] for r in rows]
+        k = self._state.settings.num_clusters
+        return np.stack(out) if out else np.zeros((0, k, 0))
+
+    def place(self, row: int) -> tuple[np.ndarray, np.ndarray]:
+        """(slices (K, D), presence (K,)) of one row."""
+        if row >= self._stored:
+            return self._new[row - self._stored]
+        self._read_places(np.array([row]))
+        return self._slices[int(row)], self._presence[int(row)]
 
 
 def switch_estimator(store: MapStore, estimator: str, reason: str, samples: int | None = None) -> dict:
@@ -183,8 +250,16 @@ def switch_estimator(store: MapStore, estimator: str, reason: str, samples: int 
             None if moments is None else moments.to_array(),
             None if moments is None else moments.negative_pairs,
         )
+        w.set_estimated_at(n if estimator == "sampled" else None)
         w.set_utility_engine(
-            estimator, {"places": n, "reason": reason, "from": current, "samples": s.utility_samples}
+            estimator,
+            {
+                "places": n,
+                "reason": reason,
+                "from": current,
+                "samples": s.utility_samples,
+                "refresh": s.utility_refresh,
+            },
         )
     store.reload_settings()
     return {"changed": True, "engine": estimator, "from": current, "places": n}

@@ -22,7 +22,6 @@ from ..config import MapSettings
 from ..errors import MapDamagedError, VprdbError
 from ..types import LocalFeatures
 from ..utility import UtilityState, UtilityView
-from ..utility.estimator import sampled_es_sum
 from . import engine as eng
 from . import migrate
 from .blobs import from_blob, stack_blobs, to_blob
@@ -290,9 +289,7 @@ class MapStore:
     def utility_view(self) -> UtilityView:
         """The map's current utility as readers use it (ES bins, PS rankings), without VLADs or residuals."""
         rows = self.utility_rows(slices=False)
-        es_sum, n = self.es_state()
-        if self.utility_engine() == "sampled":
-            es_sum = sampled_es_sum(es_sum, n, self.moments()[1])
+        es_sum, _ = self.es_state()  # both engines store the sum over negative pairs
         state = UtilityState(rows.ps_sum, rows.neg_count, es_sum)
         return UtilityView.build(
             rows.place_ids, rows.traverse_ids, rows.seq_index, rows.positions, rows.presence, state

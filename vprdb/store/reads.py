@@ -31,17 +31,22 @@ def columns(conn: Connection, stmt: sa.Select) -> list[Sequence]:
 
 
 def place_index(conn: Connection, after_id: int = 0) -> PlaceIndex:
-    """Ids, positions and reservoir ranks of every place with id > after_id (one narrow query)."""
+    """Ids, positions, reservoir ranks and estimate sizes of every place with id > after_id (one
+    narrow query)."""
     rank = sa.func.coalesce(place_ranks.c.rank, 0)  # every place has one once the map is sampled
+    at = sa.func.coalesce(place_ranks.c.estimated_at, 0)
     stmt = (
-        sa.select(places.c.id, places.c.x, places.c.y, rank)
+        sa.select(places.c.id, places.c.x, places.c.y, rank, at)
         .outerjoin(place_ranks, place_ranks.c.place_id == places.c.id)
         .where(places.c.id > int(after_id))
     )
-    ids, xs, ys, ranks = columns(conn, stmt.order_by(places.c.id))
+    ids, xs, ys, ranks, at = columns(conn, stmt.order_by(places.c.id))
     n = len(ids)
     return PlaceIndex(
-        np.asarray(ids, np.int64), np.array([xs, ys], np.float64).T.reshape(n, 2), np.asarray(ranks, np.int64)
+        np.asarray(ids, np.int64),
+        np.array([xs, ys], np.float64).T.reshape(n, 2),
+        np.asarray(ranks, np.int64),
+        np.asarray(at, np.int64),
     )
 
 

@@ -30,6 +30,7 @@ class PlaceRecord:
     ps_sum: np.ndarray  # (K,) float64
     neg_count: int
     sample_rank: int | None = None  # the sampled estimator's reservoir order (content_rank of sha256)
+    estimated_at: int | None = None  # sampled: the map size its PS estimate was made at
 
 
 @dataclass
@@ -52,11 +53,13 @@ class UtilityRows:
 
 @dataclass
 class PlaceIndex:
-    """Every place as the sampled estimator needs it at start: ids, positions and reservoir ranks."""
+    """Every place as the sampled estimator needs it at start: ids, positions, reservoir ranks and
+    the map size each estimate was made at."""
 
     place_ids: np.ndarray  # (N,) int64
     positions: np.ndarray  # (N, 2) float64
     ranks: np.ndarray  # (N,) int64
+    estimated_at: np.ndarray  # (N,) int64, 0 where none (the exact engine)
 
 
 @dataclass

@@ -99,13 +99,15 @@ place_clusters = sa.Table(
     sa.Column("num_keypoints", sa.Integer, nullable=False),
 )
 
-# The sampled estimator's reservoir order of every place: a seeded hash of its sha256 (a table of its
-# own: DuckDB cannot drop a column of a table others reference, so a downgrade drops the table).
+# The sampled estimator's per-place state: the reservoir order (a seeded hash of the sha256) and the map
+# size the stored estimate was made at (NULL under the exact engine). A table of its own: DuckDB cannot
+# drop a column of a table others reference, so a downgrade drops it.
 place_ranks = sa.Table(
     "place_ranks",
     metadata,
     sa.Column("place_id", sa.BigInteger, primary_key=True, autoincrement=False),
     sa.Column("rank", sa.BigInteger, nullable=False),
+    sa.Column("estimated_at", sa.BigInteger),
 )
 
 # Only clusters that own keypoints get a row; a query reads the rows of the clusters it keeps, by

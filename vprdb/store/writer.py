@@ -139,6 +139,10 @@ class MapWriter:
     def place_index(self, after_id: int = 0) -> PlaceIndex:
         return place_index(self._conn, after_id)
 
+    def rows_of(self, place_ids: Sequence[int]) -> UtilityRows:
+        """The named places' utility rows (slices included), in id order."""
+        return utility_rows(self._conn, self._k, ids=place_ids)
+
     def slices_of(self, place_ids: Sequence[int], kind: str) -> tuple[np.ndarray, np.ndarray]:
         """(ids in id order, (n, K, D) distance slices of `kind`) of the named places."""
         return slices_of(self._conn, self._k, place_ids, kind)
@@ -168,7 +172,7 @@ class MapWriter:
             if keypoint_rows:
                 insert_rows(self._conn, keypoints, keypoint_rows)
             ranks = [
-                {"place_id": pid, "rank": int(rec.sample_rank)}
+                {"place_id": pid, "rank": int(rec.sample_rank), "estimated_at": rec.estimated_at}
                 for pid, rec in zip(ids, records, strict=True)
                 if rec.sample_rank is not None
             ]
@@ -212,6 +216,34 @@ class MapWriter:
             apply(self._conn, place_clusters, "ps_sum", ps_stage)
         if nz.size:
             apply(self._conn, places, "neg_count", neg_stage)
+
+    def set_estimates(
+        self, place_ids: np.ndarray, ps_sum: np.ndarray, neg_count: np.ndarray, estimated_at: int
+    ) -> None:
+        """The sampled estimator re-estimated these places at map size `estimated_at`: their ps_sum
+        (T, K) and neg_count (T,) replace the stored ones, set-based."""
+        place_ids = np.asarray(place_ids, np.int64)
+        ps_sum = np.asarray(ps_sum, np.float64)
+        neg_count = np.asarray(neg_count, np.int64)
+        t = place_ids.shape[0]
+        if ps_sum.shape != (t, self._k) or neg_count.shape != (t,) or np.unique(place_ids).size != t:
+            raise VprdbError(f"estimates must name {t} places once, with ({t}, {self._k}) PS sums")
+        if not t:
+            return
+        apply = _apply_duckdb if self._conn.dialect.name == "duckdb" else _apply_generic
+        ps_stage = {
+            "place_id": np.repeat(place_ids, self._k),
+            "cluster": np.tile(np.arange(self._k, dtype=np.int16), t),
+            "delta": ps_sum.ravel(),
+        }
+        apply(self._conn, place_clusters, "ps_sum", ps_stage, add=False)
+        apply(self._conn, places, "neg_count", {"id": place_ids, "delta": neg_count}, add=False)
+        stage = {"place_id": place_ids, "delta": np.full(t, int(estimated_at), np.int64)}
+        apply(self._conn, place_ranks, "estimated_at", stage, add=False)
+
+    def set_estimated_at(self, size: int | None) -> None:
+        """Every place's estimate made at map size `size` (moving the map to the estimator), or none."""
+        self._conn.execute(sa.update(place_ranks).values(estimated_at=None if size is None else int(size)))
 
     # ------------------------------------------------------------------------------- keypoints
     def drop_keypoints(self, place_ids: np.ndarray, dropped: np.ndarray) -> int:
@@ -359,16 +391,18 @@ def _insert_duckdb(conn: Connection, table: sa.Table, rows: list[dict]) -> None:
         raw.execute(f"INSERT INTO {table.name} ({listed}) SELECT {listed} FROM {name}")
 
 
-def _apply_duckdb(conn: Connection, table: sa.Table, column: str, stage: dict[str, np.ndarray]) -> None:
+def _apply_duckdb(
+    conn: Connection, table: sa.Table, column: str, stage: dict[str, np.ndarray], add: bool = True
+) -> None:
     """One UPDATE ... FROM a numpy table registered on the raw DuckDB connection (no row copies).
 
-    `stage` holds the table's key columns, by their names, and "delta".
+    `stage` holds the table's key columns, by their names, and "delta": added to the column, or with
+    `add=False` its new value.
     """
     on = " AND ".join(f"t.{key} = s.{key}" for key in stage if key != "delta")
+    value = f"t.{column} + s.delta" if add else "s.delta"
     with _registered(conn, stage) as (raw, name):
-        raw.execute(
-            f"UPDATE {table.name} AS t SET {column} = t.{column} + s.delta FROM {name} AS s WHERE {on}"
-        )
+        raw.execute(f"UPDATE {table.name} AS t SET {column} = {value} FROM {name} AS s WHERE {on}")
 
 
 @contextmanager
@@ -382,7 +416,9 @@ def _registered(conn: Connection, columns: dict[str, np.ndarray]) -> Iterator[tu
     raw.unregister(name)
 
 
-def _apply_generic(conn: Connection, table: sa.Table, column: str, stage: dict[str, np.ndarray]) -> None:
+def _apply_generic(
+    conn: Connection, table: sa.Table, column: str, stage: dict[str, np.ndarray], add: bool = True
+) -> None:
     """Stage the deltas in a temporary table (one executemany), then one UPDATE ... FROM."""
     keys = [key for key in stage if key != "delta"]
     delta_type = sa.Double if stage["delta"].dtype.kind == "f" else sa.BigInteger
@@ -402,7 +438,7 @@ def _apply_generic(conn: Connection, table: sa.Table, column: str, stage: dict[s
         )
         conn.execute(
             sa.update(table)
-            .values({column: table.c[column] + tmp.c.delta})
+            .values({column: table.c[column] + tmp.c.delta if add else tmp.c.delta})
             .where(*(table.c[key] == tmp.c[key] for key in keys))
         )
     finally:

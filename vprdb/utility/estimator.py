@@ -18,12 +18,24 @@ map with the smallest seeded hash of their content (sha256), those within 2P of 
 on the map's content, not on the order places came in; on a map of at most `size` places it holds every
 negative and the estimate is the exact mean.
 
-A place's PS is estimated once, when it is stored (or when the map moves to the estimator), against the
-map as it is then; an insert costs O(size K D) plus a scan of the positions, and writes the new place's
-own rows, the running sums and the ES sums (one row) — never a row of another place.
+Refresh. A place's estimate is made against the map as it is then, and goes stale as the map grows. Each
+place records the map's size t (itself counted) when it was last estimated; after each new place (map
+size N) the estimator re-estimates against today's map the R places (`refresh`) of smallest (t, row)
+with t < N, and they take t = N, as does the new place. The order is a queue (keys only grow), so:
 
-ES: the exact ES sum of K is the sum over places of m(a) PS(a, K); the estimator keeps the sum of the
-places' PS values and scales it by the map's exact count of ordered negative pairs.
+    every place's t >= (R N + 1) / (R + 1): its estimate has seen all but (N - 1) / (R + 1) of the map.
+
+Proof: when a place takes t, at most t - 1 places lie ahead of it. Each later step moves the R in front
+behind it (the new place also goes behind), so it is in front, and refreshed, within floor((t-1)/R) + 1
+steps; until then N <= t + (t - 1) / R, i.e. t >= (R N + 1) / (R + 1). Each place is refreshed about
+log(N / t0) / log(1 + 1/R) times as the map grows from t0 to N. An insert costs (1 + R) estimates,
+O((1 + R) size K D) plus a scan of the positions, and writes the rows of at most 1 + R places, never
+more whatever N. The schedule depends only on the map's order of commits, so it is replayed exactly.
+
+ES: the exact ES sum of K is the sum over ordered negative pairs (a, n) of d(a, n). A new place x adds
+the pairs to its m negatives, both ways: 2 m PS(x, K), with PS(x) estimated against the map as it is
+then, which is exactly what those pairs hold. The estimator keeps that sum (a refresh changes no pair);
+moving a map to the estimator starts it from the sum over places of m(a) PS(a, K).
 """
 
 from __future__ import annotations
@@ -170,10 +182,12 @@ def reservoir_of(
 
 @dataclass
 class SampledState:
-    """What a map under the estimator stores: the UtilityState columns, the moments, the reservoir."""
+    """What a map under the estimator stores: the UtilityState columns, the moments, and for each place
+    the map size its estimate was made at."""
 
-    state: UtilityState  # ps_sum = m * PS estimate, neg_count = m, es_sum = sum of present PS values
+    state: UtilityState  # ps_sum = m * PS estimate, neg_count = m, es_sum = estimated pair sums (ES)
     moments: Moments
+    estimated_at: np.ndarray  # (N,) int64
 
 
 def batch_sampled(
@@ -211,25 +225,58 @@ def batch_sampled(
             res.sample_mask(positions[r0:r1], radius),
         )
     total.negative_pairs = int(neg_count.sum())
-    return SampledState(sampled_state(ps_mean, neg_count), total)
+    return SampledState(sampled_state(ps_mean, neg_count), total, np.full(n, n, np.int64))
 
 
 def sampled_state(ps_mean: np.ndarray, neg_count: np.ndarray) -> UtilityState:
-    """The stored form of PS estimates: ps_sum = m * PS (0 without negatives), es_sum = sum of PS values."""
+    """The stored form of PS estimates: ps_sum = m * PS (0 without negatives); es_sum = sum of ps_sum,
+    the exact engine's form of the ES sums."""
     ps_mean = np.nan_to_num(np.asarray(ps_mean, np.float64), nan=0.0)
     neg_count = np.asarray(neg_count, np.int64)
-    return UtilityState(ps_mean * neg_count[:, None], neg_count, ps_mean.sum(0))
+    ps_sum = ps_mean * neg_count[:, None]
+    return UtilityState(ps_sum, neg_count, ps_sum.sum(0))
 
 
-def sampled_es_sum(ps_value_sum: np.ndarray, n: int, negative_pairs: int) -> np.ndarray:
-    """The exact engine's ES sum estimated from the sum of PS values: each place weighs the map's mean
-    number of negatives (ES = this / (N (N - 1)), as for the exact engine)."""
-    return np.asarray(ps_value_sum, np.float64) * (negative_pairs / n if n else 0.0)
+class RefreshQueue:
+    """Rows in refresh order, (estimated_at, row) ascending: the stalest in front. Keys only grow, so
+    a row that takes the map's size goes to the back; O(1) amortised per row moved."""
+
+    def __init__(self, estimated_at: np.ndarray) -> None:
+        at = np.asarray(estimated_at, np.int64)
+        order = np.lexsort((np.arange(len(at)), at))
+        self._rows = np.zeros(max(16, 2 * len(at)), np.int64)
+        self._rows[: len(at)] = order
+        self._head, self._tail = 0, len(at)
+
+    def front(self, count: int) -> np.ndarray:
+        return self._rows[self._head : min(self._tail, self._head + count)]
+
+    def pop(self, count: int) -> np.ndarray:
+        rows = self.front(count).copy()
+        self._head += len(rows)
+        return rows
+
+    def push(self, rows: np.ndarray) -> None:
+        """Rows that just took the map's size (the largest key), in row order."""
+        rows = np.sort(np.asarray(rows, np.int64))
+        if self._tail + len(rows) > self._rows.shape[0]:
+            live = self._rows[self._head : self._tail]
+            grown = np.zeros(max(16, 2 * (len(live) + len(rows))), np.int64)
+            grown[: len(live)] = live
+            self._rows, self._head, self._tail = grown, 0, len(live)
+        self._rows[self._tail : self._tail + len(rows)] = rows
+        self._tail += len(rows)
+
+
+def staleness_bound(n: int, refresh: int) -> int:
+    """The smallest map size a place's estimate may date from on a map of n places (module doc)."""
+    return -(-(refresh * n + 1) // (refresh + 1)) if refresh else 1
 
 
 class SampledUtility:
-    """The in-memory state of a map under the estimator: positions and ranks of every place, the
-    reservoir, the running sums. O(N) small numbers (40 bytes a place) plus size x K x D floats."""
+    """The in-memory state of a map under the estimator: positions, ranks and estimate sizes of every
+    place, the refresh queue, the reservoir, the running sums. O(N) small numbers (40 bytes a place)
+    plus size x K x D floats."""
 
     def __init__(
         self,
@@ -238,13 +285,19 @@ class SampledUtility:
         positions: np.ndarray,
         moments: Moments,
         reservoir: Reservoir,
+        estimated_at: np.ndarray | None = None,
+        refresh: int = 0,
     ) -> None:
         self.num_clusters = int(num_clusters)
         self.radius = float(radius)
+        self.refresh = int(refresh)
         positions = np.asarray(positions, np.float64).reshape(-1, 2)
         self._n = len(positions)
         self._positions = np.zeros((max(16, 2 * self._n), 2))
         self._positions[: self._n] = positions
+        self._at = np.zeros(self._positions.shape[0], np.int64)
+        self._at[: self._n] = self._n if estimated_at is None else np.asarray(estimated_at, np.int64)
+        self.queue = RefreshQueue(self._at[: self._n])
         self.moments = moments
         self.reservoir = reservoir
 
@@ -256,17 +309,36 @@ class SampledUtility:
     def positions(self) -> np.ndarray:
         return self._positions[: self.n]
 
+    @property
+    def estimated_at(self) -> np.ndarray:
+        """(N,) the map size each place's stored estimate was made at."""
+        return self._at[: self.n]
+
     def near(self, position: np.ndarray) -> np.ndarray:
         """Rows of the places within 2P of a position (not its negatives)."""
         pos = np.asarray(position, np.float64).reshape(1, 2)
         return np.flatnonzero(~negative_mask(pos, self.positions, self.radius)[0])
 
-    def append_foreign(self, position: np.ndarray) -> None:
-        """A place another writer stored (its sums are already in the map's moments)."""
+    def append_foreign(self, position: np.ndarray) -> np.ndarray:
+        """A place another writer stored (its sums are already in the map's moments); the rows it
+        refreshed, as `add` would have (see `due`)."""
         if self.n == self._positions.shape[0]:
             self._positions = np.vstack([self._positions, np.zeros_like(self._positions)])
+            self._at = np.concatenate([self._at, np.zeros_like(self._at)])
         self._positions[self.n] = np.asarray(position, np.float64).reshape(2)
         self._n += 1
+        return self._schedule()
+
+    def _schedule(self) -> np.ndarray:
+        """After the place at row n - 1 came: the up to R stalest rows with an estimate older than the
+        map's size n; they and the new row take n (the caller re-estimates them now)."""
+        n = self.n
+        front = self.queue.front(self.refresh)
+        due = self.queue.pop(int((self._at[front] < n).sum())) if self.refresh else front[:0]
+        self._at[due] = n
+        self._at[n - 1] = n
+        self.queue.push(np.append(due, n - 1))
+        return due
 
     def add(
         self,
@@ -275,13 +347,32 @@ class SampledUtility:
         presence: np.ndarray,
         position: np.ndarray,
         near_slices: np.ndarray,
-    ) -> tuple[np.ndarray, int]:
-        """Estimate a new place's PS values against the map, then add it; (PS values (K,), negatives).
-
-        near_slices: (T, K, D) slices of the places `near(position)` named, in that order.
-        """
+    ) -> tuple[np.ndarray, int, np.ndarray]:
+        """Estimate a new place's PS values against the map, then add it: (PS values (K,), negatives,
+        the rows now due for `estimate`). near_slices: (T, K, D) slices of the places `near(position)`
+        named, in that order."""
         x = np.asarray(slices, np.float64)
         pos = np.asarray(position, np.float64).reshape(2)
+        k, d = x.shape
+        ps, m = self._estimate(x, presence, pos, near_slices)
+        mo = self.moments
+        mo.s1 = mo.s1 + x
+        mo.r1 = mo.r1 + (x**2).sum(-1)
+        mo.n += 1
+        mo.negative_pairs += 2 * m
+        self.reservoir.offer(int(rank), pos, x)
+        return ps, m, self.append_foreign(pos)
+
+    def estimate(
+        self, row: int, slices: np.ndarray, presence: np.ndarray, near_slices: np.ndarray
+    ) -> tuple[np.ndarray, int]:
+        """Re-estimate the place at `row` against the map as it is now: (PS values (K,), negatives).
+        near_slices: the slices of the places `near(positions[row])` names (the place among them)."""
+        return self._estimate(np.asarray(slices, np.float64), presence, self.positions[row], near_slices)
+
+    def _estimate(
+        self, x: np.ndarray, presence: np.ndarray, pos: np.ndarray, near_slices: np.ndarray
+    ) -> tuple[np.ndarray, int]:
         k, d = x.shape
         near_slices = np.asarray(near_slices, np.float64).reshape(-1, k, d)
         mo = self.moments
@@ -293,14 +384,8 @@ class SampledUtility:
             (mo.r1 - (near_slices**2).sum((0, 2)))[None],
             np.array([m]),
             self.reservoir.sample(k, d),
-            self.reservoir.sample_mask(pos[None], self.radius),
+            self.reservoir.sample_mask(np.asarray(pos).reshape(1, 2), self.radius),
         )[0]
-        self.append_foreign(pos)
-        mo.s1 = mo.s1 + x
-        mo.r1 = mo.r1 + (x**2).sum(-1)
-        mo.n += 1
-        mo.negative_pairs += 2 * m
-        self.reservoir.offer(int(rank), pos, x)
         return ps, m
 
 
@@ -312,10 +397,18 @@ def replay_sampled(
     radius: float,
     size: int,
     switched_at: int,
+    refresh: int,
+    refresh_from: int | None = None,
 ) -> SampledState:
     """What a map under the estimator must hold, rebuilt from its places in id (commit) order: the first
     `switched_at` estimated together when the map moved to the estimator, each later one against the
-    places before it. A stored map that differs from this was not written by the estimator."""
+    places before it, with `refresh` re-estimates after each. A stored map that differs from this was
+    not written by the estimator.
+
+    `refresh_from`: a map that was under the estimator before refresh existed kept its estimates at that
+    size. Up to it no place was refreshed and the ES sum was the sum of PS values, which the upgrade
+    scaled by the map's negative pairs per place.
+    """
     slices = np.asarray(slices, np.float64)
     positions = np.asarray(positions, np.float64)
     n, k, d = slices.shape
@@ -327,11 +420,24 @@ def replay_sampled(
     neg_count = np.zeros(n, np.int64)
     ps_mean[:head] = np.nan_to_num(first.state.ps_sum / np.maximum(first.state.neg_count, 1)[:, None])
     neg_count[:head] = first.state.neg_count
+    es_sum = first.state.es_sum
     moments = first.moments if head else Moments.empty(k, d)
     res = reservoir_of(np.arange(head), ranks[:head], positions[:head], slices[:head], size)
-    engine = SampledUtility(k, radius, positions[:head], moments, res)
-    for i in range(head, n):
+    engine = SampledUtility(k, radius, positions[:head], moments, res, first.estimated_at)
+    kept_until = head if refresh_from is None else max(head, min(int(refresh_from), n))
+    for i in range(head, n + 1):
+        if i == kept_until and refresh_from is not None:  # the upgrade scaled the PS values' sum
+            es_sum = ps_mean[:i].sum(0) * (engine.moments.negative_pairs / i if i else 0.0)
+        if i == n:
+            break
+        engine.refresh = 0 if i < kept_until else int(refresh)
         near = engine.near(positions[i])
-        ps, m = engine.add(int(ranks[i]), slices[i], presence[i], positions[i], slices[near])
+        ps, m, due = engine.add(int(ranks[i]), slices[i], presence[i], positions[i], slices[near])
         ps_mean[i], neg_count[i] = np.nan_to_num(ps, nan=0.0), m
-    return SampledState(sampled_state(ps_mean, neg_count), engine.moments)
+        es_sum = es_sum + 2 * m * ps_mean[i]
+        for row in due:
+            fresh, m = engine.estimate(row, slices[row], presence[row], slices[engine.near(positions[row])])
+            ps_mean[row], neg_count[row] = np.nan_to_num(fresh, nan=0.0), m
+    state = sampled_state(ps_mean, neg_count)
+    es = UtilityState(state.ps_sum, state.neg_count, es_sum)
+    return SampledState(es, engine.moments, engine.estimated_at.copy())
