@@ -19,8 +19,17 @@ from vprdb.config import map_settings
 from vprdb.pipeline import Ingestor, load_state, switch_estimator
 from vprdb.sources import open_source
 from vprdb.store import MapStore
-from vprdb.utility import batch_utility, ps_values
-from vprdb.utility.estimator import batch_sampled, content_rank, replay_sampled
+from vprdb.utility import batch_utility, es_bins, es_values, ps_values
+from vprdb.utility.estimator import (
+    Moments,
+    Reservoir,
+    SampledUtility,
+    batch_sampled,
+    content_rank,
+    replay_sampled,
+    staleness_bound,
+)
+from vprdb.utility.selection import ps_ranking, select_clusters_rows
 
 
 def cli(*args: str):
@@ -98,6 +107,67 @@ def test_the_estimate_lies_within_its_bound_of_the_exact_ps(seed, n, size):
         # and much tighter than the bound on average: the sample is the map's own negatives
     rel = np.nanmean(np.abs(est - exact)[presence]) / np.nanmean(exact[presence])
     assert rel < 0.05
+
+
+@pytest.mark.parametrize("refresh", [1, 2, 3])
+def test_no_estimate_is_staler_than_the_refresh_bound_and_the_bound_is_reached(refresh):
+    """After every insert each place's estimate dates from a map of at least (R N + 1) / (R + 1) places
+    (the estimator's module doc proves it); the FIFO schedule meets the bound exactly at some sizes."""
+    head = 37
+    engine = SampledUtility(4, 1.0, np.zeros((head, 2)), Moments.empty(4, 3), Reservoir(1))
+    engine.refresh = refresh
+    met = 0
+    for n in range(head + 1, 3000):
+        due = engine.append_foreign(np.zeros(2))
+        assert len(due) == refresh  # never more rows than R
+        oldest = int(engine.estimated_at.min())
+        assert oldest >= staleness_bound(n, refresh) == -(-(refresh * n + 1) // (refresh + 1))
+        met += oldest == staleness_bound(n, refresh)
+    assert met > 0
+    assert engine.estimated_at.max() == engine.n
+
+
+def test_a_grown_map_replays_the_same_and_keeps_within_the_bound():
+    rng = np.random.default_rng(4)
+    slices, presence, positions = route_map(rng, 260)
+    args = (ranks_of(260), slices, presence, positions, 1.0, 30, 50)
+    one, two = replay_sampled(*args, 2), replay_sampled(*args, 2)
+    np.testing.assert_array_equal(one.state.ps_sum, two.state.ps_sum)
+    np.testing.assert_array_equal(one.state.es_sum, two.state.es_sum)
+    np.testing.assert_array_equal(one.estimated_at, two.estimated_at)
+    assert one.estimated_at.min() >= staleness_bound(260, 2) > 50  # the head was refreshed too
+    for n in (60, 123, 200):  # and at every size on the way (a prefix of the map replays its past)
+        part = replay_sampled(*(a[:n] if isinstance(a, np.ndarray) else a for a in args), 2)
+        assert part.estimated_at.min() >= staleness_bound(n, 2)
+    # refresh 0 is the estimator without it: each place's estimate as it came
+    still = replay_sampled(*args, 0)
+    assert list(still.estimated_at) == [50] * 50 + list(range(51, 261))
+
+
+def _kept(ps, presence, high):
+    return select_clusters_rows("es+ps", ps_ranking(ps, presence), presence, high)
+
+
+def test_refreshing_brings_a_grown_map_closer_to_the_exact_engine():
+    """A route that keeps going into new ground: the estimates made early drift from today's values;
+    two refreshes an insert halve the PS error and keep more places' ES+PS sets as the exact engine's."""
+    rng = np.random.default_rng(7)
+    n = 400
+    slices, presence, positions = route_map(rng, n)
+    exact = batch_utility(slices, presence, positions, 1.0)
+    ps_exact, high = ps_values(exact), es_bins(es_values(exact))
+    kept_exact = _kept(ps_exact, presence, high)
+    scores = {}
+    for refresh in (0, 2):
+        grown = replay_sampled(ranks_of(n), slices, presence, positions, 1.0, 40, n // 5, refresh)
+        ps = ps_values(grown.state)
+        es_high = es_bins(grown.state.es_sum / (n * (n - 1.0)))
+        error = np.nanmean(np.abs(ps - ps_exact)[presence]) / np.nanmean(ps_exact[presence])
+        same = (_kept(ps, presence, es_high) == kept_exact).all(1).mean()
+        scores[refresh] = (error, same, bool((es_high == high).all()))
+    assert scores[2][0] < 0.6 * scores[0][0]
+    assert scores[2][1] > scores[0][1]
+    assert scores[0][2] and scores[2][2]  # the ES pair sums need no refresh
 
 
 @pytest.fixture(scope="module")

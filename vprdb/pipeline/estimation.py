@@ -138,16 +138,9 @@ class SampledMapState:
             ids = w.add_places(records)
             self._append_ids(np.asarray(ids, np.int64))
             old = sorted(r for r in refreshed if r < stored)
-            by_size: dict[int, list[int]] = {}
-            for row in old:
-                by_size.setdefault(refreshed[row][2], []).append(row)
-            for size, rows in by_size.items():
-                w.set_estimates(
-                    self._ids[rows],
-                    np.stack([refreshed[r][0] for r in rows]),
-                    np.array([refreshed[r][1] for r in rows], np.int64),
-                    size,
-                )
+            if old:
+                ps_sum, m, size = (np.array([refreshed[r][j] for r in old]) for j in range(3))
+                w.set_estimates(self._ids[old], ps_sum, m, size)
             w.set_es(es_sum, self.n)
             w.set_moments(self.engine.moments.to_array(), self.engine.moments.negative_pairs)
 

@@ -218,15 +218,17 @@ class MapWriter:
             apply(self._conn, places, "neg_count", neg_stage)
 
     def set_estimates(
-        self, place_ids: np.ndarray, ps_sum: np.ndarray, neg_count: np.ndarray, estimated_at: int
+        self, place_ids: np.ndarray, ps_sum: np.ndarray, neg_count: np.ndarray, estimated_at: np.ndarray
     ) -> None:
-        """The sampled estimator re-estimated these places at map size `estimated_at`: their ps_sum
-        (T, K) and neg_count (T,) replace the stored ones, set-based."""
+        """The sampled estimator re-estimated these places, each at a map size `estimated_at` (T,):
+        their ps_sum (T, K) and neg_count (T,) replace the stored ones, set-based."""
         place_ids = np.asarray(place_ids, np.int64)
         ps_sum = np.asarray(ps_sum, np.float64)
         neg_count = np.asarray(neg_count, np.int64)
+        estimated_at = np.asarray(estimated_at, np.int64)
         t = place_ids.shape[0]
-        if ps_sum.shape != (t, self._k) or neg_count.shape != (t,) or np.unique(place_ids).size != t:
+        shapes = (ps_sum.shape, neg_count.shape, estimated_at.shape)
+        if shapes != ((t, self._k), (t,), (t,)) or np.unique(place_ids).size != t:
             raise VprdbError(f"estimates must name {t} places once, with ({t}, {self._k}) PS sums")
         if not t:
             return
@@ -238,7 +240,7 @@ class MapWriter:
         }
         apply(self._conn, place_clusters, "ps_sum", ps_stage, add=False)
         apply(self._conn, places, "neg_count", {"id": place_ids, "delta": neg_count}, add=False)
-        stage = {"place_id": place_ids, "delta": np.full(t, int(estimated_at), np.int64)}
+        stage = {"place_id": place_ids, "delta": estimated_at}
         apply(self._conn, place_ranks, "estimated_at", stage, add=False)
 
     def set_estimated_at(self, size: int | None) -> None:

@@ -98,12 +98,13 @@ def estimate_ps(
     m: np.ndarray,
     sample: np.ndarray,
     in_sample: np.ndarray,
+    sample_sq: np.ndarray | None = None,
 ) -> np.ndarray:
     """(B, K) estimated PS values (mean distance to the negatives); 0 for absent clusters, nan for m = 0.
 
     x: (B, K, D) the places' slices; neg_sum (B, K, D), neg_sq (B, K): sums over each place's negatives;
     m (B,): their counts; sample (S, K, D): the reservoir; in_sample (B, S) bool: members that are
-    negatives of the place.
+    negatives of the place; sample_sq (S, K): the sample's squared norms, when known.
     """
     x = np.asarray(x, np.float64)
     sample = np.asarray(sample, np.float64)
@@ -116,7 +117,9 @@ def estimate_ps(
     counts = in_sample.sum(1)
     if sample.shape[0] and counts.any():
         dots = np.einsum("bkd,skd->bsk", x, sample)
-        u = np.maximum(x_sq[:, None, :] + (sample**2).sum(-1)[None] - 2.0 * dots, 0.0)  # (B, S, K)
+        if sample_sq is None:
+            sample_sq = (sample**2).sum(-1)
+        u = np.maximum(x_sq[:, None, :] + sample_sq[None] - 2.0 * dots, 0.0)  # (B, S, K)
         w = in_sample[..., None]
         has = counts > 0
         mean_d = (np.sqrt(u) * w).sum(1)[has] / counts[has, None]
@@ -139,6 +142,7 @@ class Reservoir:
         self.ranks = np.zeros(0, np.int64)
         self.positions = np.zeros((0, 2))
         self.slices: np.ndarray | None = None
+        self._sq: tuple[np.ndarray, np.ndarray] | None = None  # (slices, their squared norms)
 
     def admits(self, rank: int) -> bool:
         return len(self.ranks) < self.size or rank < int(self.ranks.max())
@@ -165,6 +169,15 @@ class Reservoir:
 
     def sample(self, k: int, d: int) -> np.ndarray:
         return np.zeros((0, k, d)) if self.slices is None else self.slices
+
+    def sample_sq(self, k: int) -> np.ndarray:
+        """(S, K) squared norms of the sample, kept until the sample changes (half of an estimate's
+        work at M = 1024 otherwise)."""
+        if self.slices is None:
+            return np.zeros((0, k))
+        if self._sq is None or self._sq[0] is not self.slices:
+            self._sq = (self.slices, (self.slices**2).sum(-1))
+        return self._sq[1]
 
 
 def reservoir_of(
@@ -223,6 +236,7 @@ def batch_sampled(
             neg_count[r0:r1],
             res.sample(k, d),
             res.sample_mask(positions[r0:r1], radius),
+            res.sample_sq(k),
         )
     total.negative_pairs = int(neg_count.sum())
     return SampledState(sampled_state(ps_mean, neg_count), total, np.full(n, n, np.int64))
@@ -385,6 +399,7 @@ class SampledUtility:
             np.array([m]),
             self.reservoir.sample(k, d),
             self.reservoir.sample_mask(np.asarray(pos).reshape(1, 2), self.radius),
+            self.reservoir.sample_sq(k),
         )[0]
         return ps, m
 

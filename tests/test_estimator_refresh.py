@@ -1,0 +1,125 @@
+"""The sampled estimator's refreshes in a real map (DuckDB files, and PostgreSQL when a server is
+available): what an ingest stores is what the replay in commit order gives, whatever the batches and
+writers, and a map from before refresh existed upgrades, keeps its ES and passes the check."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_migrations import sql
+from test_store import make_record
+
+from vprdb.config import MapSettings
+from vprdb.pipeline import MapUtilityState, SampledMapState, switch_estimator
+from vprdb.reports import utility_report
+from vprdb.store import MapStore, downgrade_map, upgrade_map
+from vprdb.store.blobs import to_blob
+from vprdb.utility.estimator import staleness_bound
+
+pytest_plugins = ["pgserver"]
+K = 16
+
+
+@pytest.fixture(params=["duckdb", "postgresql"])
+def target(request, tmp_path):
+    if request.param == "duckdb":
+        return str(tmp_path / "grown.vprdb")
+    return request.getfixturevalue("pg_database")
+
+
+def sampled(refresh: int = 2) -> MapSettings:
+    return MapSettings(
+        num_clusters=K, utility_estimator="sampled", utility_samples=6, utility_refresh=refresh
+    )
+
+
+def grow(store: MapStore, state: SampledMapState, rng, sizes: list[int]) -> None:
+    for size in sizes:
+        start = store.place_count()
+        state.commit(store, [make_record(rng, 0, start + i) for i in range(size)], ("day", ""))
+
+
+def checked(target: str) -> dict:
+    report = utility_report(target, recompute=True)
+    assert report["max_relative_difference"] < 1e-9
+    return report
+
+
+def test_batches_of_any_size_store_what_the_replay_gives_within_the_bound(target):
+    rng = np.random.default_rng(0)
+    with MapStore.create(target, sampled()) as store:
+        grow(
+            store, SampledMapState.load(store), rng, [1, 3, 8, 1, 5, 8, 2]
+        )  # a place refreshed in its own batch
+        index = store.place_index()
+    n = len(index.place_ids)
+    assert n == 28
+    assert index.estimated_at.min() >= staleness_bound(n, 2) > 14
+    assert (index.estimated_at < n).any()  # not all re-estimated at the end: the schedule, not a sweep
+    drift = checked(target)["drift"]
+    assert drift["oldest_estimate"] == index.estimated_at.min()
+    assert drift["refresh_bound"] == staleness_bound(n, 2)
+
+
+def test_two_writers_of_one_map_follow_one_schedule(target):
+    """Each writer follows the refreshes the other made (they are the map's schedule) before its own."""
+    rng = np.random.default_rng(1)
+    with MapStore.create(target, sampled()) as store:
+        first, second = SampledMapState.load(store), SampledMapState.load(store)
+        for state, size in ((first, 4), (second, 3), (second, 2), (first, 6), (second, 5)):
+            grow(store, state, rng, [size])
+    checked(target)
+
+
+def test_a_sampled_map_from_before_refresh_upgrades_keeps_its_es_and_passes_the_check(target):
+    rng = np.random.default_rng(2)
+    with MapStore.create(target, sampled(refresh=0)) as store:  # what that release grew: no refresh
+        grow(store, SampledMapState.load(store), rng, [4, 6, 6])
+        index = store.place_index()
+        _, pairs = store.moments()
+        rows = store.utility_rows(slices=False)
+    n = len(index.place_ids)
+    downgrade_map(target, "0003")
+    # that release stored the sum of the places' PS values as the ES sum, scaled by pairs per place
+    values = rows.ps_sum / np.maximum(rows.neg_count, 1)[:, None]  # 0 without negatives
+    sql_blob(target, to_blob(values.sum(0), "f8"))
+    assert upgrade_map(target) == ("0003", "0004")
+    with MapStore.open(target) as store:
+        assert store.settings.utility_refresh == 2
+        es_sum, _ = store.es_state()
+        np.testing.assert_allclose(es_sum, values.sum(0) * pairs / n, rtol=1e-12)
+        assert list(store.place_index().estimated_at) == list(index.estimated_at)  # as they were made
+        assert store.utility_history()[-1]["kept"] is True
+    checked(target)  # the replay makes the kept estimates as that release made them
+    with MapStore.open(target) as store:
+        grow(store, SampledMapState.load(store), rng, [8, 8])  # from here on the ingest refreshes
+        at = store.place_index().estimated_at
+    assert at.min() > index.estimated_at.min()
+    checked(target)
+
+
+def sql_blob(target: str, es_sum: bytes) -> None:
+    """Set the ES sum behind vprdb's back, as the older release would have written it."""
+    if target.endswith(".vprdb"):
+        import duckdb
+
+        with duckdb.connect(target) as con:
+            con.execute("UPDATE map_meta SET es_sum = ? WHERE id = 1", [es_sum])
+        return
+    hexed = es_sum.hex()
+    sql(target, f"UPDATE map_meta SET es_sum = decode('{hexed}', 'hex') WHERE id = 1")
+
+
+def test_moving_to_the_estimator_dates_every_estimate_and_moving_back_forgets_them(target):
+    rng = np.random.default_rng(3)
+    with MapStore.create(target, MapSettings(num_clusters=K, utility_samples=6)) as store:
+        MapUtilityState.load(store).commit(store, [make_record(rng, 0, i) for i in range(10)], ("day", ""))
+        assert (store.place_index().estimated_at == 0).all()  # the exact engine dates nothing
+        switch_estimator(store, "sampled", "test")
+        assert (store.place_index().estimated_at == 10).all()
+        assert store.utility_history()[-1]["refresh"] == 2
+        grow(store, SampledMapState.load(store), rng, [3])
+    checked(target)
+    with MapStore.open(target) as store:
+        switch_estimator(store, "exact", "test")
+        assert (store.place_index().estimated_at == 0).all()
