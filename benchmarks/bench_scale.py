@@ -16,7 +16,8 @@
     ingest grows it (exact up to N/5 places, then each place estimated when it comes), with each R of
     `--grown-refresh`, and as before refresh existed (R=0, ES from the sum of PS values).
 (c) store: a DuckDB map of N filler places (bench_pipeline's real shapes, 128 keypoints a place) under
-    each engine: the start-up of an ingest (its utility state), of a query (utility view, global
+    each engine (the estimator with each R of `--refresh`; the map is filled without refreshes, to
+    save time): the start-up of an ingest (its utility state), of a query (utility view, global
     index), one 8-place batch's utility transaction, the places each batch wrote, and the map file
     size per place.
 """
@@ -199,7 +200,7 @@ def agreement(n: int, grown_refresh: list[int]) -> dict:
 # ------------------------------------------------------------------------------------------ (c) store
 
 
-def store_run(n: int, folder: Path) -> dict:
+def store_run(n: int, folder: Path, refresh: list[int]) -> dict:
     from vprdb.config import MapSettings
     from vprdb.images import encode_jpeg
     from vprdb.pipeline import MapUtilityState, SampledMapState, switch_estimator
@@ -216,35 +217,34 @@ def store_run(n: int, folder: Path) -> dict:
             filler = w.ensure_traverse("filler")
         t0 = time.perf_counter()
         state = SampledMapState.load(store)
+        state.engine.refresh = 0  # filled without refreshes (time); the timed batches refresh
         while state.n < n:
             state.commit(
                 store, filler_records(filler, state.n, min(500, n - state.n), store.settings, jpeg, rng)
             )
         out["fill_s"] = time.perf_counter() - t0
         out["file_bytes_per_place"] = store.file_bytes() / n
-        for engine, cls in (("sampled", SampledMapState), ("exact", MapUtilityState)):
-            if engine == "exact":
+        runs = [(f"sampled R={r}", SampledMapState, r) for r in refresh] + [("exact", MapUtilityState, 0)]
+        for b0, (name, cls, r) in enumerate(runs):
+            if name == "exact":
                 t0 = time.perf_counter()
                 switch_estimator(store, "exact", "benchmark")
                 out["switch_to_exact_s"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             state = cls.load(store)
             load_s = time.perf_counter() - t0
+            if name != "exact":
+                state.engine.refresh = r
             commits, written = [], []
             for b in range(3):
                 records = filler_records(
-                    filler,
-                    (2 if engine == "exact" else 1) * 10_000_000 + 100 * b,
-                    8,
-                    store.settings,
-                    jpeg,
-                    rng,
+                    filler, (1 + b0) * 10_000_000 + 100 * b, 8, store.settings, jpeg, rng
                 )
                 before = state.n
                 t0 = time.perf_counter()
                 state.commit(store, records)
                 commits.append(time.perf_counter() - t0)
-                if engine == "sampled":  # the places whose estimate this batch made
+                if name != "exact":  # the places whose estimate this batch made
                     written.append(int((store.place_index().estimated_at > before).sum()))
             t0 = time.perf_counter()
             view = store.utility_view()
@@ -252,7 +252,7 @@ def store_run(n: int, folder: Path) -> dict:
             t0 = time.perf_counter()
             store.global_index()
             index_s = time.perf_counter() - t0
-            out[engine] = {
+            out[name] = {
                 "ingest_state_load_s": load_s,
                 "batch_commit_ms_median": 1e3 * float(np.median(commits)),
                 "query_utility_view_s": view_s,
@@ -260,7 +260,7 @@ def store_run(n: int, folder: Path) -> dict:
                 "view_ps_bytes": int(view.ps.nbytes),
                 "places_written_per_batch": written,
             }
-            print(f"  store {engine} N={n}: {out[engine]}", flush=True)
+            print(f"  store {name} N={n}: {out[name]}", flush=True)
     return out
 
 
@@ -272,7 +272,7 @@ def main(sizes, sampled_sizes, refresh, agreement_n, grown_refresh, store_n) -> 
     if store_n:
         CACHE.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=CACHE) as tmp:
-            result["store"] = store_run(store_n, Path(tmp))
+            result["store"] = store_run(store_n, Path(tmp), refresh)
     result["machine_after"] = machine()
     return result
 
@@ -305,14 +305,14 @@ def print_table(result: dict) -> None:
     if "store" in result:
         s = result["store"]
         print(f"DuckDB map of {s['n']} filler places ({s['file_bytes_per_place'] / 1e3:.1f} kB a place):")
-        for engine in ("exact", "sampled"):
+        for engine in [k for k in s if k == "exact" or k.startswith("sampled")]:
             r = s[engine]
             print(
-                f"  {engine:8s} ingest start {r['ingest_state_load_s']:.2f} s, 8-place batch "
+                f"  {engine:12s} ingest start {r['ingest_state_load_s']:.2f} s, 8-place batch "
                 f"{r['batch_commit_ms_median']:.0f} ms; query utility view "
                 f"{r['query_utility_view_s']:.2f} s, "
                 f"global index {r['query_global_index_s']:.2f} s"
-                + (f"; places written a batch {r['places_written_per_batch']}" if engine == "sampled" else "")
+                + (f"; places written a batch {r['places_written_per_batch']}" if engine != "exact" else "")
             )
 
 

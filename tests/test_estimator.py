@@ -203,6 +203,8 @@ def test_a_map_that_moves_to_the_estimator_keeps_every_place_and_passes_the_chec
         history = store.utility_history()
         assert [(h["engine"], h["places"]) for h in history] == [("exact", 0), ("sampled", 8)]
         assert len(store.utility_view()) == frames
+        # the 4 places after the move refreshed 2 each: all 8 estimated at the move, re-estimated since
+        assert sorted(store.place_index().estimated_at) == [9] * 3 + [10] * 3 + [11] * 3 + [12] * 3
     result = cli("utility", str(path), "--check", "--json")
     assert result.exit_code == 0, result.stderr
     assert '"estimator": "sampled"' in result.stdout
@@ -239,18 +241,29 @@ def test_moving_back_to_exact_gives_the_batch_recompute_and_an_ingest_follows_th
 def test_init_explains_the_estimator_is_opt_in_and_stores_it(tmp_path):
     help_text = " ".join(cli("init", "--help").stdout.split())
     assert "The estimator is opt-in, and no map moves to it by itself" in help_text
-    assert "0.984" in help_text and "0.000" in help_text
+    assert "0.984" in help_text and "0.728 with R=2" in help_text
+    assert "--utility-refresh" in help_text
     plain = tmp_path / "plain.vprdb"
     assert cli("init", str(plain)).exit_code == 0
     with MapStore.open(plain, readonly=True) as store:  # never moves unless asked
         assert store.settings.utility_switch_at is None
         assert store.utility_engine() == "exact"
     path = tmp_path / "big.vprdb"
-    result = cli("init", str(path), "--utility-estimator", "sampled", "--utility-samples", "256")
+    result = cli(
+        "init",
+        str(path),
+        "--utility-estimator",
+        "sampled",
+        "--utility-samples",
+        "256",
+        "--utility-refresh",
+        "3",
+    )
     assert result.exit_code == 0, result.stderr
     with MapStore.open(path, readonly=True) as store:
         assert store.settings.utility_estimator == "sampled"
         assert store.settings.utility_samples == 256
+        assert store.settings.utility_refresh == 3
         assert store.utility_engine() == "sampled"
     moving = tmp_path / "moving.vprdb"
     assert cli("init", str(moving), "--utility-switch-at", "5000").exit_code == 0
@@ -259,3 +272,5 @@ def test_init_explains_the_estimator_is_opt_in_and_stores_it(tmp_path):
         assert store.utility_engine() == "exact"
     result = cli("init", str(tmp_path / "bad.vprdb"), "--utility-estimator", "guess")
     assert result.exit_code == 1 and "utility_estimator must be one of exact, sampled" in result.stderr
+    result = cli("init", str(tmp_path / "bad.vprdb"), "--utility-refresh", "-1")
+    assert result.exit_code == 1 and "utility_refresh must be an integer in 0..64 (got -1)" in result.stderr

@@ -88,7 +88,7 @@ def init(
     estimate dates from a map smaller than R/(R+1) of today's. Measured on a 10k-place synthetic map
     (M=1024), the fraction of places whose ES+PS kept cluster set equals the exact engine's: 0.984 with
     the whole map estimated at once, and grown place by place as ingest does (exact to 2k places, then
-    each place estimated when it came) 0.74 with R=2 (0.54 with R=0), ES bins identical in each case.
+    each place estimated when it came) 0.728 with R=2 (0.538 with R=0), ES bins identical in both.
     Re-estimate a grown map with `vprdb utility MAP --estimator sampled`. README "How big can a map
     get" has the figures.
     """
