@@ -112,7 +112,7 @@ class SampledMapState:
             stored = self.n
             if values is not None:  # the map's sums, whoever wrote last
                 self.engine.moments = Moments.from_array(values, k, stored, pairs)
-            batch = _Batch(self, w, stored, records)
+            batch = _Batch(self.engine, w, self._ids[:stored], self.settings, len(records))
             refreshed: dict[int, tuple[np.ndarray, int, int]] = {}  # row -> (ps_sum, m, map size)
             for rec in records:
                 x = description_slices(self.settings, rec.description)
@@ -147,16 +147,18 @@ class SampledMapState:
 
 class _Batch:
     """The slices (and presence) of the engine's rows during a commit: this batch's own from memory,
-    stored places read from the map once each (the places the batch will refresh and their
-    neighbours up front, in two queries)."""
+    stored places (rows of `ids`) read from the map once each, the places the batch will refresh and
+    their neighbours up front, in two queries."""
 
-    def __init__(self, state: SampledMapState, w: MapWriter, stored: int, records: list[PlaceRecord]):
-        self._state, self._w, self._stored = state, w, stored
+    def __init__(
+        self, engine: SampledUtility, w: MapWriter, ids: np.ndarray, settings: MapSettings, size: int
+    ) -> None:
+        self._w, self._ids, self._stored = w, ids, len(ids)
+        self._kind, self._k = settings.utility_distance, settings.num_clusters
         self._new: list[tuple[np.ndarray, np.ndarray]] = []
         self._slices: dict[int, np.ndarray] = {}
         self._presence: dict[int, np.ndarray] = {}
-        engine = state.engine
-        ahead = engine.queue.front(engine.refresh * len(records))  # what the batch refreshes, mostly
+        ahead = engine.queue.front(engine.refresh * size)  # what the batch refreshes, mostly
         self._read_places(ahead)
         if len(ahead):
             self._read_slices(np.concatenate([engine.near(engine.positions[r]) for r in ahead]))
@@ -167,25 +169,22 @@ class _Batch:
     def _read_places(self, rows: np.ndarray) -> None:
         need = sorted({int(r) for r in rows if r < self._stored} - set(self._presence))
         if need:  # ascending rows hold ascending ids: the read's id order is theirs
-            s = self._state
-            got = self._w.rows_of(s._ids[need])
-            cut = utility.distance_slices(got.vlad, got.residuals, s.settings.utility_distance)
+            got = self._w.rows_of(self._ids[need])
+            cut = utility.distance_slices(got.vlad, got.residuals, self._kind)
             self._slices.update(zip(need, cut, strict=True))
             self._presence.update(zip(need, got.presence, strict=True))
 
     def _read_slices(self, rows: np.ndarray) -> None:
         need = sorted({int(r) for r in rows if r < self._stored} - set(self._slices))
         if need:
-            s = self._state
-            _, cut = self._w.slices_of(s._ids[need], s.settings.utility_distance)
+            _, cut = self._w.slices_of(self._ids[need], self._kind)
             self._slices.update(zip(need, cut, strict=True))
 
     def slices(self, rows: np.ndarray) -> np.ndarray:
         """(T, K, D) slices of the rows, in their order."""
         self._read_slices(rows)
         out = [self._new[r - self._stored][0] if r >= self._stored else self._slices[int(r)] for r in rows]
-        k = self._state.settings.num_clusters
-        return np.stack(out) if out else np.zeros((0, k, 0))
+        return np.stack(out) if out else np.zeros((0, self._k, 0))
 
     def place(self, row: int) -> tuple[np.ndarray, np.ndarray]:
         """(slices (K, D), presence (K,)) of one row."""
