@@ -310,8 +310,8 @@ def utility_cmd(
         bool,
         typer.Option(
             help="Compare the stored sums with a recompute under the map's engine (exact: a batch "
-            "recompute; sampled: the estimator replayed in commit order); exit 1 above 1e-6 relative. "
-            "Implies --recompute."
+            "recompute; sampled: the estimator replayed in commit order, refreshes included); exit 1 "
+            "above 1e-6 relative. Implies --recompute."
         ),
     ] = False,
     estimator: Annotated[

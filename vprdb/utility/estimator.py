@@ -335,7 +335,10 @@ class SampledUtility:
 
     def append_foreign(self, position: np.ndarray) -> np.ndarray:
         """A place another writer stored (its sums are already in the map's moments); the rows it
-        refreshed, as `add` would have (see `due`)."""
+        refreshed, as `add` would have."""
+        return self._append(position)
+
+    def _append(self, position: np.ndarray) -> np.ndarray:
         if self.n == self._positions.shape[0]:
             self._positions = np.vstack([self._positions, np.zeros_like(self._positions)])
             self._at = np.concatenate([self._at, np.zeros_like(self._at)])
@@ -375,7 +378,7 @@ class SampledUtility:
         mo.n += 1
         mo.negative_pairs += 2 * m
         self.reservoir.offer(int(rank), pos, x)
-        return ps, m, self.append_foreign(pos)
+        return ps, m, self._append(pos)
 
     def estimate(
         self, row: int, slices: np.ndarray, presence: np.ndarray, near_slices: np.ndarray
