@@ -21,7 +21,8 @@ negative and the estimate is the exact mean.
 Refresh. A place's estimate is made against the map as it is then, and goes stale as the map grows. Each
 place records the map's size t (itself counted) when it was last estimated; after each new place (map
 size N) the estimator re-estimates against today's map the R places (`refresh`) of smallest (t, row)
-with t < N, and they take t = N, as does the new place. The order is a queue (keys only grow), so:
+with t < N, and they take t = N, as does the new place. The order is a queue (keys only grow), so for
+R >= 1:
 
     every place's t >= (R N + 1) / (R + 1): its estimate has seen all but (N - 1) / (R + 1) of the map.
 
