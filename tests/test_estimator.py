@@ -19,8 +19,17 @@ from vprdb.config import map_settings
 from vprdb.pipeline import Ingestor, load_state, switch_estimator
 from vprdb.sources import open_source
 from vprdb.store import MapStore
-from vprdb.utility import batch_utility, ps_values
-from vprdb.utility.estimator import batch_sampled, content_rank, replay_sampled
+from vprdb.utility import batch_utility, es_bins, es_values, ps_values
+from vprdb.utility.estimator import (
+    Moments,
+    Reservoir,
+    SampledUtility,
+    batch_sampled,
+    content_rank,
+    replay_sampled,
+    staleness_bound,
+)
+from vprdb.utility.selection import ps_ranking, select_clusters_rows
 
 
 def cli(*args: str):
@@ -55,7 +64,7 @@ def test_a_map_the_reservoir_holds_gets_the_exact_ps_and_negative_counts():
     np.testing.assert_array_equal(est.state.neg_count, exact.neg_count)
     np.testing.assert_allclose(est.state.ps_sum, exact.ps_sum, rtol=1e-9, atol=1e-12)
     assert est.moments.negative_pairs == exact.neg_count.sum()
-    replay = replay_sampled(ranks_of(n), slices, presence, positions, 1.0, n, switched_at=0)
+    replay = replay_sampled(ranks_of(n), slices, presence, positions, 1.0, n, switched_at=0, refresh=2)
     # grown place by place, the last place was estimated against the whole map: exact too
     np.testing.assert_allclose(replay.state.ps_sum[-1], exact.ps_sum[-1], rtol=1e-9, atol=1e-12)
 
@@ -100,6 +109,67 @@ def test_the_estimate_lies_within_its_bound_of_the_exact_ps(seed, n, size):
     assert rel < 0.05
 
 
+@pytest.mark.parametrize("refresh", [1, 2, 3])
+def test_no_estimate_is_staler_than_the_refresh_bound_and_the_bound_is_reached(refresh):
+    """After every insert each place's estimate dates from a map of at least (R N + 1) / (R + 1) places
+    (the estimator's module doc proves it); the FIFO schedule meets the bound exactly at some sizes."""
+    head = 37
+    engine = SampledUtility(4, 1.0, np.zeros((head, 2)), Moments.empty(4, 3), Reservoir(1))
+    engine.refresh = refresh
+    met = 0
+    for n in range(head + 1, 3000):
+        due = engine.append_foreign(np.zeros(2))
+        assert len(due) == refresh  # never more rows than R
+        oldest = int(engine.estimated_at.min())
+        assert oldest >= staleness_bound(n, refresh) == -(-(refresh * n + 1) // (refresh + 1))
+        met += oldest == staleness_bound(n, refresh)
+    assert met > 0
+    assert engine.estimated_at.max() == engine.n
+
+
+def test_a_grown_map_replays_the_same_and_keeps_within_the_bound():
+    rng = np.random.default_rng(4)
+    slices, presence, positions = route_map(rng, 260)
+    args = (ranks_of(260), slices, presence, positions, 1.0, 30, 50)
+    one, two = replay_sampled(*args, 2), replay_sampled(*args, 2)
+    np.testing.assert_array_equal(one.state.ps_sum, two.state.ps_sum)
+    np.testing.assert_array_equal(one.state.es_sum, two.state.es_sum)
+    np.testing.assert_array_equal(one.estimated_at, two.estimated_at)
+    assert one.estimated_at.min() >= staleness_bound(260, 2) > 50  # the head was refreshed too
+    for n in (60, 123, 200):  # and at every size on the way (a prefix of the map replays its past)
+        part = replay_sampled(*(a[:n] if isinstance(a, np.ndarray) else a for a in args), 2)
+        assert part.estimated_at.min() >= staleness_bound(n, 2)
+    # refresh 0 is the estimator without it: each place's estimate as it came
+    still = replay_sampled(*args, 0)
+    assert list(still.estimated_at) == [50] * 50 + list(range(51, 261))
+
+
+def _kept(ps, presence, high):
+    return select_clusters_rows("es+ps", ps_ranking(ps, presence), presence, high)
+
+
+def test_refreshing_brings_a_grown_map_closer_to_the_exact_engine():
+    """A route that keeps going into new ground: the estimates made early drift from today's values;
+    two refreshes an insert halve the PS error and keep more places' ES+PS sets as the exact engine's."""
+    rng = np.random.default_rng(7)
+    n = 400
+    slices, presence, positions = route_map(rng, n)
+    exact = batch_utility(slices, presence, positions, 1.0)
+    ps_exact, high = ps_values(exact), es_bins(es_values(exact))
+    kept_exact = _kept(ps_exact, presence, high)
+    scores = {}
+    for refresh in (0, 2):
+        grown = replay_sampled(ranks_of(n), slices, presence, positions, 1.0, 40, n // 5, refresh)
+        ps = ps_values(grown.state)
+        es_high = es_bins(grown.state.es_sum / (n * (n - 1.0)))
+        error = np.nanmean(np.abs(ps - ps_exact)[presence]) / np.nanmean(ps_exact[presence])
+        same = (_kept(ps, presence, es_high) == kept_exact).all(1).mean()
+        scores[refresh] = (error, same, bool((es_high == high).all()))
+    assert scores[2][0] < 0.6 * scores[0][0]
+    assert scores[2][1] > scores[0][1]
+    assert scores[0][2] and scores[2][2]  # the ES pair sums need no refresh
+
+
 @pytest.fixture(scope="module")
 def switched_map(street, tmp_path_factory):
     """Every 2nd frame of the synthetic street (12 places, small images) ingested 4 places a batch into
@@ -133,6 +203,8 @@ def test_a_map_that_moves_to_the_estimator_keeps_every_place_and_passes_the_chec
         history = store.utility_history()
         assert [(h["engine"], h["places"]) for h in history] == [("exact", 0), ("sampled", 8)]
         assert len(store.utility_view()) == frames
+        # the 4 places after the move refreshed 2 each: all 8 estimated at the move, re-estimated since
+        assert sorted(store.place_index().estimated_at) == [9] * 3 + [10] * 3 + [11] * 3 + [12] * 3
     result = cli("utility", str(path), "--check", "--json")
     assert result.exit_code == 0, result.stderr
     assert '"estimator": "sampled"' in result.stdout
@@ -169,18 +241,29 @@ def test_moving_back_to_exact_gives_the_batch_recompute_and_an_ingest_follows_th
 def test_init_explains_the_estimator_is_opt_in_and_stores_it(tmp_path):
     help_text = " ".join(cli("init", "--help").stdout.split())
     assert "The estimator is opt-in, and no map moves to it by itself" in help_text
-    assert "0.984" in help_text and "0.000" in help_text
+    assert "0.984" in help_text and "0.728 with R=2" in help_text
+    assert "--utility-refresh" in help_text
     plain = tmp_path / "plain.vprdb"
     assert cli("init", str(plain)).exit_code == 0
     with MapStore.open(plain, readonly=True) as store:  # never moves unless asked
         assert store.settings.utility_switch_at is None
         assert store.utility_engine() == "exact"
     path = tmp_path / "big.vprdb"
-    result = cli("init", str(path), "--utility-estimator", "sampled", "--utility-samples", "256")
+    result = cli(
+        "init",
+        str(path),
+        "--utility-estimator",
+        "sampled",
+        "--utility-samples",
+        "256",
+        "--utility-refresh",
+        "3",
+    )
     assert result.exit_code == 0, result.stderr
     with MapStore.open(path, readonly=True) as store:
         assert store.settings.utility_estimator == "sampled"
         assert store.settings.utility_samples == 256
+        assert store.settings.utility_refresh == 3
         assert store.utility_engine() == "sampled"
     moving = tmp_path / "moving.vprdb"
     assert cli("init", str(moving), "--utility-switch-at", "5000").exit_code == 0
@@ -189,3 +272,5 @@ def test_init_explains_the_estimator_is_opt_in_and_stores_it(tmp_path):
         assert store.utility_engine() == "exact"
     result = cli("init", str(tmp_path / "bad.vprdb"), "--utility-estimator", "guess")
     assert result.exit_code == 1 and "utility_estimator must be one of exact, sampled" in result.stderr
+    result = cli("init", str(tmp_path / "bad.vprdb"), "--utility-refresh", "-1")
+    assert result.exit_code == 1 and "utility_refresh must be an integer in 0..64 (got -1)" in result.stderr
