@@ -135,10 +135,10 @@ def main() -> None:
         )
     print(f"{args.map} <- {args.queries}, {len(frames)} frames, load {machine()['load_avg']}")
     header = " ".join(f"{s:>8s}" for s in STAGES)
-    print(f"{'config':32s} {'fps':>6s} {'verified':>8s} {header}")
+    print(f"{'config':38s} {'fps':>6s} {'verified':>8s} {header}")
     for r in rows:
         stages = " ".join(f"{r['median_ms'][s]:8.1f}" for s in STAGES)
-        print(f"{r['config']:32s} {r['fps']:6.2f} {r['verified']:8.1f} {stages}")
+        print(f"{r['config']:38s} {r['fps']:6.2f} {r['verified']:8.1f} {stages}")
     by_name = {r["config"]: r for r in rows}
     single = by_name[StreamConfig(DEFAULT_ESTIMATOR, False).name]
     sequence = by_name[StreamConfig(DEFAULT_ESTIMATOR, True).name]
