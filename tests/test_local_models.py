@@ -387,3 +387,47 @@ def test_an_unknown_estimator_is_a_clear_error() -> None:
     q = random_features(50)
     with pytest.raises(VprdbError, match="unknown homography estimator 'lmeds'"):
         get_matcher("mnn-ransac", estimator="lmeds").match(q, q)
+
+
+def planted_pair(inlier_share: float, n: int = 450, seed: int = 0) -> tuple[np.ndarray, np.ndarray, int]:
+    """n matches of which the first inlier_share follow a homography to 0.5 px, the rest are random."""
+    rng = np.random.default_rng(seed)
+    p0 = rng.uniform([0, 0], [640, 480], size=(n, 2)).astype(np.float32)
+    p1 = rng.uniform([0, 0], [640, 480], size=(n, 2)).astype(np.float32)
+    k = int(round(inlier_share * n))
+    p1[:k] = cv2.perspectiveTransform(p0[None, :k], H_TRUE.astype(np.float32))[0]
+    p1[:k] += rng.normal(scale=0.5, size=(k, 2)).astype(np.float32)
+    return p0, p1, k
+
+
+def test_fewer_ransac_iterations_keep_a_clear_pair_but_lose_one_at_a_night_like_inlier_share() -> None:
+    """OpenCV's RANSAC draws the same samples on every call, so a lower iteration cap sees a prefix of
+    them: a wrong pair's consensus can only shrink, a right pair at 40% inliers is found all the same,
+    and one at 10% (day against night) is missed, which is what cost recall on GardensPoint."""
+    import dataclasses
+
+    from vprdb.models.matchers import ESTIMATORS, homography_inliers, ransac_inliers
+
+    capped = dataclasses.replace(ESTIMATORS["ransac"], max_iters=200)
+    for seed in range(3):
+        p0, p1, k = planted_pair(0.4, seed=seed)
+        mask = homography_inliers(p0, p1, capped)
+        assert mask[:k].sum() >= 0.97 * k and mask[k:].sum() <= 0.02 * len(p0), seed
+        assert np.mean(mask == ransac_inliers(p0, p1)) >= 0.98, seed
+        wrong0, wrong1, _ = planted_pair(0.0, seed=seed)
+        chance = ransac_inliers(wrong0, wrong1).sum()
+        assert homography_inliers(wrong0, wrong1, capped).sum() <= chance <= 0.04 * len(wrong0), seed
+    p0, p1, k = planted_pair(0.1, seed=1)
+    assert ransac_inliers(p0, p1).sum() >= 0.9 * k and homography_inliers(p0, p1, capped).sum() <= 0.25 * k
+
+
+def test_every_estimator_is_deterministic_across_calls_and_threads() -> None:
+    from vprdb.models.matchers import ESTIMATORS, ransac_inliers
+
+    pairs = [planted_pair(share, seed=seed)[:2] for share in (0.0, 0.15, 0.4) for seed in (5, 6)] * 2
+    for name in ESTIMATORS:
+        sequential = [ransac_inliers(p0, p1, estimator=name) for p0, p1 in pairs]
+        with ThreadPoolExecutor(2) as pool:
+            threaded = list(pool.map(lambda pair, n=name: ransac_inliers(*pair, estimator=n), pairs))
+        for s, t in zip(sequential, threaded, strict=True):
+            np.testing.assert_array_equal(s, t, err_msg=name)

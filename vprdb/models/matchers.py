@@ -9,6 +9,7 @@ re-normalised first, so a stored descriptor matches like a fresh one.
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import cv2
@@ -32,11 +33,22 @@ MIN_HOMOGRAPHY_MATCHES = 4
 # on day_right -> night_right (vanilla 94.0, ES+PS 94.0 -> 93.5) but lost on the held-out day_left ->
 # night_right pair (vanilla 80.0 -> 77.5, ES+PS 79.5 -> 74.5), so the paper's RANSAC stays the default
 # and USAC is the fast choice (`--estimator usac_accurate`).
-ESTIMATORS = {
-    "ransac": cv2.RANSAC,
-    "usac_accurate": cv2.USAC_ACCURATE,
-    "usac_magsac": cv2.USAC_MAGSAC,
-    "usac_default": cv2.USAC_DEFAULT,
+
+
+@dataclass(frozen=True)
+class HomographyEstimator:
+    """One cv2.findHomography configuration: the method flag, its iteration cap and confidence."""
+
+    method: int
+    max_iters: int = RANSAC_MAX_ITERS
+    confidence: float = RANSAC_CONFIDENCE
+
+
+ESTIMATORS: dict[str, HomographyEstimator] = {
+    "ransac": HomographyEstimator(cv2.RANSAC),
+    "usac_accurate": HomographyEstimator(cv2.USAC_ACCURATE),
+    "usac_magsac": HomographyEstimator(cv2.USAC_MAGSAC),
+    "usac_default": HomographyEstimator(cv2.USAC_DEFAULT),
 }
 DEFAULT_ESTIMATOR = "ransac"
 
@@ -73,22 +85,25 @@ def ransac_inliers(
     threshold: float = RANSAC_THRESHOLD_PX,
     estimator: str = DEFAULT_ESTIMATOR,
 ) -> np.ndarray:
+    """Inlier mask of a robust homography pts0 -> pts1 by a named estimator (`ESTIMATORS`)."""
+    if estimator not in ESTIMATORS:
+        raise VprdbError(f"unknown homography estimator {estimator!r}; known: {', '.join(ESTIMATORS)}")
+    return homography_inliers(pts0, pts1, ESTIMATORS[estimator], threshold)
+
+
+def homography_inliers(
+    pts0: np.ndarray, pts1: np.ndarray, spec: HomographyEstimator, threshold: float = RANSAC_THRESHOLD_PX
+) -> np.ndarray:
     """Inlier mask of a robust homography pts0 -> pts1; all False below 4 matches or without a model.
 
     OpenCV seeds its random generator on every call, so the result is deterministic.
     """
-    if estimator not in ESTIMATORS:
-        raise VprdbError(f"unknown homography estimator {estimator!r}; known: {', '.join(ESTIMATORS)}")
     mask = np.zeros(len(pts0), bool)
     if len(pts0) < MIN_HOMOGRAPHY_MATCHES:
         return mask
+    p0, p1 = np.ascontiguousarray(pts0, np.float32), np.ascontiguousarray(pts1, np.float32)
     _, found = cv2.findHomography(
-        np.ascontiguousarray(pts0, np.float32),
-        np.ascontiguousarray(pts1, np.float32),
-        ESTIMATORS[estimator],
-        threshold,
-        maxIters=RANSAC_MAX_ITERS,
-        confidence=RANSAC_CONFIDENCE,
+        p0, p1, spec.method, threshold, maxIters=spec.max_iters, confidence=spec.confidence
     )
     if found is not None:
         mask = found.ravel().astype(bool)
