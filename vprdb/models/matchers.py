@@ -32,7 +32,10 @@ MIN_HOMOGRAPHY_MATCHES = 4
 # GardensPoint with the fused ranking (benchmarks/bench_sequence_gp.py, 200 queries) USAC kept Recall@1
 # on day_right -> night_right (vanilla 94.0, ES+PS 94.0 -> 93.5) but lost on the held-out day_left ->
 # night_right pair (vanilla 80.0 -> 77.5, ES+PS 79.5 -> 74.5), so the paper's RANSAC stays the default
-# and USAC is the fast choice (`--estimator usac_accurate`).
+# and USAC is the fast choice (`--estimator usac_accurate`). Capping RANSAC at 200-1000 iterations, other
+# USAC thresholds and samplers, and RANSAC again on the top few after a cheap pass lost 1.5-6 points there
+# too: night queries' right candidates have ~5-10% inliers, which only RANSAC's 2000 samples find
+# (docs/verification.md).
 
 
 @dataclass(frozen=True)
