@@ -18,10 +18,12 @@ PositionKind = Literal["frames", "metres"]
 UtilityDistance = Literal["official", "raw"]
 UtilityEstimator = Literal["exact", "sampled"]
 UTILITY_ESTIMATORS: tuple[str, ...] = ("exact", "sampled")
-SelectionMode = Literal["vanilla", "es", "ps", "es+ps", "clusters"]
-SELECTION_MODES: tuple[str, ...] = ("vanilla", "es", "ps", "es+ps", "clusters")
-PER_PLACE_MODES: tuple[str, ...] = SELECTION_MODES[:4]  # each place keeps its own clusters
-UTILITY_MODES: tuple[str, ...] = PER_PLACE_MODES[1:]  # decided by ES/PS utility (what compaction drops)
+SelectionMode = Literal["vanilla", "es", "ps", "es+ps", "clusters", "ps-soft", "es+ps-soft"]
+# soft modes weigh each inlier by its cluster's PS utility instead of dropping clusters (utility/weighting.py)
+SOFT_MODES: tuple[str, ...] = ("ps-soft", "es+ps-soft")
+SELECTION_MODES: tuple[str, ...] = ("vanilla", "es", "ps", "es+ps", "clusters", *SOFT_MODES)
+PER_PLACE_MODES: tuple[str, ...] = ("vanilla", "es", "ps", "es+ps", *SOFT_MODES)  # each place its own
+UTILITY_MODES: tuple[str, ...] = ("es", "ps", "es+ps")  # clusters dropped by ES/PS utility (compaction)
 TABLE_MODES: tuple[str, ...] = ("vanilla", "clusters", "es", "ps", "es+ps")  # the paper's Table I order
 SCORINGS: tuple[str, ...] = ("fused", "paper")  # how a verified shortlist is ranked
 
@@ -121,6 +123,7 @@ class QuerySettings:
     threads: int = 2  # candidates verified in parallel (OpenCV releases the GIL)
     cache_places: int = 256  # kept keypoints of recent candidates held in memory (a stream revisits them)
     scoring: str = "fused"  # "fused": global and local evidence (vprdb/scoring.py); "paper": inliers only
+    soft_power: float = 4.0  # a soft mode's inlier weight: PS utility ^ soft_power (docs/soft-weighting.md)
 
     def __post_init__(self) -> None:
         if self.mode not in SELECTION_MODES:
@@ -132,6 +135,8 @@ class QuerySettings:
         _check_int("cache_places", self.cache_places, 0, 1_000_000)
         if self.scoring not in SCORINGS:
             raise VprdbError(f"scoring must be one of {', '.join(SCORINGS)} (got {self.scoring!r})")
+        if not _is_number(self.soft_power) or not 0 <= self.soft_power <= 16:
+            raise VprdbError(f"soft_power must be a number in 0..16 (got {self.soft_power!r})")
         if self.mode == "clusters" and not self.clusters:
             raise VprdbError("mode 'clusters' needs a cluster list (--clusters 0,3,5)")
 

@@ -175,6 +175,13 @@ ScoringOpt = Annotated[
         "map's own calibration) or paper (HEAPUtil's inliers / (query + candidate keypoints))."
     ),
 ]
+SoftPowerOpt = Annotated[
+    float,
+    typer.Option(
+        help="Soft modes (ps-soft, es+ps-soft): each inlier counts by its reference keypoint's cluster PS "
+        "utility to this power, scaled to mean 1 over the place's keypoints (0: every inlier counts 1)."
+    ),
+]
 FormatOpt = typer.Option(
     "--format",
     help="Dataset layout: auto (detected), plain, vpr-methods (VPR-methods-evaluation: positions in "

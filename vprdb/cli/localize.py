@@ -10,7 +10,14 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from ..config import SELECTION_MODES, TABLE_MODES, QuerySettings, SequenceSettings, parse_clusters
+from ..config import (
+    PER_PLACE_MODES,
+    SELECTION_MODES,
+    TABLE_MODES,
+    QuerySettings,
+    SequenceSettings,
+    parse_clusters,
+)
 from ..errors import VprdbError
 from .app import (
     QUERY_DEFAULTS,
@@ -21,6 +28,7 @@ from .app import (
     MapArg,
     MaxSpeedOpt,
     ScoringOpt,
+    SoftPowerOpt,
     SourceArg,
     TrustOpt,
     VerifyAllOpt,
@@ -53,11 +61,17 @@ def query(
     map: MapArg,
     source: QuerySourceArg,
     mode: Annotated[
-        str, typer.Option(help=f"Keypoint selection: {', '.join(SELECTION_MODES)}.")
+        str,
+        typer.Option(
+            help=f"Keypoint selection: {', '.join(SELECTION_MODES)}. The soft modes keep the keypoints of "
+            "vanilla (ps-soft) or es (es+ps-soft) and weigh each inlier by its cluster's PS utility "
+            "instead of dropping clusters (see --soft-power)."
+        ),
     ] = QUERY_DEFAULTS.mode,
     matcher: Annotated[str | None, typer.Option(help="Matcher (default: the map's).")] = None,
     estimator: EstimatorOpt = None,
     scoring: ScoringOpt = QUERY_DEFAULTS.scoring,
+    soft_power: SoftPowerOpt = QUERY_DEFAULTS.soft_power,
     top_c: Annotated[
         int,
         typer.Option(
@@ -143,6 +157,7 @@ def query(
             clusters=parse_clusters(clusters),
             threads=threads,
             scoring=scoring,
+            soft_power=soft_power,
         )
         store = MapStore.open(map, readonly=True)
         done = skipped = 0
@@ -244,7 +259,14 @@ def eval_cmd(
     matchers: Annotated[str, typer.Option(help="Comma-separated matchers, or 'all' compatible ones.")] = "",
     estimator: EstimatorOpt = None,
     scoring: ScoringOpt = QUERY_DEFAULTS.scoring,
-    modes: Annotated[str, typer.Option(help="Comma-separated selection modes.")] = ",".join(TABLE_MODES),
+    modes: Annotated[
+        str,
+        typer.Option(
+            help=f"Comma-separated selection modes, of {', '.join(SELECTION_MODES)} (the soft modes "
+            "share the matching of the cut whose keypoints they read: vanilla, es)."
+        ),
+    ] = ",".join(TABLE_MODES),
+    soft_power: SoftPowerOpt = QUERY_DEFAULTS.soft_power,
     clusters: Annotated[
         str,
         typer.Option(
@@ -309,7 +331,8 @@ def eval_cmd(
     every: Annotated[int, typer.Option(help="Keep every N-th query frame.")] = 1,
     reverse: Annotated[bool, typer.Option(help="Feed the query stream in reverse order.")] = False,
     sequence: Annotated[
-        bool, typer.Option(help="Add sequence-filtered rows (vanilla, es, ps, es+ps) to the table.")
+        bool,
+        typer.Option(help=f"Add sequence-filtered rows (of {', '.join(PER_PLACE_MODES)}) to the table."),
     ] = False,
     max_speed: MaxSpeedOpt = SEQ_DEFAULTS.max_speed,
     jump_probability: JumpOpt = SEQ_DEFAULTS.jump_probability,
@@ -371,6 +394,7 @@ def eval_cmd(
                 report=failures,
                 estimator=estimator,
                 scoring=scoring,
+                soft_power=soft_power,
                 sequence=SequenceSettings(
                     max_speed=max_speed,
                     jump_probability=jump_probability,

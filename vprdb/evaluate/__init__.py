@@ -58,14 +58,18 @@ def evaluate(
     estimator: str | None = None,
     threads: int = QuerySettings.threads,
     scoring: str = QuerySettings.scoring,
+    soft_power: float = QuerySettings.soft_power,
     progress: Callable[[int], None] | None = None,
 ) -> EvalReport:
     """Run every query once through retrieval and every (matcher, mode) through verification.
 
-    `sweep` lists top-X values to run the PS and ES+PS modes among `modes` with (the paper's Fig. 4).
+    `sweep` lists top-X values to run the PS and ES+PS modes among `modes` with (the paper's Fig. 4);
+    `soft_power` is the soft modes' exponent on PS utility.
     """
     start = time.perf_counter()
-    query = QuerySettings(mode="vanilla", top_c=top_c, threads=threads, scoring=scoring)
+    query = QuerySettings(
+        mode="vanilla", top_c=top_c, threads=threads, scoring=scoring, soft_power=soft_power
+    )
     localizer = Localizer(store, query)
     try:
         judge = Correctness(store, gt, tolerance, reference_traverse)
@@ -73,7 +77,13 @@ def evaluate(
         matcher_objs = {m: build_matcher(m, store.settings, estimator) for m in names}
         view = localizer.view
         configs = plan_configs(
-            view, names, modes, clusters=clusters, sweep=sweep, num_clusters=store.settings.num_clusters
+            view,
+            names,
+            modes,
+            clusters=clusters,
+            sweep=sweep,
+            num_clusters=store.settings.num_clusters,
+            soft_power=soft_power,
         )
         collected = collect(localizer, frames, judge, configs, matcher_objs, progress)
     finally:
@@ -167,6 +177,7 @@ def evaluate_source(
                 estimator=options.get("estimator"),
                 top_c=options.get("top_c", QuerySettings.top_c),
                 scoring=options.get("scoring", QuerySettings.scoring),
+                soft_power=options.get("soft_power", QuerySettings.soft_power),
             )
             key = (settings.matcher or store.settings.matcher, report_mode, None)
             judge = Correctness(store, truth, tol, options.get("reference_traverse"))

@@ -8,11 +8,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..config import QuerySettings
 from ..errors import VprdbError
 from ..pipeline import Localizer, prepare_frame
 from ..sources import Frame
-from ..types import LocalFeatures
-from ..utility import DEFAULT_TOP_X, UtilityView, keypoint_mask
+from ..types import LocalFeatures, MatchResult
+from ..utility import DEFAULT_TOP_X, UtilityView, keypoint_mask, keypoint_weights
 from .ground_truth import Correctness
 
 
@@ -48,6 +49,7 @@ class EvalConfig:
     matcher: str
     kept: np.ndarray  # (N, K) bool
     top_x: int | None = None
+    weights: np.ndarray | None = None  # (N, K) a soft mode's cluster weights of inliers
     correct: list[np.ndarray] = field(default_factory=list)
     match_s: float = 0.0
     traces: list[QueryTrace] = field(default_factory=list)
@@ -77,12 +79,16 @@ def sweep_modes(modes: Sequence[str], sweep: Sequence[int], num_clusters: int) -
 
 
 def _kept(
-    refs: dict[int, tuple[LocalFeatures, np.ndarray]], kept: np.ndarray, row: dict[int, int]
-) -> dict[int, LocalFeatures]:
-    """Each candidate's keypoints restricted to the clusters a mode keeps."""
-    return {
-        pid: feats.subset(keypoint_mask(kept[row[pid]], clusters)) for pid, (feats, clusters) in refs.items()
-    }
+    refs: dict[int, tuple[LocalFeatures, np.ndarray]], cfg: EvalConfig, row: dict[int, int]
+) -> tuple[dict[int, LocalFeatures], dict[int, np.ndarray] | None]:
+    """Each candidate's keypoints restricted to the clusters a mode keeps, and a soft mode's weights."""
+    kept, weights = {}, {}
+    for pid, (feats, clusters) in refs.items():
+        mask = keypoint_mask(cfg.kept[row[pid]], clusters)
+        kept[pid] = feats.subset(mask)
+        if cfg.weights is not None:
+            weights[pid] = keypoint_weights(cfg.weights[row[pid]], clusters[mask])
+    return kept, (weights if cfg.weights is not None else None)
 
 
 def plan_configs(
@@ -93,11 +99,19 @@ def plan_configs(
     clusters: tuple[int, ...] = (),
     sweep: Sequence[int] = (),
     num_clusters: int,
+    soft_power: float = QuerySettings.soft_power,
 ) -> list[EvalConfig]:
-    """Every (matcher, mode) of the table, then the sweep's (matcher, mode, X), with their kept clusters."""
+    """Every (matcher, mode) of the table, then the sweep's (matcher, mode, X), with their kept clusters
+    (and a soft mode's cluster weights)."""
     consistent = clusters or default_consistent_clusters(view)
+    every = np.arange(len(view))
     configs = [
-        EvalConfig(mode, m, view.kept_masks(mode, clusters=consistent if mode == "clusters" else ()))
+        EvalConfig(
+            mode,
+            m,
+            view.kept_masks(mode, clusters=consistent if mode == "clusters" else ()),
+            weights=view.weights(every, mode, soft_power),
+        )
         for m in matchers
         for mode in modes
     ]
@@ -128,7 +142,11 @@ def collect(
     matchers: Mapping[str, object],
     progress: Callable[[int], None] | None = None,
 ) -> Collected:
-    """Encode and retrieve each query once; verify its shortlist under every config into the configs."""
+    """Encode and retrieve each query once; verify its shortlist under every config into the configs.
+
+    Configs that match the same keypoints with the same matcher (a soft mode and its hard cut) share one
+    matching, each charged its time.
+    """
     store, view = localizer.store, localizer.view
     out = Collected()
     for frame in frames:
@@ -148,11 +166,18 @@ def collect(
             QueryTrace(frame.name, np.asarray(ids), -np.asarray(dists), -np.asarray(dists))
         )
         refs = store.keypoints([int(i) for i in ids], None)
+        rows = view.row.rows(ids)
+        matched: dict[tuple[str, bytes], tuple[list[MatchResult], float]] = {}
         for cfg in configs:
-            kept_refs = _kept(refs, cfg.kept, view.row)
-            t0 = time.perf_counter()
-            candidates, _ = localizer.verify(features, ids, dists, kept_refs, matchers[cfg.matcher])
-            cfg.match_s += time.perf_counter() - t0
+            kept_refs, weights = _kept(refs, cfg, view.row)
+            key = (cfg.matcher, cfg.kept[rows].tobytes())
+            if key not in matched:
+                t0 = time.perf_counter()
+                results = localizer.match(features, ids, kept_refs, matchers[cfg.matcher])
+                matched[key] = results, time.perf_counter() - t0
+            results, seconds = matched[key]
+            cfg.match_s += seconds
+            candidates = localizer.candidates(features, ids, dists, kept_refs, results, weights)
             ranked = localizer.rank(candidates)
             ranked_ids = [c.place_id for c in ranked]
             cfg.correct.append(judge.flags(target, ranked_ids))
@@ -163,7 +188,7 @@ def collect(
                     np.array([c.paper_score for c in ranked]),
                     np.array([c.score for c in ranked]),
                     localizer.confidence(ranked),
-                    np.array([c.inliers for c in ranked]),
+                    np.array([c.evidence for c in ranked]),
                     np.array([c.global_distance for c in ranked]),
                 )
             )

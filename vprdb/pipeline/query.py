@@ -22,6 +22,7 @@ from ..models import Matcher
 from ..sources import Frame
 from ..store import MapStore
 from ..types import GlobalDescription, LocalFeatures, MatchResult
+from ..utility import SOFT_CUTS, keypoint_weights, weighted_inliers
 from .components import build_encoder, build_extractor, build_matcher
 from .frames import prepare_frame
 
@@ -30,9 +31,10 @@ from .frames import prepare_frame
 class Candidate:
     """One shortlisted place after verification.
 
-    score: what the ranking sorts by (the query's `scoring`); paper_score: inliers / (n_q + n_ref), the
+    score: what the ranking sorts by (the query's `scoring`); paper_score: evidence / (n_q + n_ref), the
     scale-free evidence the sequence filter consumes whatever the ranking; fused: the fused score, which
-    the answer's confidence is read from whatever the ranking.
+    the answer's confidence is read from whatever the ranking; evidence: the inlier count the scores
+    use, the inliers themselves or, under a soft mode, their utility-weighted sum.
     """
 
     place_id: int
@@ -42,6 +44,7 @@ class Candidate:
     kept_keypoints: int = 0
     paper_score: float = 0.0
     fused: float = 0.0
+    evidence: float = 0.0
 
 
 @dataclass
@@ -95,6 +98,18 @@ class Localizer:
         q = self.query
         return self.view.kept(self.view.row[place_id], q.mode, q.top_x, q.clusters)[0]
 
+    def reference_weights(
+        self, refs: dict[int, tuple[LocalFeatures, np.ndarray]]
+    ) -> dict[int, np.ndarray] | None:
+        """Each place's per-keypoint inlier weights under this query's soft mode; None for a hard mode."""
+        if self.query.mode not in SOFT_CUTS:
+            return None
+        weights = self.view.weights(self.view.row.rows(list(refs)), self.query.mode, self.query.soft_power)
+        return {
+            p: keypoint_weights(w, clusters)
+            for (p, (_, clusters)), w in zip(refs.items(), weights, strict=True)
+        }
+
     def close(self) -> None:
         self._pool.shutdown(wait=True)
         if self._blas is not None:
@@ -128,6 +143,44 @@ class Localizer:
         ids, dists = self.index.search(description.vlad, top_c or self.top_c)
         return ids[0], dists[0]
 
+    def match(
+        self,
+        features: LocalFeatures,
+        ids: np.ndarray,
+        refs: dict[int, LocalFeatures],
+        matcher: Matcher | None = None,
+    ) -> list[MatchResult]:
+        """Match against each candidate's kept keypoints, in parallel.
+
+        `matcher` replaces the localizer's own for this call (evaluation compares several on one shortlist).
+        """
+        matcher = matcher or self.matcher
+        return list(self._pool.map(lambda i: matcher.match(features, refs[int(i)], self.size), ids))
+
+    def candidates(
+        self,
+        features: LocalFeatures,
+        ids: np.ndarray,
+        dists: np.ndarray,
+        refs: dict[int, LocalFeatures],
+        results: list[MatchResult],
+        weights: dict[int, np.ndarray] | None = None,
+    ) -> list[Candidate]:
+        """The verified shortlist; the paper's score: evidence / (n_q + n_ref), where evidence is the
+        inlier count, or with `weights` (place id -> (n_ref,) per reference keypoint) their weighted sum."""
+        inliers = np.array([r.num_inliers for r in results], np.int64)
+        evidence = inliers.astype(np.float64)
+        if weights is not None:
+            evidence = np.array(
+                [weighted_inliers(r, weights[int(i)]) for i, r in zip(ids, results, strict=True)]
+            )
+        n_ref = np.array([len(refs[int(i)]) for i in ids], np.int64)
+        paper = scoring.paper_score(evidence, len(features), n_ref)
+        return [
+            Candidate(int(i), float(d), float(p), int(k), int(n), float(p), evidence=float(e))
+            for i, d, p, k, n, e in zip(ids, dists, paper, inliers, n_ref, evidence, strict=True)
+        ]
+
     def verify(
         self,
         features: LocalFeatures,
@@ -135,21 +188,11 @@ class Localizer:
         dists: np.ndarray,
         refs: dict[int, LocalFeatures],
         matcher: Matcher | None = None,
+        weights: dict[int, np.ndarray] | None = None,
     ) -> tuple[list[Candidate], list[MatchResult]]:
-        """Match against each candidate's kept keypoints; the paper's score: inliers / (n_q + n_ref).
-
-        `matcher` replaces the localizer's own for this call (evaluation compares several on one shortlist).
-        """
-        matcher = matcher or self.matcher
-        results = list(self._pool.map(lambda i: matcher.match(features, refs[int(i)], self.size), ids))
-        inliers = np.array([r.num_inliers for r in results], np.int64)
-        n_ref = np.array([len(refs[int(i)]) for i in ids], np.int64)
-        paper = scoring.paper_score(inliers, len(features), n_ref)
-        candidates = [
-            Candidate(int(i), float(d), float(p), int(k), int(n), float(p))
-            for i, d, p, k, n in zip(ids, dists, paper, inliers, n_ref, strict=True)
-        ]
-        return candidates, results
+        """`match`, then `candidates`: the verified shortlist in retrieval order and its matches."""
+        results = self.match(features, ids, refs, matcher)
+        return self.candidates(features, ids, dists, refs, results, weights), results
 
     def rank(self, candidates: list[Candidate]) -> list[Candidate]:
         """Score a verified shortlist (in retrieval order) by the query's scoring; best first.
@@ -158,7 +201,7 @@ class Localizer:
         """
         if candidates:
             fused = scoring.fused_score(
-                np.array([c.inliers for c in candidates]),
+                np.array([c.evidence for c in candidates]),
                 np.array([c.global_distance for c in candidates]),
                 self.calibration,
             )
@@ -173,7 +216,7 @@ class Localizer:
         """In [0, 1]: how likely the top of a ranked shortlist is the right place (0 for no candidate)."""
         if not ranked:
             return 0.0
-        return scoring.answer_confidence(ranked[0].fused, ranked[0].inliers, self.calibration)
+        return scoring.answer_confidence(ranked[0].fused, ranked[0].evidence, self.calibration)
 
     def rematch(self, image: np.ndarray, place_id: int) -> tuple[LocalFeatures, MatchResult]:
         """The query's keypoints and their matches with one place's kept keypoints (what the view draws)."""
@@ -202,9 +245,11 @@ class Localizer:
             keep = plausible(ids)
             ids, dists = ids[keep], dists[keep]
         t2 = time.perf_counter()
-        refs = self.cache.get([int(i) for i in ids])
+        entries = self.cache.entries([int(i) for i in ids])
+        refs = {p: feats for p, (feats, _) in entries.items()}
+        weights = self.reference_weights(entries)
         t3 = time.perf_counter()
-        candidates, results = self.verify(features, ids, dists, refs)
+        candidates, results = self.verify(features, ids, dists, refs, weights=weights)
         t4 = time.perf_counter()
         ranked = self.rank(candidates)
         t5 = time.perf_counter()
@@ -239,17 +284,21 @@ class KeptKeypointCache:
         self.store = store
         self.kept = kept  # place id -> (K,) kept clusters
         self.capacity = max(0, capacity)
-        self._items: OrderedDict[int, LocalFeatures] = OrderedDict()
+        self._items: OrderedDict[int, tuple[LocalFeatures, np.ndarray]] = OrderedDict()
 
     def __len__(self) -> int:
         return len(self._items)
 
     def get(self, place_ids: list[int]) -> dict[int, LocalFeatures]:
+        """Each place's kept keypoints."""
+        return {p: feats for p, (feats, _) in self.entries(place_ids).items()}
+
+    def entries(self, place_ids: list[int]) -> dict[int, tuple[LocalFeatures, np.ndarray]]:
+        """Each place's kept keypoints and their clusters (N,)."""
         missing = [p for p in place_ids if p not in self._items]
         loaded = {}
         if missing:
-            rows = self.store.keypoints(missing, {p: self.kept(p) for p in missing})
-            loaded = {p: feats for p, (feats, _) in rows.items()}
+            loaded = self.store.keypoints(missing, {p: self.kept(p) for p in missing})
         out = {p: loaded[p] if p in loaded else self._items[p] for p in place_ids}
         for p in place_ids:
             self._items[p] = out[p]

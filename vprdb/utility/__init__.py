@@ -13,7 +13,8 @@ an exact O(N K D) update. Distances use ||u||^2 + ||v||^2 - 2 u.v in float64 so 
 BLAS pass over the stored slices.
 
 Modules: `sums` (batch sums, values, ES bins), `incremental` (the exact engine of a growing map),
-`selection` (the kept clusters of each mode), `view` (a reader's snapshot). Pure numpy, no I/O.
+`selection` (the kept clusters of each mode), `weighting` (the soft modes' inlier weights), `view` (a
+reader's snapshot). Pure numpy, no I/O.
 """
 
 from .incremental import IncrementalUtility
@@ -30,21 +31,26 @@ from .sums import (
     ps_values,
 )
 from .view import UtilityView
+from .weighting import SOFT_CUTS, cluster_weights, keypoint_weights, weighted_inliers
 
 __all__ = [
     "DEFAULT_TOP_X",
     "SLICE_KINDS",
+    "SOFT_CUTS",
     "IncrementalUtility",
     "UtilityState",
     "UtilityUpdate",
     "UtilityView",
     "batch_utility",
+    "cluster_weights",
     "distance_slices",
     "es_bins",
     "es_values",
     "keypoint_mask",
+    "keypoint_weights",
     "negative_mask",
     "ps_ranking",
     "ps_values",
     "select_clusters",
+    "weighted_inliers",
 ]

@@ -7,6 +7,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..errors import VprdbError
+from .weighting import SOFT_CUTS
 
 DEFAULT_TOP_X = 10
 
@@ -33,9 +34,11 @@ def select_clusters(
 
     vanilla: all; es: high-ES clusters; ps: top X (default 10) of the PS ranking; es+ps: the PS ranking
     without low-ES clusters, top X'-1 where X' = number of high-ES clusters (or top X when given);
-    clusters: the given list (the paper's Cluster Consistency baseline). As in the official code the cut
-    is taken on the full ranking, absent clusters at its tail; the result keeps present clusters only.
+    clusters: the given list (the paper's Cluster Consistency baseline); a soft mode keeps what its hard
+    cut keeps (`SOFT_CUTS`). As in the official code the cut is taken on the full ranking, absent clusters
+    at its tail; the result keeps present clusters only.
     """
+    mode = SOFT_CUTS.get(mode, mode)
     ps_rank = np.asarray(ps_rank, np.int64)
     presence = np.asarray(presence, bool)
     es_high = np.asarray(es_high, bool)
@@ -58,7 +61,9 @@ def select_clusters(
             raise VprdbError(f"cluster ids must lie in 0..{k - 1} (got {list(clusters)})")
         kept[chosen] = True
     else:
-        raise VprdbError(f"unknown selection mode {mode!r}; choose vanilla, es, ps, es+ps or clusters")
+        raise VprdbError(
+            f"unknown selection mode {mode!r}; choose vanilla, es, ps, es+ps, clusters, ps-soft or es+ps-soft"
+        )
     return kept & presence
 
 
@@ -80,6 +85,7 @@ def select_clusters_rows(
     clusters: Sequence[int] = (),
 ) -> np.ndarray:
     """(N, K) bool: `select_clusters` for the places of (N, K) rankings and presence at once."""
+    mode = SOFT_CUTS.get(mode, mode)
     ps_rank = np.asarray(ps_rank, np.int64).reshape(-1, np.shape(presence)[-1])
     presence = np.asarray(presence, bool).reshape(ps_rank.shape)
     es_high = np.asarray(es_high, bool)

@@ -14,6 +14,7 @@ import numpy as np
 
 from .selection import ps_ranking, select_clusters_rows
 from .sums import UtilityState, es_bins, es_values, ps_values
+from .weighting import SOFT_CUTS, cluster_weights
 
 
 class RowIndex(Mapping[int, int]):
@@ -115,3 +116,9 @@ class UtilityView:
             rows = np.arange(r0, min(len(self), r0 + 65536))
             out[rows] = self.kept(rows, mode, top_x, clusters)
         return out
+
+    def weights(self, rows: np.ndarray, mode: str, power: float) -> np.ndarray | None:
+        """(len(rows), K) the cluster weights of a soft mode's inliers at `rows`; None for a hard mode."""
+        if mode not in SOFT_CUTS:
+            return None
+        return cluster_weights(self.ps[np.asarray(rows, np.int64).reshape(-1)], power)
