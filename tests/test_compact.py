@@ -161,6 +161,8 @@ def test_compact_refuses_a_missing_a_foreign_or_a_read_only_map(copy_of, tmp_pat
         compact(store)
     with pytest.raises(VprdbError, match="vanilla keeps every keypoint"):
         compact_map(copy_of, "vanilla")
+    with pytest.raises(VprdbError, match="compact with --mode es;"):
+        compact_map(copy_of, "es+ps-soft")  # a soft mode reads what its cut keeps
     with pytest.raises(VprdbError, match="0 would delete every keypoint"):
         compact_map(copy_of, top_x=0)
 

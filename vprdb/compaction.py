@@ -24,6 +24,7 @@ import numpy as np
 from .config import UTILITY_MODES
 from .errors import VprdbError
 from .store import MapStore
+from .utility import SOFT_CUTS
 
 Progress = Callable[[int, int], None]  # (places compacted so far, places to compact)
 
@@ -75,6 +76,11 @@ def compact(
     progress: Progress | None = None,
 ) -> CompactionReport:
     """Drop every place's keypoints outside the clusters `mode` keeps; a dry run only counts them."""
+    if mode in SOFT_CUTS:
+        raise VprdbError(
+            f"{mode} drops no cluster of its own: it weighs the keypoints {SOFT_CUTS[mode]} keeps "
+            f"(compact with --mode {SOFT_CUTS[mode]}; vanilla keeps every keypoint)"
+        )
     if mode not in UTILITY_MODES:
         raise VprdbError(
             f"compaction mode must be one of {', '.join(UTILITY_MODES)} (got {mode!r}); "

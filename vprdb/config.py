@@ -135,8 +135,8 @@ class QuerySettings:
         _check_int("cache_places", self.cache_places, 0, 1_000_000)
         if self.scoring not in SCORINGS:
             raise VprdbError(f"scoring must be one of {', '.join(SCORINGS)} (got {self.scoring!r})")
-        if not _is_number(self.soft_power) or not 0 <= self.soft_power <= 16:
-            raise VprdbError(f"soft_power must be a number in 0..16 (got {self.soft_power!r})")
+        if not _is_number(self.soft_power) or not 0 <= self.soft_power <= 64:
+            raise VprdbError(f"soft_power must be a number in 0..64 (got {self.soft_power!r})")
         if self.mode == "clusters" and not self.clusters:
             raise VprdbError("mode 'clusters' needs a cluster list (--clusters 0,3,5)")
 
