@@ -21,10 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import UTILITY_MODES
+from .config import SOFT_CUTS, UTILITY_MODES
 from .errors import VprdbError
 from .store import MapStore
-from .utility import SOFT_CUTS
 
 Progress = Callable[[int, int], None]  # (places compacted so far, places to compact)
 

@@ -19,8 +19,10 @@ UtilityDistance = Literal["official", "raw"]
 UtilityEstimator = Literal["exact", "sampled"]
 UTILITY_ESTIMATORS: tuple[str, ...] = ("exact", "sampled")
 SelectionMode = Literal["vanilla", "es", "ps", "es+ps", "clusters", "ps-soft", "es+ps-soft"]
-# soft modes weigh each inlier by its cluster's PS utility instead of dropping clusters (utility/weighting.py)
-SOFT_MODES: tuple[str, ...] = ("ps-soft", "es+ps-soft")
+# soft mode -> the hard cut whose keypoints it reads and whose inliers it weighs by PS utility
+# (utility/weighting.py)
+SOFT_CUTS: dict[str, str] = {"ps-soft": "vanilla", "es+ps-soft": "es"}
+SOFT_MODES: tuple[str, ...] = tuple(SOFT_CUTS)
 SELECTION_MODES: tuple[str, ...] = ("vanilla", "es", "ps", "es+ps", "clusters", *SOFT_MODES)
 PER_PLACE_MODES: tuple[str, ...] = ("vanilla", "es", "ps", "es+ps", *SOFT_MODES)  # each place its own
 UTILITY_MODES: tuple[str, ...] = ("es", "ps", "es+ps")  # clusters dropped by ES/PS utility (compaction)

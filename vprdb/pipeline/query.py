@@ -16,13 +16,13 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .. import scoring
-from ..config import QuerySettings
+from ..config import SOFT_CUTS, QuerySettings
 from ..errors import BadFrameError, VprdbError
 from ..models import Matcher
 from ..sources import Frame
 from ..store import MapStore
 from ..types import GlobalDescription, LocalFeatures, MatchResult
-from ..utility import SOFT_CUTS, keypoint_weights, weighted_inliers
+from ..utility import keypoint_weights, weighted_inliers
 from .components import build_encoder, build_extractor, build_matcher
 from .frames import prepare_frame
 

@@ -31,12 +31,11 @@ from .sums import (
     ps_values,
 )
 from .view import UtilityView
-from .weighting import SOFT_CUTS, cluster_weights, keypoint_weights, weighted_inliers
+from .weighting import cluster_weights, keypoint_weights, weighted_inliers
 
 __all__ = [
     "DEFAULT_TOP_X",
     "SLICE_KINDS",
-    "SOFT_CUTS",
     "IncrementalUtility",
     "UtilityState",
     "UtilityUpdate",

@@ -6,8 +6,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..config import SOFT_CUTS
 from ..errors import VprdbError
-from .weighting import SOFT_CUTS
 
 DEFAULT_TOP_X = 10
 

@@ -12,9 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..config import SOFT_CUTS
 from .selection import ps_ranking, select_clusters_rows
 from .sums import UtilityState, es_bins, es_values, ps_values
-from .weighting import SOFT_CUTS, cluster_weights
+from .weighting import cluster_weights
 
 
 class RowIndex(Mapping[int, int]):

@@ -15,9 +15,6 @@ import numpy as np
 from ..errors import VprdbError
 from ..types import MatchResult
 
-# soft mode -> the hard cut whose keypoints it reads (and so its storage)
-SOFT_CUTS: dict[str, str] = {"ps-soft": "vanilla", "es+ps-soft": "es"}
-
 
 def cluster_weights(ps: np.ndarray, power: float) -> np.ndarray:
     """(..., K) PS utility ^ power; a row without PS values (a place with no negatives) weighs all alike."""
