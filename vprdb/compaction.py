@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import UTILITY_MODES
+from .config import SOFT_CUTS, UTILITY_MODES
 from .errors import VprdbError
 from .store import MapStore
 
@@ -75,6 +75,11 @@ def compact(
     progress: Progress | None = None,
 ) -> CompactionReport:
     """Drop every place's keypoints outside the clusters `mode` keeps; a dry run only counts them."""
+    if mode in SOFT_CUTS:
+        raise VprdbError(
+            f"{mode} drops no cluster of its own: it weighs the keypoints {SOFT_CUTS[mode]} keeps "
+            f"(compact with --mode {SOFT_CUTS[mode]}; vanilla keeps every keypoint)"
+        )
     if mode not in UTILITY_MODES:
         raise VprdbError(
             f"compaction mode must be one of {', '.join(UTILITY_MODES)} (got {mode!r}); "
