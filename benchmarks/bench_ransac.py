@@ -200,7 +200,8 @@ def recall1(
     """(single-frame R@1, --sequence R@1, top-1 place per query) under the localizer's calibration."""
     traces = [ranked_trace(loc, q, q.pairs[mode], k) for q, k in zip(queries, inliers, strict=True)]
     single = np.mean([judge.flags(gt.target(t.name), t.place_ids[:1])[0] for t in traces])
-    rows = SequenceRows(loc.view, judge, gt, SequenceSettings(), loc.calibration)
+    aligned = loc.store.settings.aligned_traverses
+    rows = SequenceRows(loc.view, judge, SequenceSettings(), loc.calibration, aligned)
     recall, _ = rows.score(traces)
     return float(single), float(recall[1]), [int(t.place_ids[0]) for t in traces]
 
