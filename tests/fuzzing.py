@@ -442,7 +442,10 @@ def number_case(rng: random.Random, world: World, i: int) -> Case:
     target = str(world.fresh_map(f"n{i}.vprdb")) if rng.random() < 0.5 else str(world.root / f"none{i}.vprdb")
     frame = str(world.frames[0])
     options = {
-        "init": (["init", str(world.root / f"new{i}.vprdb")], ["--radius", "--max-keypoints", "--clusters"]),
+        "init": (
+            ["init", str(world.root / f"new{i}.vprdb")],
+            ["--radius", "--max-keypoints", "--clusters", "--utility-refresh"],
+        ),
         "query": (
             ["query", target, frame],
             [
@@ -455,6 +458,7 @@ def number_case(rng: random.Random, world: World, i: int) -> Case:
                 "--trust-mass",
                 "--reset-every",
                 "--view-port",
+                "--soft-power",
             ],
         ),
         "ingest": (
