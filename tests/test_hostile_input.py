@@ -510,6 +510,42 @@ def test_png_outputs_are_png_whatever_their_name_says(tmp_path, tiny_map, route)
 # --------------------------------------------------------------------------------- what the fuzzer found
 
 
+def test_a_library_log_record_is_one_line_and_one_caused_by_ctrl_c_is_dropped(capsys):
+    # SQLAlchemy's pool logs "Exception closing connection" with its traceback when Ctrl-C lands while
+    # a connection closes; the command says `interrupted` itself
+    import logging
+
+    CliRunner().invoke(app, ["--help"])  # the command's set-up
+    log = logging.getLogger("sqlalchemy.pool.impl.QueuePool")
+    for exc in (KeyboardInterrupt(), OSError("disk gone")):
+        try:
+            raise exc
+        except BaseException:
+            log.error("Exception closing connection %r", "conn", exc_info=True)
+    assert capsys.readouterr().err == "warning: Exception closing connection 'conn' (OSError: disk gone)\n"
+
+
+def test_an_exception_in_a_finaliser_is_one_line_and_one_caused_by_ctrl_c_is_dropped(capsys):
+    import gc
+
+    class Closing:
+        def __init__(self, exc: BaseException) -> None:
+            self.exc = exc
+
+        def __repr__(self) -> str:
+            return "<closing>"
+
+        def __del__(self) -> None:
+            raise self.exc
+
+    CliRunner().invoke(app, ["--help"])
+    for exc in (KeyboardInterrupt(), OSError("disk gone")):
+        Closing(exc)
+        gc.collect()
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.count("\n") == 1 and "OSError: disk gone" in err
+
+
 def test_ctrl_c_at_any_moment_of_an_ingest_exits_130_and_leaves_the_map_whole(tiny_map, route, tmp_path):
     import shutil
     import signal

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import json
+import logging
 import os
 import re
 import signal
@@ -70,6 +71,10 @@ class VprdbGroup(TyperGroup):
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         threading.excepthook = _thread_failed
+        sys.unraisablehook = _unraisable
+        root = logging.getLogger()
+        if not any(isinstance(h, _LibraryLog) for h in root.handlers):
+            root.addHandler(_LibraryLog(logging.WARNING))
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C is KeyboardInterrupt again
         try:
@@ -112,6 +117,32 @@ def stdout_gone() -> int:
     os.dup2(devnull, sys.stdout.fileno())
     os.close(devnull)
     return 1
+
+
+class _LibraryLog(logging.Handler):
+    """A library's own warning or error (SQLAlchemy's pool closing a connection, ...) as one line on
+    stderr, never the traceback it carries. One caused by Ctrl-C is dropped: the command says
+    `interrupted` itself once the interrupt reaches it."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        exc = record.exc_info[1] if record.exc_info else None
+        if exc is not None and not isinstance(exc, Exception):
+            return
+        try:
+            line = record.getMessage()
+        except Exception:  # a record whose arguments do not fit its format
+            line = str(record.msg)
+        if exc is not None:
+            line += f" ({type(exc).__name__}: {(str(exc).strip().splitlines() or [''])[0]})"
+        _say(f"warning: {line}", 0)
+
+
+def _unraisable(args: sys.UnraisableHookArgs) -> None:
+    """An exception Python could not raise (in a finaliser, say) as one line instead of its
+    traceback; one caused by Ctrl-C is dropped, as for library logs."""
+    if args.exc_value is None or isinstance(args.exc_value, Exception):
+        reason = (str(args.exc_value).strip().splitlines() or [""])[0]
+        _say(f"warning: ignored in {args.object!r} ({args.exc_type.__name__}: {reason})", 0)
 
 
 def _thread_failed(args: threading.ExceptHookArgs) -> None:
