@@ -154,3 +154,20 @@ def test_a_trusted_sequence_answer_adds_the_frames_confidence_only_where_the_fra
     assert scoring.sequence_confidence(0.6, 0.5, trusted=True, agrees=True) == pytest.approx(0.8)
     assert scoring.sequence_confidence(0.6, 0.5, trusted=True, agrees=False) == pytest.approx(0.6)
     assert scoring.sequence_confidence(0.1, 0.7, trusted=False, agrees=True) == pytest.approx(0.7)
+
+
+def test_candidates_built_from_their_inliers_alone_rank_by_them(street_map):
+    # replays (benchmarks/bench_ransac.py) build candidates from inlier counts: the fused ranking must
+    # read those counts, not fall back to the global order
+    from vprdb.pipeline.query import Candidate
+
+    with MapStore.open(street_map, readonly=True) as store:
+        localizer = Localizer(store)
+        try:
+            shortlist = [
+                Candidate(p, 0.5 + 0.05 * p, inliers=400 if p == 7 else 5 + p % 3) for p in range(10)
+            ]
+            ranked = localizer.rank(shortlist)
+        finally:
+            localizer.close()
+    assert ranked[0].place_id == 7

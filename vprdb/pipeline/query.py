@@ -34,7 +34,7 @@ class Candidate:
     score: what the ranking sorts by (the query's `scoring`); paper_score: evidence / (n_q + n_ref), the
     scale-free evidence the sequence filter consumes whatever the ranking; fused: the fused score, which
     the answer's confidence is read from whatever the ranking; evidence: the inlier count the scores
-    use, the inliers themselves or, under a soft mode, their utility-weighted sum.
+    use, the inliers themselves (when not given) or, under a soft mode, their utility-weighted sum.
     """
 
     place_id: int
@@ -44,7 +44,11 @@ class Candidate:
     kept_keypoints: int = 0
     paper_score: float = 0.0
     fused: float = 0.0
-    evidence: float = 0.0
+    evidence: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.evidence is None:  # a candidate built from its inliers alone ranks by them
+            self.evidence = float(self.inliers)
 
 
 @dataclass
