@@ -1,4 +1,4 @@
-"""Which homography estimator verifies candidates: its time and the answers it leads to, as `vprdb eval`.
+"""Which geometric verifier checks candidates: its time and the answers it leads to, as `vprdb eval`.
 
 The mutual-NN matches of every (query, candidate) pair are computed once per selection mode; each
 variant then verifies the same matches, and its inliers go through the query's own ranking (the fused
@@ -36,9 +36,8 @@ from vprdb.evaluate.collect import QueryTrace
 from vprdb.evaluate.table import SequenceRows
 from vprdb.models.matchers import (
     ESTIMATORS,
-    RANSAC_THRESHOLD_PX,
-    HomographyEstimator,
-    homography_inliers,
+    GeometricVerifier,
+    model_inliers,
     mutual_nearest_neighbours,
     normalized,
 )
@@ -57,8 +56,7 @@ PAPER = ESTIMATORS["ransac"]
 @dataclass(frozen=True)
 class Variant:
     name: str
-    spec: HomographyEstimator
-    threshold: float = RANSAC_THRESHOLD_PX
+    spec: GeometricVerifier
     pre: int = 0
     sort: bool = False
     refine: int = 0
@@ -68,7 +66,7 @@ class Variant:
 
 def parse_variant(text: str) -> Variant:
     name, *options = text.split(":")
-    spec = ESTIMATORS[name] if name in ESTIMATORS else HomographyEstimator(getattr(cv2, name.upper()))
+    spec = ESTIMATORS[name] if name in ESTIMATORS else GeometricVerifier(getattr(cv2, name.upper()))
     kw: dict = {}
     for option in options:
         key, value = option.split("=")
@@ -77,7 +75,7 @@ def parse_variant(text: str) -> Variant:
         elif key == "conf":
             spec = dataclasses.replace(spec, confidence=float(value))
         elif key == "thr":
-            kw["threshold"] = float(value)
+            spec = dataclasses.replace(spec, threshold=float(value))
         elif key in ("pre", "refine", "escalate", "shuffle"):
             kw[key] = int(value)
         elif key == "sort":
@@ -151,12 +149,12 @@ def verify(pairs: list[Pair], v: Variant) -> tuple[np.ndarray, float]:
         if v.shuffle:
             order = np.random.default_rng(v.shuffle).permutation(len(p0))
             p0, p1 = p0[order], p1[order]
-        counts[i] = homography_inliers(p0, p1, v.spec, v.threshold).sum()
+        counts[i] = model_inliers(p0, p1, v.spec).sum()
         if v.escalate and counts[i] >= v.escalate:
-            counts[i] = homography_inliers(pair.p0, pair.p1, PAPER).sum()
+            counts[i] = model_inliers(pair.p0, pair.p1, PAPER).sum()
     if v.refine:
         for i in np.argsort(-counts, kind="stable")[: v.refine]:
-            counts[i] = homography_inliers(pairs[i].p0, pairs[i].p1, PAPER).sum()
+            counts[i] = model_inliers(pairs[i].p0, pairs[i].p1, PAPER).sum()
     return counts, time.perf_counter() - t0
 
 

@@ -6,7 +6,7 @@ Without MAP and QUERY_FOLDER: bench_pipeline's cached GardensPoint day_right map
 and its night_right frames, or the synthetic street without the real data. Each configuration streams
 the same frames through `answer_stream` (what `vprdb query` runs), after one warm-up frame, in
 alternation with the others so that a busy machine slows them alike: single frame and `--sequence`,
-with the default estimator and with USAC_ACCURATE, verifying all candidates or (with `--sequence`)
+with the default verifier and with the paper's RANSAC, verifying all candidates or (with `--sequence`)
 only those a trusted track finds plausible. Rates are frames over wall time; "verified" is the mean
 number of candidates matched per frame. The default rows are judged against the real-time targets.
 """
@@ -55,11 +55,10 @@ CONFIGS = tuple(
     dict.fromkeys(
         (
             StreamConfig(DEFAULT_ESTIMATOR, False),
-            StreamConfig("usac_accurate", False),
+            StreamConfig("ransac", False),
             StreamConfig(DEFAULT_ESTIMATOR, True),
             StreamConfig(DEFAULT_ESTIMATOR, True, verify_all=True),
-            StreamConfig("usac_accurate", True),
-            StreamConfig("usac_accurate", True, verify_all=True),
+            StreamConfig("ransac", True),
         )
     )
 )

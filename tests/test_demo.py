@@ -29,7 +29,7 @@ def test_the_demo_table_shows_what_each_stage_adds(tmp_path):
     [
         ({"frames": 0}, "at least 1 frame"),
         ({"top_c": 0}, "top_c must be an integer"),
-        ({"estimator": "magic"}, "unknown homography estimator 'magic'"),
+        ({"estimator": "magic"}, "unknown geometric estimator 'magic'"),
     ],
 )
 def test_bad_demo_options_are_refused_before_any_frame_is_drawn(tmp_path, kwargs, message):

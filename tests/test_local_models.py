@@ -376,16 +376,60 @@ def test_every_homography_estimator_finds_the_planted_inliers_among_outliers() -
     p1 = rng.uniform([0, 0], [640, 480], size=(400, 2)).astype(np.float32)
     h = np.array([[1.02, 0.01, 12.0], [-0.01, 0.98, -7.0], [0.0, 0.0, 1.0]], np.float32)
     p1[:80] = cv2.perspectiveTransform(p0[None, :80], h)[0]  # 80 true matches, 320 wrong ones
-    for estimator in ESTIMATORS:
+    for estimator, spec in ESTIMATORS.items():
+        if spec.model != "homography":
+            continue
         mask = ransac_inliers(p0, p1, estimator=estimator)
         assert mask[:80].sum() >= 78 and mask[80:].sum() <= 4, estimator
+
+
+def scene_pair(n_true: int, n_wrong: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Matches of a scene with depth (2-40 m) seen from two places 1.5 m apart across the path, turned
+    10 degrees: the first n_true follow the geometry to 0.5 px, the other n_wrong are random."""
+    rng = np.random.default_rng(seed)
+    k = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    a = np.radians(10)
+    r = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    t = np.array([1.5, 0.0, 0.0])
+    pts = [np.zeros((0, 4))]
+    while sum(len(p) for p in pts) < n_true:
+        xyz = np.column_stack([rng.uniform(-15, 15, 500), rng.uniform(-5, 5, 500), rng.uniform(2, 40, 500)])
+        second = xyz @ r.T + t
+        u0 = xyz @ k.T
+        u1 = second @ k.T
+        u0, u1 = u0[:, :2] / u0[:, 2:], u1[:, :2] / u1[:, 2:]
+        inside = (second[:, 2] > 0.5) & np.all(
+            (u0 >= 0) & (u0 < [640, 480]) & (u1 >= 0) & (u1 < [640, 480]), 1
+        )
+        pts.append(np.hstack([u0, u1])[inside])
+    true = np.vstack(pts)[:n_true]
+    true[:, 2:] += rng.normal(scale=0.5, size=(n_true, 2))
+    wrong = rng.uniform([0, 0, 0, 0], [640, 480, 640, 480], size=(n_wrong, 4))
+    both = np.vstack([true, wrong]).astype(np.float32)
+    return both[:, :2], both[:, 2:]
+
+
+def test_the_fundamental_verifier_keeps_the_matches_of_a_scene_with_depth_that_no_plane_explains() -> None:
+    # a reference image taken from elsewhere on the path: its right matches lie on epipolar lines,
+    # not on one homography, which is what the fundamental verifier is for
+    from vprdb.models.matchers import ransac_inliers
+
+    for seed in range(3):
+        p0, p1 = scene_pair(120, 360, seed)
+        f = ransac_inliers(p0, p1, estimator="fundamental")
+        h = ransac_inliers(p0, p1, estimator="ransac")
+        assert f[:120].sum() >= 100 and f[120:].sum() <= 15, (seed, f[:120].sum(), f[120:].sum())
+        assert h[:120].sum() <= 0.5 * f[:120].sum(), (seed, h[:120].sum())
+        # a wrong place: only random matches; chance stays far below a right one's consensus
+        wrong0, wrong1 = scene_pair(0, 480, seed + 10)
+        assert ransac_inliers(wrong0, wrong1, estimator="fundamental").sum() <= 30
 
 
 def test_an_unknown_estimator_is_a_clear_error() -> None:
     from vprdb.errors import VprdbError
 
     q = random_features(50)
-    with pytest.raises(VprdbError, match="unknown homography estimator 'lmeds'"):
+    with pytest.raises(VprdbError, match="unknown geometric estimator 'lmeds'"):
         get_matcher("mnn-ransac", estimator="lmeds").match(q, q)
 
 
@@ -406,19 +450,19 @@ def test_fewer_ransac_iterations_keep_a_clear_pair_but_lose_one_at_a_night_like_
     and one at 10% (day against night) is missed, which is what cost recall on GardensPoint."""
     import dataclasses
 
-    from vprdb.models.matchers import ESTIMATORS, homography_inliers, ransac_inliers
+    from vprdb.models.matchers import ESTIMATORS, model_inliers, ransac_inliers
 
     capped = dataclasses.replace(ESTIMATORS["ransac"], max_iters=200)
     for seed in range(3):
         p0, p1, k = planted_pair(0.4, seed=seed)
-        mask = homography_inliers(p0, p1, capped)
+        mask = model_inliers(p0, p1, capped)
         assert mask[:k].sum() >= 0.97 * k and mask[k:].sum() <= 0.02 * len(p0), seed
         assert np.mean(mask == ransac_inliers(p0, p1)) >= 0.98, seed
         wrong0, wrong1, _ = planted_pair(0.0, seed=seed)
         chance = ransac_inliers(wrong0, wrong1).sum()
-        assert homography_inliers(wrong0, wrong1, capped).sum() <= chance <= 0.04 * len(wrong0), seed
+        assert model_inliers(wrong0, wrong1, capped).sum() <= chance <= 0.04 * len(wrong0), seed
     p0, p1, k = planted_pair(0.1, seed=1)
-    assert ransac_inliers(p0, p1).sum() >= 0.9 * k and homography_inliers(p0, p1, capped).sum() <= 0.25 * k
+    assert ransac_inliers(p0, p1).sum() >= 0.9 * k and model_inliers(p0, p1, capped).sum() <= 0.25 * k
 
 
 def test_every_estimator_is_deterministic_across_calls_and_threads() -> None:

@@ -101,7 +101,32 @@ def test_ingest_stores_a_reproducible_calibration_of_far_wrong_pairs(street_map)
         stored = store.calibration()
         again = measure_calibration(store, build_matcher(store.settings.matcher, store.settings))
     assert stored is not None and stored["pairs"] > 0
-    assert again.as_dict() == stored  # seeded sample, deterministic matcher
+    # seeded sample, deterministic matcher; the record names what verified it
+    assert {**again.as_dict(), "verifier": "mnn-ransac:fundamental"} == stored
+
+
+def test_a_query_ranks_by_a_calibration_its_own_verifier_measured(street_map, tmp_path):
+    # chance consensus differs by verifier (a fundamental matrix collects more random matches than a
+    # homography): a calibration measured with another one would misjudge every inlier count
+    copy = tmp_path / "copy.vprdb"
+    run_cli("copy", str(street_map), str(copy))
+    legacy = {"level": 1.25, "spread": 0.5, "floor": 2.0, "pairs": 7}  # stored before verifiers were named
+    with MapStore.open(copy) as store:
+        stored = scoring.Calibration.from_dict(store.calibration())
+        with store.writer() as w:
+            w.set_calibration(legacy)
+    with MapStore.open(copy, readonly=True) as store:
+        localizers = {
+            e: Localizer(store, QuerySettings(estimator=e)) for e in (None, "ransac", "usac_accurate")
+        }
+        usac = measure_calibration(
+            store, build_matcher(store.settings.matcher, store.settings, "usac_accurate")
+        )
+        for localizer in localizers.values():
+            localizer.close()
+    assert localizers["ransac"].calibration == scoring.Calibration.from_dict(legacy)  # the paper's RANSAC
+    assert localizers[None].calibration == stored  # measured afresh, as ingest had stored it
+    assert localizers["usac_accurate"].calibration == usac != stored
 
 
 def test_vprdb_calibrate_measures_a_map_that_has_none(street_map, tmp_path):

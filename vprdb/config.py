@@ -19,6 +19,8 @@ UtilityDistance = Literal["official", "raw"]
 UtilityEstimator = Literal["exact", "sampled"]
 UTILITY_ESTIMATORS: tuple[str, ...] = ("exact", "sampled")
 SelectionMode = Literal["vanilla", "es", "ps", "es+ps", "clusters", "ps-soft", "es+ps-soft"]
+# mnn-ransac's geometric verifier when a query names none (`vprdb.models.matchers.ESTIMATORS`).
+DEFAULT_ESTIMATOR = "fundamental"
 # soft mode -> the hard cut whose keypoints it reads and whose inliers it weighs by PS utility
 # (utility/weighting.py)
 SOFT_CUTS: dict[str, str] = {"ps-soft": "vanilla", "es+ps-soft": "es"}
@@ -118,7 +120,7 @@ class QuerySettings:
 
     mode: SelectionMode = "es+ps"
     matcher: str | None = None  # None: the map's matcher
-    estimator: str | None = None  # mnn-ransac's homography estimator; None: RANSAC, the paper's
+    estimator: str | None = None  # mnn-ransac's geometric verifier; None: the default (fundamental)
     top_c: int = 20  # per traverse of the map: a map of T traverses shortlists T x C places
     top_x: int | None = None  # None: 10 for ps, X'-1 for es+ps
     clusters: tuple[int, ...] = ()  # for mode "clusters" (the Cluster Consistency baseline)

@@ -31,7 +31,7 @@ class DemoResult:
     report: EvalReport
     ingest_rate: float
     top_c: int
-    estimator: str | None  # None: the paper's RANSAC
+    estimator: str | None  # None: the query default (`DEFAULT_ESTIMATOR`)
 
 
 def run_demo(
@@ -44,14 +44,15 @@ def run_demo(
     progress: Callable[[str, int, int], None] = lambda stage, done, total: None,
 ) -> DemoResult:
     """Write the demo street's daylight and dusk traverses, build a fresh map from the first, evaluate the
-    second against it (`top_c` candidates verified with the homography `estimator`, None for RANSAC).
+    second against it (`top_c` candidates verified with the geometric `estimator`; None: the query
+    default).
 
     `progress(stage, done, total)` is called as places are ingested and queries evaluated.
     """
     if frames < 1:
         raise VprdbError(f"the demo needs at least 1 frame per traverse (got {frames})")
     if estimator is not None and estimator not in ESTIMATORS:
-        raise VprdbError(f"unknown homography estimator {estimator!r}; known: {', '.join(ESTIMATORS)}")
+        raise VprdbError(f"unknown geometric estimator {estimator!r}; known: {', '.join(ESTIMATORS)}")
     QuerySettings(top_c=top_c)  # refuses a bad C before minutes of rendering
     street = demo_street(seed, frames)
     out.mkdir(parents=True, exist_ok=True)

@@ -26,6 +26,7 @@ and synthetic traces the gate never closed on a correct answer (R@1 within 0.5 o
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,7 +68,7 @@ class Calibration:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, values: dict[str, float]) -> Calibration:
+    def from_dict(cls, values: Mapping[str, float | str]) -> Calibration:
         return cls(
             float(values["level"]), float(values["spread"]), float(values["floor"]), int(values["pairs"])
         )

@@ -195,8 +195,10 @@ JumpOpt = Annotated[
 EstimatorOpt = Annotated[
     str | None,
     typer.Option(
-        help="mnn-ransac's homography estimator: ransac (the paper's, default) or usac_accurate "
-        "(~10x faster verification; -2.5 R@1 vanilla, -5 ES+PS on GardensPoint's hardest pair)."
+        help="mnn-ransac's geometric verifier: fundamental (the default: a fundamental matrix by "
+        "MAGSAC++, ~10x faster than RANSAC and 2-3.5 R@1 better on GardensPoint's held-out pair), "
+        "ransac (the paper's homography; with --scoring paper it reproduces the paper's Table I), "
+        "usac_accurate, usac_magsac or usac_default (fast homographies)."
     ),
 ]
 ScoringOpt = Annotated[

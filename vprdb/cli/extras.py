@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 from rich.text import Text
 
-from ..config import DEMO_QUERY
+from ..config import DEFAULT_ESTIMATOR, DEMO_QUERY
 from .app import app, check_new_folder, err, progress_bar, user_errors, visible
 from .localize import eval_table
 
@@ -71,7 +71,9 @@ def demo(
     ] = DEMO_QUERY.top_c,
     estimator: Annotated[
         str | None,
-        typer.Option(help="Homography estimator: usac_accurate, or ransac (the paper's, ~3x slower)."),
+        typer.Option(
+            help="Geometric verifier: usac_accurate, fundamental (the query default) or ransac (the paper's)."
+        ),
     ] = DEMO_QUERY.estimator,
 ) -> None:
     """The whole job on an embedded synthetic street: map it by day, query it at dusk, evaluate.
@@ -104,7 +106,7 @@ def demo(
         eval_table(
             result.report.rows,
             f"synthetic street at dusk: {result.report.queries} queries, tolerance 2 frames, "
-            f"C={result.top_c}, {result.estimator or 'ransac'}",
+            f"C={result.top_c}, {result.estimator or DEFAULT_ESTIMATOR}",
         )
     )
     err.print(

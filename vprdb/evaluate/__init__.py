@@ -67,8 +67,13 @@ def evaluate(
     `soft_power` is the soft modes' exponent on PS utility.
     """
     start = time.perf_counter()
-    query = QuerySettings(
-        mode="vanilla", top_c=top_c, threads=threads, scoring=scoring, soft_power=soft_power
+    query = QuerySettings(  # its matcher's verifier is the one the ranking's calibration must fit
+        mode="vanilla",
+        top_c=top_c,
+        threads=threads,
+        scoring=scoring,
+        soft_power=soft_power,
+        estimator=estimator,
     )
     localizer = Localizer(store, query)
     try:

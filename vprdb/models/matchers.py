@@ -9,14 +9,14 @@ re-normalised first, so a stored descriptor matches like a fresh one.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
 import cv2
 import numpy as np
 import torch
 
-from ..config import WORK_SIZE
+from ..config import DEFAULT_ESTIMATOR, WORK_SIZE
 from ..errors import VprdbError
 from ..types import LocalFeatures, MatchResult
 from .extractors import merge_conf
@@ -26,34 +26,40 @@ from .weights import carrier_file, load_weights
 RANSAC_THRESHOLD_PX = 3.0
 RANSAC_MAX_ITERS = 2000
 RANSAC_CONFIDENCE = 0.995
-MIN_HOMOGRAPHY_MATCHES = 4
-# The homography estimators on offer. Classic RANSAC (the paper's) runs all its iterations on a wrong
-# candidate: 31-60 ms per candidate on this CPU against 1.5-3.3 ms for OpenCV's USAC_ACCURATE. On
-# GardensPoint with the fused ranking (benchmarks/bench_sequence_gp.py, 200 queries) USAC kept Recall@1
-# on day_right -> night_right (vanilla 94.0, ES+PS 94.0 -> 93.5) but lost on the held-out day_left ->
-# night_right pair (vanilla 80.0 -> 77.5, ES+PS 79.5 -> 74.5), so the paper's RANSAC stays the default
-# and USAC is the fast choice (`--estimator usac_accurate`). Capping RANSAC at 200-1000 iterations, other
-# USAC thresholds and samplers, and RANSAC again on the top few after a cheap pass lost 1.5-6 points there
-# too: night queries' right candidates have ~5-10% inliers, which only RANSAC's 2000 samples find
-# (docs/verification.md).
+MIN_MODEL_MATCHES = {"homography": 4, "fundamental": 8}
 
 
 @dataclass(frozen=True)
-class HomographyEstimator:
-    """One cv2.findHomography configuration: the method flag, its iteration cap and confidence."""
+class GeometricVerifier:
+    """One robust model fit over a candidate's matches: a homography (cv2.findHomography) or a
+    fundamental matrix (cv2.findFundamentalMat), by an OpenCV method flag, with its inlier threshold
+    (reprojection px for a homography, distance to the epipolar line for F), iteration cap and confidence."""
 
     method: int
+    model: str = "homography"
+    threshold: float = RANSAC_THRESHOLD_PX
     max_iters: int = RANSAC_MAX_ITERS
     confidence: float = RANSAC_CONFIDENCE
 
 
-ESTIMATORS: dict[str, HomographyEstimator] = {
-    "ransac": HomographyEstimator(cv2.RANSAC),
-    "usac_accurate": HomographyEstimator(cv2.USAC_ACCURATE),
-    "usac_magsac": HomographyEstimator(cv2.USAC_MAGSAC),
-    "usac_default": HomographyEstimator(cv2.USAC_DEFAULT),
+# The verifiers on offer. Classic RANSAC (the paper's) runs all its iterations on a wrong candidate:
+# 31-60 ms per candidate on this CPU. A homography is the wrong model for a scene with depth seen from
+# another place: GardensPoint's day_left -> night_right pair crosses the path, and the right candidate's
+# matches lie near their epipolar lines but off any one plane. A fundamental matrix fitted by MAGSAC++
+# (threshold and iterations picked on day_right -> night_right alone; day_left -> night_right held out,
+# benchmarks/bench_ransac.py replaying the same matches, fused ranking) kept day_right's Recall@1
+# (vanilla 94.0, ES+PS 94.0 -> 95.0) and lifted the held-out pair (vanilla 80.0 -> 82.0, ES+PS
+# 79.5 -> 83.0) at 5-6 ms a candidate. The homography USACs are as fast but lost 2.5-5 points held out,
+# as did capped RANSAC (docs/verification.md).
+ESTIMATORS: dict[str, GeometricVerifier] = {
+    "ransac": GeometricVerifier(cv2.RANSAC),
+    "usac_accurate": GeometricVerifier(cv2.USAC_ACCURATE),
+    "usac_magsac": GeometricVerifier(cv2.USAC_MAGSAC),
+    "usac_default": GeometricVerifier(cv2.USAC_DEFAULT),
+    "fundamental": GeometricVerifier(
+        cv2.USAC_MAGSAC, model="fundamental", threshold=1.5, max_iters=2000, confidence=0.999
+    ),
 }
-DEFAULT_ESTIMATOR = "ransac"
 
 
 def normalized(descriptors: np.ndarray) -> np.ndarray:
@@ -85,43 +91,51 @@ def mutual_nearest_neighbours(desc0: np.ndarray, desc1: np.ndarray) -> np.ndarra
 def ransac_inliers(
     pts0: np.ndarray,
     pts1: np.ndarray,
-    threshold: float = RANSAC_THRESHOLD_PX,
+    threshold: float | None = None,
     estimator: str = DEFAULT_ESTIMATOR,
 ) -> np.ndarray:
-    """Inlier mask of a robust homography pts0 -> pts1 by a named estimator (`ESTIMATORS`)."""
+    """Inlier mask of a named verifier's model pts0 -> pts1 (`ESTIMATORS`); `threshold` None: its own."""
     if estimator not in ESTIMATORS:
-        raise VprdbError(f"unknown homography estimator {estimator!r}; known: {', '.join(ESTIMATORS)}")
-    return homography_inliers(pts0, pts1, ESTIMATORS[estimator], threshold)
+        raise VprdbError(f"unknown geometric estimator {estimator!r}; known: {', '.join(ESTIMATORS)}")
+    spec = ESTIMATORS[estimator]
+    if threshold is not None:
+        spec = replace(spec, threshold=threshold)
+    return model_inliers(pts0, pts1, spec)
 
 
-def homography_inliers(
-    pts0: np.ndarray, pts1: np.ndarray, spec: HomographyEstimator, threshold: float = RANSAC_THRESHOLD_PX
-) -> np.ndarray:
-    """Inlier mask of a robust homography pts0 -> pts1; all False below 4 matches or without a model.
+def model_inliers(pts0: np.ndarray, pts1: np.ndarray, spec: GeometricVerifier) -> np.ndarray:
+    """Inlier mask of a robust model pts0 -> pts1; all False below the model's minimal sample or without
+    a model.
 
     OpenCV seeds its random generator on every call, so the result is deterministic.
     """
     mask = np.zeros(len(pts0), bool)
-    if len(pts0) < MIN_HOMOGRAPHY_MATCHES:
+    if len(pts0) < MIN_MODEL_MATCHES[spec.model]:
         return mask
     p0, p1 = np.ascontiguousarray(pts0, np.float32), np.ascontiguousarray(pts1, np.float32)
-    _, found = cv2.findHomography(
-        p0, p1, spec.method, threshold, maxIters=spec.max_iters, confidence=spec.confidence
-    )
-    if found is not None:
+    if spec.model == "fundamental":
+        _, found = cv2.findFundamentalMat(
+            p0, p1, spec.method, spec.threshold, spec.confidence, spec.max_iters
+        )
+    else:
+        _, found = cv2.findHomography(
+            p0, p1, spec.method, spec.threshold, maxIters=spec.max_iters, confidence=spec.confidence
+        )
+    if found is not None and len(found) == len(pts0):
         mask = found.ravel().astype(bool)
     return mask
 
 
 class MNNRansacMatcher:
-    """Mutual nearest neighbour on L2-normalised descriptors, then a robust homography at 3 px.
+    """Mutual nearest neighbour on L2-normalised descriptors, then a robust geometric model.
 
     The HEAPUtil pipeline (cv2.BFMatcher crossCheck + cv2.findHomography(RANSAC) there, vectorised here);
-    `estimator` picks the verifier: "ransac" (the paper's, default) or one of OpenCV's faster USAC ones.
+    `estimator` picks the verifier (`ESTIMATORS`): "fundamental" (the default: a fundamental matrix by
+    MAGSAC++, 1.5 px), "ransac" (the paper's homography at 3 px) or one of OpenCV's USAC homographies.
     """
 
     default_conf: ClassVar[dict[str, Any]] = {
-        "ransac_threshold": RANSAC_THRESHOLD_PX,
+        "ransac_threshold": None,  # None: the estimator's own (3 px for a homography)
         "estimator": DEFAULT_ESTIMATOR,
     }
 
@@ -142,7 +156,7 @@ class MNNRansacMatcher:
         inliers = ransac_inliers(
             q.keypoints[matches[:, 0]],
             r.keypoints[matches[:, 1]],
-            float(self.conf["ransac_threshold"]),
+            self.conf["ransac_threshold"],
             self.conf["estimator"],
         )
         return MatchResult(matches, inliers)
@@ -153,7 +167,7 @@ class LearnedMatcher:
 
     `ransac=False` (the default) counts every match the network's own filter keeps as an inlier, as the
     paper's SuperGlue pipeline does (HEAPUtil's superglue_match_pairs.py has no RANSAC after SuperGlue).
-    `ransac=True` adds the same homography check as mnn-ransac.
+    `ransac=True` adds the paper's RANSAC homography check after it.
     """
 
     default_conf: ClassVar[dict[str, Any]] = {"ransac": False}
@@ -180,7 +194,9 @@ class LearnedMatcher:
         if len(matches) == 0:
             return MatchResult.empty()
         if self.conf["ransac"]:
-            inliers = ransac_inliers(q.keypoints[matches[:, 0]], r.keypoints[matches[:, 1]])
+            inliers = ransac_inliers(
+                q.keypoints[matches[:, 0]], r.keypoints[matches[:, 1]], estimator="ransac"
+            )
         else:
             inliers = np.ones(len(matches), bool)
         return MatchResult(matches, inliers)

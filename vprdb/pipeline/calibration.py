@@ -4,6 +4,10 @@ Wrong pairs are random places far apart (beyond `FAR_RADII` positive radii, or b
 small for that): on a densely sampled traverse the places just beyond 2P still share much of their view
 and verify like the same place. Each pair is matched over all stored keypoints with the map's matcher.
 The sample is seeded, so the same map always gives the same calibration.
+
+Chance consensus depends on the verifier (a fundamental matrix collects more random matches than a
+homography), so a stored calibration names the verifier it was measured with, and a query whose verifier
+differs measures its own.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from threadpoolctl import threadpool_limits
 from .. import scoring
 from ..models import Matcher
 from ..store import MapStore
+from ..utility import UtilityView
 from .components import build_matcher
 
 FAR_RADII = 10.0
@@ -39,6 +44,18 @@ def wrong_pairs(
     return pairs
 
 
+def verifier_name(matcher: Matcher) -> str:
+    """What verified a calibration's pairs: the matcher, with mnn-ransac's geometric estimator."""
+    estimator = getattr(matcher, "conf", {}).get("estimator")
+    return f"{matcher.name}:{estimator}" if estimator else matcher.name
+
+
+def stored_verifier(record: dict, map_matcher: str) -> str:
+    """The verifier of a stored calibration; one stored before they were named used the paper's RANSAC."""
+    legacy = f"{map_matcher}:ransac" if map_matcher == "mnn-ransac" else map_matcher
+    return str(record.get("verifier", legacy))
+
+
 def measure_calibration(
     store: MapStore,
     matcher: Matcher,
@@ -46,9 +63,13 @@ def measure_calibration(
     anchors: int = ANCHORS,
     per_anchor: int = PAIRS_PER_ANCHOR,
     threads: int = 2,
+    view: UtilityView | None = None,
 ) -> scoring.Calibration:
-    """Verify a seeded sample of the map's wrong pairs; `NEUTRAL` when the map has none."""
-    view = store.utility_view()
+    """Verify a seeded sample of the map's wrong pairs; `NEUTRAL` when the map has none.
+
+    `view`: the map's utility view when the caller holds one already (it is read otherwise).
+    """
+    view = view if view is not None else store.utility_view()
     settings = store.settings
     rng = np.random.default_rng(settings.seed)
     pairs = wrong_pairs(view.positions, settings.positive_radius, rng, anchors, per_anchor)
@@ -70,7 +91,17 @@ def measure_calibration(
 
 def calibrate_map(store: MapStore) -> scoring.Calibration:
     """Measure the map's calibration with its own matcher and store it (after the map changed)."""
-    calibration = measure_calibration(store, build_matcher(store.settings.matcher, store.settings))
+    matcher = build_matcher(store.settings.matcher, store.settings)
+    calibration = measure_calibration(store, matcher)
     with store.writer() as w:
-        w.set_calibration(calibration.as_dict())
+        w.set_calibration({**calibration.as_dict(), "verifier": verifier_name(matcher)})
     return calibration
+
+
+def query_calibration(store: MapStore, matcher: Matcher, view: UtilityView) -> scoring.Calibration:
+    """The calibration a query verifying with `matcher` ranks by: the stored one if that verifier
+    measured it, else one measured now (in memory: a query opens the map read-only)."""
+    stored = store.calibration()
+    if stored and stored_verifier(stored, store.settings.matcher) == verifier_name(matcher):
+        return scoring.Calibration.from_dict(stored)
+    return measure_calibration(store, matcher, view=view)

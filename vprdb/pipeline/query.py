@@ -23,6 +23,7 @@ from ..sources import Frame
 from ..store import MapStore
 from ..types import GlobalDescription, LocalFeatures, MatchResult
 from ..utility import keypoint_weights, weighted_inliers
+from .calibration import query_calibration
 from .components import build_encoder, build_extractor, build_matcher
 from .frames import prepare_frame
 
@@ -85,8 +86,7 @@ class Localizer:
         traverses = sum(1 for t in store.traverses() if t.place_count)
         self.top_c = query.top_c * max(1, traverses)
         self.view = store.utility_view()
-        stored = store.calibration()  # measured at ingest; a map from before calibration has none
-        self.calibration = scoring.Calibration.from_dict(stored) if stored else scoring.NEUTRAL
+        self.calibration = query_calibration(store, self.matcher, self.view)
         self.size = (self.settings.width, self.settings.height)
         self.traverse_names = {t.id: t.name for t in store.traverses()}
         self.cache = KeptKeypointCache(store, self.kept_clusters, query.cache_places)

@@ -212,7 +212,7 @@ class MapStore:
         return json.loads(self._meta(map_meta.c.model_versions)[0])
 
     @_reads_stored_arrays
-    def calibration(self) -> dict[str, float] | None:
+    def calibration(self) -> dict[str, float | str] | None:
         """The scoring's calibration stored with the map; None until one is measured."""
         text = self._meta(map_meta.c.calibration)[0]
         return None if text is None else json.loads(text)

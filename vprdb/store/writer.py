@@ -70,7 +70,7 @@ class MapWriter:
         old = json.loads(self._conn.execute(sa.select(map_meta.c.model_versions)).scalar_one())
         self._meta(model_versions=json.dumps({**old, **versions}, sort_keys=True))
 
-    def set_calibration(self, record: Mapping[str, float] | None) -> None:
+    def set_calibration(self, record: Mapping[str, float | str] | None) -> None:
         """Store the scoring's calibration (a small JSON record; None forgets it)."""
         self._meta(calibration=None if record is None else json.dumps(dict(record), sort_keys=True))
 
