@@ -30,8 +30,9 @@ Proof: when a place takes t, at most t - 1 places lie ahead of it. Each later st
 behind it (the new place also goes behind), so it is in front, and refreshed, within floor((t-1)/R) + 1
 steps; until then N <= t + (t - 1) / R, i.e. t >= (R N + 1) / (R + 1). Each place is refreshed about
 log(N / t0) / log(1 + 1/R) times as the map grows from t0 to N. An insert costs (1 + R) estimates,
-O((1 + R) size K D) plus a scan of the positions, and writes the rows of at most 1 + R places, never
-more whatever N. The schedule depends only on the map's order of commits, so it is replayed exactly.
+O((1 + R) size K D) plus (1 + R) grid look-ups of the places within 2P (`neighbours.py`), and writes
+the rows of at most 1 + R places, never more whatever N. The schedule depends only on the map's order
+of commits, so it is replayed exactly.
 
 ES: the exact ES sum of K is the sum over ordered negative pairs (a, n) of d(a, n). A new place x adds
 the pairs to its m negatives, both ways: 2 m PS(x, K), with PS(x) estimated against the map as it is
@@ -47,6 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import VprdbError
+from .neighbours import NearIndex
 from .sums import UtilityState, negative_mask
 
 ESTIMATORS = ("exact", "sampled")
@@ -290,8 +292,8 @@ def staleness_bound(n: int, refresh: int) -> int:
 
 class SampledUtility:
     """The in-memory state of a map under the estimator: positions, ranks and estimate sizes of every
-    place, the refresh queue, the reservoir, the running sums. O(N) small numbers (40 bytes a place)
-    plus size x K x D floats."""
+    place, the refresh queue, the reservoir, the running sums. O(N) small numbers (56 bytes a place,
+    the neighbour grid's keys included) plus size x K x D floats."""
 
     def __init__(
         self,
@@ -306,11 +308,9 @@ class SampledUtility:
         self.num_clusters = int(num_clusters)
         self.radius = float(radius)
         self.refresh = int(refresh)
-        positions = np.asarray(positions, np.float64).reshape(-1, 2)
-        self._n = len(positions)
-        self._positions = np.zeros((max(16, 2 * self._n), 2))
-        self._positions[: self._n] = positions
-        self._at = np.zeros(self._positions.shape[0], np.int64)
+        self._near = NearIndex(self.radius, positions)
+        self._n = len(self._near.positions)
+        self._at = np.zeros(max(16, 2 * self._n), np.int64)
         self._at[: self._n] = self._n if estimated_at is None else np.asarray(estimated_at, np.int64)
         self.queue = RefreshQueue(self._at[: self._n])
         self.moments = moments
@@ -322,7 +322,7 @@ class SampledUtility:
 
     @property
     def positions(self) -> np.ndarray:
-        return self._positions[: self.n]
+        return self._near.positions
 
     @property
     def estimated_at(self) -> np.ndarray:
@@ -331,8 +331,7 @@ class SampledUtility:
 
     def near(self, position: np.ndarray) -> np.ndarray:
         """Rows of the places within 2P of a position (not its negatives)."""
-        pos = np.asarray(position, np.float64).reshape(1, 2)
-        return np.flatnonzero(~negative_mask(pos, self.positions, self.radius)[0])
+        return self._near.near(position)
 
     def append_foreign(self, position: np.ndarray) -> np.ndarray:
         """A place another writer stored (its sums are already in the map's moments); the rows it
@@ -340,10 +339,9 @@ class SampledUtility:
         return self._append(position)
 
     def _append(self, position: np.ndarray) -> np.ndarray:
-        if self.n == self._positions.shape[0]:
-            self._positions = np.vstack([self._positions, np.zeros_like(self._positions)])
+        if self.n == self._at.shape[0]:
             self._at = np.concatenate([self._at, np.zeros_like(self._at)])
-        self._positions[self.n] = np.asarray(position, np.float64).reshape(2)
+        self._near.add(position)
         self._n += 1
         return self._schedule()
 
