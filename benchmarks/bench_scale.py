@@ -2,7 +2,8 @@
 
     python -m benchmarks.bench_scale [--out FILE.json] [--sizes 10000,100000] [--sampled-sizes 1000000]
                                      [--refresh 0,2] [--grown-refresh 0,1,2,4]
-                                     [--agreement 10000] [--store 10000] [--quick]
+                                     [--agreement 10000] [--store 10000] [--cli 10000,100000]
+                                     [--cache-dir DIR] [--quick]
 
 (a) insert: the utility work of one new place into a map already holding N places (synthetic places
     with real shapes, benchmarks/synthetic_vlad.py: K=16, D=112, one place a frame, P=2): median wall
@@ -20,12 +21,21 @@
     save time): the start-up of an ingest (its utility state), of a query (utility view, global
     index), one 8-place batch's utility transaction, the places each batch wrote, and the map file
     size per place.
+(d) the CLI (`--cli`): a sampled map of the 200 GardensPoint day_right frames, filled with filler places
+    as in (c) to N (cached in `--cache-dir`), then `vprdb query` and `vprdb ingest --frame-positions` of
+    the first 24 night_right frames, each a process of its own (the ingest on a copy): images/s with
+    and past start-up (the run time the ingest reports), peak RSS (wait4), the query's first answer
+    less its median time a frame, its retrieval ms, the map file's bytes a place; and in this process,
+    on the ingested copy, what the ingest's start-up, its calibration and the query's start-up read.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import re
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -38,7 +48,7 @@ from vprdb.utility import IncrementalUtility, batch_utility, es_bins, es_values,
 from vprdb.utility.estimator import Moments, SampledUtility, batch_sampled, replay_sampled, reservoir_of
 from vprdb.utility.selection import select_clusters_rows
 
-from .common import CACHE, REPO, machine, parser, write_json
+from .common import CACHE, GARDENS, REPO, machine, parser, write_json
 from .synthetic_vlad import SyntheticVlad
 
 K, D, RADIUS, SAMPLES = 16, 112, 2.0, 1024
@@ -264,7 +274,187 @@ def store_run(n: int, folder: Path, refresh: list[int]) -> dict:
     return out
 
 
-def main(sizes, sampled_sizes, refresh, agreement_n, grown_refresh, store_n) -> dict:
+# ------------------------------------------------------------------------------ (d) the CLI on big maps
+
+PROBE_FRAMES = 24
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "vprdb", *args]
+
+
+def seed_map(cache: Path) -> Path:
+    """A sampled map of GardensPoint day_right (200 real places, the vocabulary fitted on them)."""
+    path = cache / "seed.vprdb"
+    if not path.exists():
+        part = cache / "seed.part.vprdb"
+        part.unlink(missing_ok=True)
+        subprocess.run(_cli("init", str(part), "--utility-estimator", "sampled"), check=True, cwd=REPO)
+        reference = GARDENS / "day_right"
+        args = ("ingest", str(part), str(reference), "--traverse", "day_right", "--frame-positions")
+        subprocess.run(_cli(*args), check=True, cwd=REPO)
+        part.rename(path)
+    return path
+
+
+def filled_map(n: int, cache: Path) -> tuple[Path, dict]:
+    """A map of n places: the seed's real ones, then filler places (bench_pipeline's real shapes, 128
+    keypoints each) committed through the estimator's ingest path without refreshes, 500 a batch.
+    Cached in `cache` with how long its filling took; grown from the largest smaller cached map."""
+    from vprdb.images import encode_jpeg
+    from vprdb.pipeline import SampledMapState
+    from vprdb.store import MapStore
+
+    from .bench_pipeline import filler_records
+
+    path, meta = cache / f"filled_{n}.vprdb", cache / f"filled_{n}.json"
+    if path.exists() and meta.exists():
+        return path, json.loads(meta.read_text())
+    smaller = sorted(
+        (int(p.stem.split("_")[1]), p) for p in cache.glob("filled_*.json") if int(p.stem.split("_")[1]) < n
+    )
+    if smaller:
+        info = json.loads(smaller[-1][1].read_text())
+        start = cache / f"filled_{smaller[-1][0]}.vprdb"
+    else:
+        info, start = {"fill_s": 0.0, "filled": 0}, seed_map(cache)
+    part = cache / f"filled_{n}.part.vprdb"
+    shutil.copyfile(start, part)
+    rng = np.random.default_rng(n)
+    jpeg = encode_jpeg((rng.random((60, 80, 3)) * 255).astype(np.uint8), 90)
+    with MapStore.open(part) as store:
+        with store.writer() as w:
+            filler = w.ensure_traverse("filler")
+        t0 = time.perf_counter()
+        state = SampledMapState.load(store)
+        state.engine.refresh = 0  # the timed ingest refreshes; filling without saves time
+        before = state.n
+        while state.n < n:
+            count = min(500, n - state.n)
+            state.commit(store, filler_records(filler, state.n, count, store.settings, jpeg, rng))
+            print(f"  filling {state.n}/{n} places, {time.perf_counter() - t0:.0f} s", flush=True)
+        info = {
+            "fill_s": info["fill_s"] + time.perf_counter() - t0,
+            "filled": info["filled"] + state.n - before,
+            "places": state.n,
+        }
+    part.rename(path)
+    meta.write_text(json.dumps(info))
+    return path, info
+
+
+def _run_measured(cmd: list[str]) -> tuple[float, int, list[tuple[float, str]], str]:
+    """(wall s, peak RSS bytes, stdout lines with their arrival time since the start, stderr) of a
+    child process; its rusage comes from wait4, so the peak is the child's alone."""
+    t0 = time.perf_counter()
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, cwd=REPO)
+        lines = [(time.perf_counter() - t0, line) for line in proc.stdout]
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        err.seek(0)
+        stderr = err.read()
+    if proc.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {stderr[-2000:]}")
+    return wall, usage.ru_maxrss * 1024, lines, stderr
+
+
+def probe_folder(cache: Path) -> Path:
+    """The first PROBE_FRAMES GardensPoint night_right frames (links)."""
+    folder = cache / "probe"
+    folder.mkdir(exist_ok=True)
+    for src in sorted((GARDENS / "query").glob("*.jpg"))[:PROBE_FRAMES]:
+        if not (folder / src.name).exists():
+            (folder / src.name).symlink_to(src)
+    return folder
+
+
+def cli_run(n: int, cache: Path) -> dict:
+    """`vprdb query` then `vprdb ingest` of the probe frames on a filled map of n places."""
+    from vprdb.store import MapStore
+
+    path, info = filled_map(n, cache)
+    probe = probe_folder(cache)
+    out = {"n": n, "fill": info, "file_bytes": path.stat().st_size}
+    with MapStore.open(path, readonly=True) as store:
+        out["places"] = store.place_count()
+    out["file_bytes_per_place"] = out["file_bytes"] / out["places"]
+    load = [os.getloadavg()[0]]
+
+    wall, rss, lines, _ = _run_measured(_cli("query", str(path), str(probe)))
+    load.append(os.getloadavg()[0])
+    answers = [json.loads(line) for _, line in lines if line.startswith("{")]
+    per_frame = float(np.median([a["timings_ms"]["total"] for a in answers[1:]])) / 1e3
+    first = next(t for t, line in lines if line.startswith("{"))
+    out["query"] = {
+        "frames": len(answers),
+        "wall_s": wall,
+        "peak_rss_bytes": rss,
+        "first_answer_s": first,
+        "per_frame_s_median": per_frame,
+        "startup_s": first - per_frame,
+        "retrieve_ms_median": float(np.median([a["timings_ms"]["retrieve"] for a in answers])),
+        "load_ms_median": float(np.median([a["timings_ms"]["load"] for a in answers])),
+        "timings_ms_median": {
+            k: float(np.median([a["timings_ms"][k] for a in answers[1:]])) for k in answers[0]["timings_ms"]
+        },
+    }
+    print(f"  query N={out['places']}: {out['query']}", flush=True)
+
+    target = cache / f"ingest_{n}.vprdb"  # the cached map stays as it was filled
+    shutil.copyfile(path, target)
+    try:
+        args = ("ingest", str(target), str(probe), "--traverse", "probe", "--frame-positions")
+        wall, rss, _, stderr = _run_measured(_cli(*args))
+        load.append(os.getloadavg()[0])
+        run_s = float(re.search(r"ingested \d+, .* in ([\d.]+) s", stderr).group(1))
+        out["ingest"] = {
+            "frames": PROBE_FRAMES,
+            "wall_s": wall,
+            "run_s": run_s,
+            "peak_rss_bytes": rss,
+            "rate_with_startup": PROBE_FRAMES / wall,
+            "rate_past_startup": PROBE_FRAMES / run_s,
+            "startup_and_calibration_s": wall - run_s,
+        }
+        out["ingest"].update(ingest_phases(target))
+    finally:
+        target.unlink(missing_ok=True)
+    out["load_avg_1min"] = load
+    print(f"  ingest N={out['places']}: {out['ingest']}", flush=True)
+    return out
+
+
+def ingest_phases(path: Path) -> dict:
+    """In this process, on the map an ingest just grew: what its start-up and its end read from the map
+    (the estimator's state, the calibration's wrong pairs), and the query's global index."""
+    from vprdb.pipeline import load_state
+    from vprdb.pipeline.calibration import measure_calibration
+    from vprdb.pipeline.components import build_matcher
+    from vprdb.store import MapStore
+
+    with MapStore.open(path, readonly=True) as store:
+        t0 = time.perf_counter()
+        load_state(store)
+        t1 = time.perf_counter()
+        measure_calibration(store, build_matcher(store.settings.matcher, store.settings))
+        t2 = time.perf_counter()
+        store.utility_view()
+        t3 = time.perf_counter()
+        store.global_index()
+        t4 = time.perf_counter()
+    return {
+        "state_load_s": t1 - t0,
+        "calibration_s": t2 - t1,
+        "utility_view_s": t3 - t2,
+        "global_index_s": t4 - t3,
+    }
+
+
+def main(
+    sizes, sampled_sizes, refresh, agreement_n, grown_refresh, store_n, cli_sizes=(), cache=None
+) -> dict:
     result = {"benchmark": "scale", "machine": machine()}
     result["insert"] = inserts(sizes, sampled_sizes, refresh)
     if agreement_n:
@@ -273,6 +463,9 @@ def main(sizes, sampled_sizes, refresh, agreement_n, grown_refresh, store_n) -> 
         CACHE.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=CACHE) as tmp:
             result["store"] = store_run(store_n, Path(tmp), refresh)
+    if cli_sizes:
+        cache.mkdir(parents=True, exist_ok=True)
+        result["cli"] = [cli_run(n, cache) for n in cli_sizes]
     result["machine_after"] = machine()
     return result
 
@@ -315,6 +508,18 @@ def print_table(result: dict) -> None:
                 + (f"; places written a batch {r['places_written_per_batch']}" if engine != "exact" else "")
             )
 
+    for r in result.get("cli", []):
+        q, i = r["query"], r["ingest"]
+        print(
+            f"CLI on {r['places']} places ({r['file_bytes_per_place'] / 1e3:.1f} kB a place; filled in "
+            f"{r['fill']['fill_s']:.0f} s): ingest {i['rate_with_startup']:.2f} img/s with start-up, "
+            f"{i['rate_past_startup']:.2f} past it, start-up + calibration "
+            f"{i['startup_and_calibration_s']:.1f} s, peak RSS {i['peak_rss_bytes'] / 2**20:.0f} MB; "
+            f"query start-up {q['startup_s']:.1f} s, "
+            f"peak RSS {q['peak_rss_bytes'] / 2**20:.0f} MB, retrieval {q['retrieve_ms_median']:.2f} ms a "
+            f"frame, {q['per_frame_s_median'] * 1e3:.0f} ms a frame in all; load {r['load_avg_1min']}"
+        )
+
 
 if __name__ == "__main__":
     p = parser(__doc__)
@@ -324,6 +529,13 @@ if __name__ == "__main__":
     p.add_argument("--agreement", type=int, default=10_000, help="N of (b); 0 leaves it out")
     p.add_argument("--grown-refresh", default="0,1,2,4", help="R of the grown maps in (b)")
     p.add_argument("--store", type=int, default=10_000, help="N of (c); 0 leaves it out")
+    p.add_argument("--cli", default="", help="N of (d): `vprdb ingest` and `vprdb query` on maps of N places")
+    p.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=Path(tempfile.gettempdir()) / "vprdb-scale",
+        help="where (d) keeps its filled maps (a 100k map takes ~7 GB)",
+    )
     args = p.parse_args()
     ints = lambda text: [int(v) for v in text.split(",") if v]  # noqa: E731
     if args.quick:
@@ -336,6 +548,8 @@ if __name__ == "__main__":
             args.agreement,
             ints(args.grown_refresh),
             args.store,
+            ints(args.cli),
+            args.cache_dir,
         )
     print_table(res)
     write_json(res, args.out)
