@@ -200,6 +200,28 @@ def test_keypoints_of_kept_clusters_only(target):
     store.close()
 
 
+def test_keypoints_read_in_pieces_are_the_keypoints_read_at_once(target, monkeypatch):
+    from vprdb.store import reads
+
+    store, ids, _ = build_map(target, n=6)
+    rng = np.random.default_rng(6)
+    kept = {pid: rng.random(K) > 0.3 for pid in ids}
+    asked = [ids[4], ids[0], ids[5], ids[2]]  # not in id order
+    whole = store.keypoints(asked, kept)
+    monkeypatch.setattr(reads, "INDEX_KEYS", 5)  # pieces that split places
+    pieces = store.keypoints(asked, kept)
+    assert list(pieces) == list(whole) == asked
+    for pid in asked:
+        (a, ca), (b, cb) = whole[pid], pieces[pid]
+        assert len(a) > 0
+        np.testing.assert_array_equal(ca, cb)
+        for x, y in zip(
+            (a.keypoints, a.descriptors, a.scores), (b.keypoints, b.descriptors, b.scores), strict=True
+        ):
+            np.testing.assert_array_equal(x, y)
+    store.close()
+
+
 def test_reads_inside_hold_share_one_connection_and_still_see_new_writes(target):
     store, ids, records = build_map(target, n=3)
     with store.hold(), store.hold():

@@ -14,6 +14,11 @@ from .blobs import stack_blobs
 from .records import PlaceIndex, UtilityRows
 from .schema import KEY_STRIDE, keypoints, place_clusters, place_ranks, places
 
+# DuckDB answers `key IN (...)` from the key's index for at most 2048 rows (its index_scan_max_count;
+# or 0.1% of the table's rows if more), else it scans the whole table, keypoint blobs included: 1.5 s
+# and 1.7 GB for 2560 keys of a 100k-place map, against 0.19 s and 60 MB in pieces of 2048.
+INDEX_KEYS = 2048
+
 
 def columns(conn: Connection, stmt: sa.Select) -> list[Sequence]:
     """The result of `stmt` column by column, for big reads.
@@ -159,8 +164,12 @@ def keypoints_of(
         for c in (every if kept is None else np.flatnonzero(np.asarray(kept[i], bool)))
     ]
     rows = []
-    if keys:
-        rows = conn.execute(sa.select(*cols).where(keypoints.c.key.in_(keys)).order_by(keypoints.c.key)).all()
+    keys.sort()  # the pieces then come in key order: each place's rows in cluster order
+    for start in range(0, len(keys), INDEX_KEYS):
+        piece = keys[start : start + INDEX_KEYS]
+        rows += conn.execute(
+            sa.select(*cols).where(keypoints.c.key.in_(piece)).order_by(keypoints.c.key)
+        ).all()
     grouped: dict[int, list] = {i: [] for i in ids}
     for row in rows:
         grouped[int(row[0])].append(row)
