@@ -297,12 +297,14 @@ class MapStore:
 
     @_reads_stored_arrays
     def global_index(
-        self, exact_below: int = EXACT_INDEX_BELOW, conf: dict | None = None, chunk: int = 50_000
+        self, exact_below: int = EXACT_INDEX_BELOW, conf: dict | None = None, chunk: int = 10_000
     ) -> GlobalIndex | CompressedIndex:
         """Every place's VLAD vector in memory: exact below `exact_below` places, else compressed.
 
         A compressed index is fitted on an even sample of the map, then filled `chunk` places at a time,
         so the full vectors of a large map never sit in memory together (1M x 1792 float32 = 7.2 GB).
+        Reads go about `chunk` places at a time: a read holds its blobs about three times over (the
+        result, the bytes, the matrix).
         """
         n = self.place_count()
         if n < exact_below:
@@ -310,19 +312,28 @@ class MapStore:
             return GlobalIndex(ids, vectors)
         conf = {**compressed_default_conf, **(conf or {})}
         step = max(1, n // max(conf["train_size"], conf["pca_samples"]))
-        _, sample = self._vlads(places.c.id % step == 0)
+        sample = np.concatenate([v for _, v in self._vlad_chunks(places.c.id % step == 0, step * chunk)])
         index = CompressedIndex.fit(sample, n, conf)
         del sample
-        last = 0
-        while True:
-            ids, vectors = self._vlads(places.c.id > last, limit=chunk)
-            if not len(ids):
-                return index
+        for ids, vectors in self._vlad_chunks(sa.true(), chunk):
             index.add(ids, vectors)
-            last = int(ids[-1])
+        return index
 
-    def _vlads(self, where: sa.ColumnElement, limit: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        stmt = sa.select(places.c.id, places.c.vlad).where(where).order_by(places.c.id).limit(limit)
+    def _vlad_chunks(
+        self, where: sa.ColumnElement, ids_per_chunk: int
+    ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """The places `where` selects, in id order, a range of `ids_per_chunk` ids at a time: a range
+        reads only the row groups that hold it, where `ORDER BY id LIMIT` would sort the blobs of every
+        selected place (1.4 GB to read 10k VLADs of a 100k-place map)."""
+        with self._read() as conn:
+            top = conn.execute(sa.select(sa.func.max(places.c.id))).scalar() or 0
+        for lo in range(0, int(top), ids_per_chunk):
+            ids, vectors = self._vlads(where & places.c.id.between(lo + 1, lo + ids_per_chunk))
+            if len(ids):
+                yield ids, vectors
+
+    def _vlads(self, where: sa.ColumnElement) -> tuple[np.ndarray, np.ndarray]:
+        stmt = sa.select(places.c.id, places.c.vlad).where(where).order_by(places.c.id)
         with self._read() as conn:
             ids, vlads = columns(conn, stmt)
         dim = len(vlads[0]) // 4 if len(ids) else 0
