@@ -25,8 +25,9 @@
     as in (c) to N (cached in `--cache-dir`), then `vprdb query` and `vprdb ingest --frame-positions` of
     the first 24 night_right frames, each a process of its own (the ingest on a copy): images/s with
     and past start-up (the run time the ingest reports), peak RSS (wait4), the query's first answer
-    less its median time a frame, its retrieval ms, the map file's bytes a place; and in this process,
-    on the ingested copy, what the ingest's start-up, its calibration and the query's start-up read.
+    less its median time a frame, its retrieval ms, the map file's bytes a place; and in a process of
+    its own, on the ingested copy, what the ingest's start-up, its calibration and the query's
+    start-up read.
 """
 
 from __future__ import annotations
@@ -343,21 +344,30 @@ def filled_map(n: int, cache: Path) -> tuple[Path, dict]:
     return path, info
 
 
+_PEAK = (  # a small parent for the measured process: a child of a big one counts its parent's pages
+    "import resource, subprocess, sys; p = subprocess.run(sys.argv[1:]); "
+    "print('peak_rss_kb', resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, file=sys.stderr); "
+    "sys.exit(p.returncode)"
+)
+
+
 def _run_measured(cmd: list[str]) -> tuple[float, int, list[tuple[float, str]], str]:
     """(wall s, peak RSS bytes, stdout lines with their arrival time since the start, stderr) of a
-    child process; its rusage comes from wait4, so the peak is the child's alone."""
+    command, run under a small wrapper process that reports its only child's peak RSS."""
     t0 = time.perf_counter()
     with tempfile.TemporaryFile("w+") as err:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, cwd=REPO)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", _PEAK, *cmd], stdout=subprocess.PIPE, stderr=err, text=True, cwd=REPO
+        )
         lines = [(time.perf_counter() - t0, line) for line in proc.stdout]
-        _, status, usage = os.wait4(proc.pid, 0)
+        proc.wait()
         wall = time.perf_counter() - t0
-        proc.returncode = os.waitstatus_to_exitcode(status)
         err.seek(0)
         stderr = err.read()
     if proc.returncode:
         raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {stderr[-2000:]}")
-    return wall, usage.ru_maxrss * 1024, lines, stderr
+    peak_kb = int(re.findall(r"^peak_rss_kb (\d+)$", stderr, re.M)[-1])
+    return wall, peak_kb * 1024, lines, stderr
 
 
 def probe_folder(cache: Path) -> Path:
@@ -418,7 +428,14 @@ def cli_run(n: int, cache: Path) -> dict:
             "rate_past_startup": PROBE_FRAMES / run_s,
             "startup_and_calibration_s": wall - run_s,
         }
-        out["ingest"].update(ingest_phases(target))
+        code = (
+            "import json; from benchmarks.bench_scale import ingest_phases as f; "
+            f"print(json.dumps(f({str(target)!r})))"
+        )
+        phases = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True
+        )
+        out["ingest"].update(json.loads(phases.stdout.splitlines()[-1]))  # in a process of its own, as above
     finally:
         target.unlink(missing_ok=True)
     out["load_avg_1min"] = load
@@ -426,7 +443,7 @@ def cli_run(n: int, cache: Path) -> dict:
     return out
 
 
-def ingest_phases(path: Path) -> dict:
+def ingest_phases(path: Path | str) -> dict:
     """In this process, on the map an ingest just grew: what its start-up and its end read from the map
     (the estimator's state, the calibration's wrong pairs), and the query's global index."""
     from vprdb.pipeline import load_state
