@@ -15,8 +15,8 @@ from .records import PlaceIndex, UtilityRows
 from .schema import KEY_STRIDE, keypoints, place_clusters, place_ranks, places
 
 # DuckDB answers `key IN (...)` from the key's index for at most 2048 rows (its index_scan_max_count;
-# or 0.1% of the table's rows if more), else it scans the whole table, keypoint blobs included: 1.5 s
-# and 1.7 GB for 2560 keys of a 100k-place map, against 0.19 s and 60 MB in pieces of 2048.
+# or 0.1% of the table's rows if more), else it scans the whole table, keypoint blobs included: 2560
+# keys of a 100k-place map took 1.5 s and a 1.9 GB process peak, in pieces of 2048 0.19 s and 0.22 GB.
 INDEX_KEYS = 2048
 
 

@@ -292,8 +292,8 @@ def staleness_bound(n: int, refresh: int) -> int:
 
 class SampledUtility:
     """The in-memory state of a map under the estimator: positions, ranks and estimate sizes of every
-    place, the refresh queue, the reservoir, the running sums. O(N) small numbers (56 bytes a place,
-    the neighbour grid's keys included) plus size x K x D floats."""
+    place, the refresh queue, the reservoir, the running sums. O(N) small numbers (about 80 bytes a
+    place with the buffers' spare room and the neighbour grid) plus size x K x D floats."""
 
     def __init__(
         self,
