@@ -152,6 +152,21 @@ def test_rows_after_an_id_are_the_newer_places(target):
     store.close()
 
 
+def test_rows_read_for_one_kind_of_slices_leave_the_other_column_out(target):
+    store, ids, _ = build_map(target, n=4)
+    full = store.utility_rows()
+    official, raw = store.utility_rows(slice_kind="official"), store.utility_rows(slice_kind="raw")
+    np.testing.assert_array_equal(official.vlad, full.vlad)
+    np.testing.assert_array_equal(raw.residuals, full.residuals)
+    assert official.residuals.shape == (4, K, 0) and raw.vlad.shape == (4, 0)
+    for rows in (official, raw):
+        np.testing.assert_array_equal(rows.ps_sum, full.ps_sum)
+        np.testing.assert_array_equal(rows.presence, full.presence)
+    with store.writer() as w:
+        np.testing.assert_array_equal(w.rows_after(ids[1], slice_kind="official").vlad, full.vlad[2:])
+    store.close()
+
+
 def test_absent_positions_read_back_as_nan(target):
     store = MapStore.create(target, SETTINGS)
     with store.writer() as w:

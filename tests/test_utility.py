@@ -14,6 +14,7 @@ from vprdb.utility import (
     distance_slices,
     es_bins,
     es_values,
+    incremental,
     keypoint_mask,
     negative_mask,
     ps_ranking,
@@ -164,6 +165,41 @@ def test_a_map_resumed_from_its_persisted_sums_keeps_growing_exactly():
     for inc in (resumed, recomputed):
         inc.add_many(slices[head:], presence[head:], positions[head:])
         assert_state_close(inc.state, batch_utility(slices, presence, positions, 1.0))
+
+
+@pytest.mark.parametrize("batch", [1, 3, 40])
+def test_places_inserted_in_batches_equal_a_batch_recompute_and_persist_whole(monkeypatch, batch):
+    # small blocks and sub-batches so that one batch spans several of each
+    monkeypatch.setattr(incremental, "_BLOCK_ELEMENTS", 64)
+    monkeypatch.setattr(incremental, "_MAX_BATCH", 16)
+    rng = np.random.default_rng(batch)
+    slices, presence, positions = random_map(rng, 3, 30, 5, 7, 1.0)
+    slices = slices * presence[..., None]
+    inc = IncrementalUtility(5, 1.0)
+    stored = UtilityState(np.zeros((0, 5)), np.zeros(0, np.int64), np.zeros(5))  # what a store persists
+    for lo in range(0, len(slices), batch):
+        hi = min(len(slices), lo + batch)
+        update = inc.add_many(slices[lo:hi], presence[lo:hi], positions[lo:hi])
+        assert update.touched.size == 0 or update.touched.max() < lo
+        ps_sum, neg_count = stored.ps_sum.copy(), stored.neg_count.copy()
+        ps_sum[update.touched] += update.ps_delta
+        neg_count[update.touched] += update.neg_delta
+        stored = UtilityState(
+            np.vstack([ps_sum, update.ps_sum]), np.append(neg_count, update.neg_count), update.es_sum
+        )
+        expected = batch_utility(slices[:hi], presence[:hi], positions[:hi], 1.0)
+        assert_state_close(inc.state, expected)
+        assert_state_close(stored, expected)
+    assert_state_close(inc.state, naive_official(slices, presence, positions, 1.0))
+
+
+def test_official_slices_need_only_the_vlad_vectors():
+    rng = np.random.default_rng(0)
+    residuals = rng.normal(size=(3, 4, 5))
+    vlad = vlad_from_residuals(residuals)
+    np.testing.assert_array_equal(
+        distance_slices(vlad, np.zeros((3, 4, 0)), "official"), distance_slices(vlad, residuals, "official")
+    )
 
 
 def test_one_and_two_place_maps():

@@ -278,17 +278,12 @@ class MapUtilityState:
 
     @classmethod
     def load(cls, store: MapStore) -> MapUtilityState:
-        return cls(store.settings, store.utility_rows(), store.es_state()[0])
+        s = store.settings
+        return cls(s, store.utility_rows(slice_kind=s.utility_distance), store.es_state()[0])
 
     @property
     def n(self) -> int:
         return self.engine.n
-
-    def _slices(self, d: GlobalDescription) -> np.ndarray:
-        k = self.settings.num_clusters
-        return utility.distance_slices(
-            d.vlad.reshape(1, -1), d.residuals.reshape(1, k, -1), self.settings.utility_distance
-        )[0]
 
     def _catch_up(self, rows) -> None:
         """Replay places other writers committed since we last looked, in commit (id) order.
@@ -297,9 +292,8 @@ class MapUtilityState:
         the database already holds; their updates are not written again.
         """
         slices = utility.distance_slices(rows.vlad, rows.residuals, self.settings.utility_distance)
-        for i, place_id in enumerate(rows.place_ids):
-            self.engine.add(slices[i], rows.presence[i], rows.positions[i])
-            self.place_ids.append(int(place_id))
+        self.engine.add_many(slices, rows.presence, rows.positions)
+        self.place_ids.extend(int(i) for i in rows.place_ids)
 
     def commit(
         self,
@@ -313,36 +307,35 @@ class MapUtilityState:
         `traverse` (name, conditions) is created in it when new, and the places are put in it; `origin`
         is the GPS origin the batch's positions were made metres about, stored if the map has none yet.
         """
+        if not records:
+            return
+        kind = self.settings.utility_distance
         with store.writer() as w:
             prepare_batch(w, store, records, traverse, origin)
             if w.utility_engine() != "exact":
                 raise VprdbError(
                     f"{store.target}: another writer moved the map to the sampled estimator; run again"
                 )
-            foreign = w.rows_after(self.place_ids[-1] if self.place_ids else 0)
+            foreign = w.rows_after(self.place_ids[-1] if self.place_ids else 0, slice_kind=kind)
             if len(foreign.place_ids):
                 self._catch_up(foreign)
-            n_old = self.n
-            ps_delta = np.zeros((n_old, self.settings.num_clusters))
-            neg_delta = np.zeros(n_old, np.int64)
-            new_index = []
-            for rec in records:
-                update = self.engine.add(
-                    self._slices(rec.description), rec.description.presence, np.array([rec.x, rec.y], float)
-                )
-                old = update.touched < n_old
-                np.add.at(ps_delta, update.touched[old], update.ps_delta[old])
-                np.add.at(neg_delta, update.touched[old], update.neg_delta[old])
-                new_index.append(self.n - 1)
-            state = self.engine.state
-            for rec, i in zip(records, new_index, strict=True):
-                rec.ps_sum = state.ps_sum[i].copy()
-                rec.neg_count = int(state.neg_count[i])
+            descriptions = [rec.description for rec in records]
+            update = self.engine.add_many(
+                utility.distance_slices(
+                    np.stack([d.vlad for d in descriptions]),
+                    np.stack([d.residuals for d in descriptions]),
+                    kind,
+                ),
+                np.stack([d.presence for d in descriptions]),
+                np.array([[rec.x, rec.y] for rec in records], float),
+            )
+            for rec, ps_sum, neg_count in zip(records, update.ps_sum, update.neg_count, strict=True):
+                rec.ps_sum = ps_sum
+                rec.neg_count = int(neg_count)
             ids = w.add_places(records)
-            touched = np.flatnonzero(neg_delta)
-            if touched.size:
+            if update.touched.size:
                 w.add_utility(
-                    np.asarray(self.place_ids, np.int64)[touched], ps_delta[touched], neg_delta[touched]
+                    np.asarray(self.place_ids, np.int64)[update.touched], update.ps_delta, update.neg_delta
                 )
-            w.set_es(state.es_sum, self.n)
+            w.set_es(update.es_sum, self.n)
         self.place_ids.extend(ids)

@@ -280,10 +280,13 @@ class MapStore:
             return set(conn.execute(stmt).scalars())
 
     @_reads_stored_arrays
-    def utility_rows(self, after_id: int = 0, slices: bool = True) -> UtilityRows:
-        """Places after `after_id` as the utility sees them; `slices=False` skips VLADs and residuals."""
+    def utility_rows(
+        self, after_id: int = 0, slices: bool = True, slice_kind: str | None = None
+    ) -> UtilityRows:
+        """Places after `after_id` as the utility sees them; `slices=False` skips VLADs and residuals,
+        `slice_kind` reads only what that kind of distance slices is cut from."""
         with self._read() as conn:
-            return utility_rows(conn, self._settings.num_clusters, after_id, slices)
+            return utility_rows(conn, self._settings.num_clusters, after_id, slices, slice_kind=slice_kind)
 
     @_reads_stored_arrays
     def utility_view(self) -> UtilityView:

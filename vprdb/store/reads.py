@@ -86,18 +86,24 @@ def utility_rows(
     after_id: int = 0,
     slices: bool = True,
     ids: Sequence[int] | None = None,
+    slice_kind: str | None = None,
 ) -> UtilityRows:
     """Every place with id > after_id (or the places `ids` names): two queries, one over places and one
     over their cluster rows.
 
-    `slices=False` leaves out the VLAD vectors and residuals (empty (N, 0) arrays): the 14 kB a place that
-    only the utility update reads, not the query's view of the utility or the evaluation.
+    `slices=False` leaves out the VLAD vectors and residuals (empty (N, 0) and (N, K, 0) arrays): the
+    14 kB a place that only the utility update reads, not the query's view of the utility or the
+    evaluation. `slice_kind` reads only what distance slices of that kind are cut from: "official"
+    the VLAD vectors (the residuals left out), "raw" the residuals (the VLAD vectors left out).
     """
     k = num_clusters
+    with_vlad = slices and slice_kind != "raw"
+    with_residuals = slices and slice_kind != "official"
     place_cols = [places.c[c] for c in ("id", "traverse_id", "seq_index", "x", "y", "neg_count")]
     cluster_cols = [place_clusters.c.place_id, place_clusters.c.present, place_clusters.c.ps_sum]
-    if slices:
+    if with_vlad:
         place_cols.append(places.c.vlad)
+    if with_residuals:
         cluster_cols.append(place_clusters.c.residual)
     if ids is None:
         which, which_clusters = places.c.id > int(after_id), place_clusters.c.place_id > int(after_id)
@@ -122,15 +128,24 @@ def utility_rows(
         residuals = [[r for r, keep in zip(residuals[0], mine, strict=True) if keep]] if residuals else []
     if len(present) != n * k:
         raise VprdbError(f"the map holds {len(present)} cluster rows for {n} places of {k} clusters")
-    dim = len(residuals[0][0]) // 4 if slices and n else 0
+    if n and with_residuals:
+        dim = len(residuals[0][0]) // 4
+    elif n and with_vlad:
+        dim = len(vlads[0][0]) // 4 // k
+    else:
+        dim = 0
     return UtilityRows(
         place_ids=np.asarray(ids, np.int64),
         traverse_ids=np.asarray(tids, np.int64),
         seq_index=np.asarray(seqs, np.int64),
         positions=np.array([xs, ys], np.float64).T.reshape(n, 2),  # None becomes NaN
         presence=np.asarray(present, bool).reshape(n, k),
-        vlad=stack_blobs(vlads[0], "f4", (n, k * dim)) if slices else np.zeros((n, 0), np.float32),
-        residuals=stack_blobs(residuals[0], "f4", (n, k, dim)) if slices else np.zeros((n, k, 0), np.float32),
+        vlad=stack_blobs(vlads[0], "f4", (n, k * dim)) if with_vlad else np.zeros((n, 0), np.float32),
+        residuals=(
+            stack_blobs(residuals[0], "f4", (n, k, dim))
+            if with_residuals
+            else np.zeros((n, k, 0), np.float32)
+        ),
         ps_sum=np.asarray(ps, np.float64).reshape(n, k),
         neg_count=np.asarray(negs, np.int64),
     )

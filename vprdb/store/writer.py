@@ -132,9 +132,10 @@ class MapWriter:
             ).scalar_one()
         )
 
-    def rows_after(self, last_place_id: int) -> UtilityRows:
-        """Places committed (by any writer) after `last_place_id`, as this transaction sees them."""
-        return utility_rows(self._conn, self._k, last_place_id)
+    def rows_after(self, last_place_id: int, slice_kind: str | None = None) -> UtilityRows:
+        """Places committed (by any writer) after `last_place_id`, as this transaction sees them
+        (`slice_kind`: only what that kind of distance slices needs, see `reads.utility_rows`)."""
+        return utility_rows(self._conn, self._k, last_place_id, slice_kind=slice_kind)
 
     def place_index(self, after_id: int = 0) -> PlaceIndex:
         return place_index(self._conn, after_id)

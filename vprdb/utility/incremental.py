@@ -5,7 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import VprdbError
-from .sums import UtilityState, UtilityUpdate, batch_utility, check_inputs, negative_mask
+from .sums import BatchUpdate, UtilityState, UtilityUpdate, batch_utility, check_inputs, negative_mask
+
+_BLOCK_ELEMENTS = 1 << 21  # distances per block of stored places x new places (16 MB of float64)
+_MAX_BATCH = 32  # new places whose distances are computed together
 
 
 def _capacity_for(n: int) -> int:
@@ -17,7 +20,7 @@ class IncrementalUtility:
     """The utility state of a growing map, updated exactly on every insertion.
 
     Arrays live in preallocated buffers that double when full (amortised O(1) appends); slices are kept
-    per cluster, (K, capacity, D) float64, so that one insertion is K matrix-vector products.
+    per cluster, (K, capacity, D) float64, so that a batch of insertions is K matrix products.
     Give the persisted sums with the slices to resume a map; give slices alone to recompute them.
     """
 
@@ -43,7 +46,9 @@ class IncrementalUtility:
             if any(a is not None for a in (presence, positions, ps_sum, neg_count, es_sum)):
                 raise VprdbError("utility state given without the slices it was computed from")
             return
-        slices = np.asarray(slices, np.float64)
+        slices = np.asarray(slices)  # float32 slices stay float32 until copied into the float64 buffer
+        if slices.dtype.kind != "f":
+            slices = slices.astype(np.float64)
         presence = np.asarray(presence, bool)
         positions = np.asarray(positions, np.float64)
         check_inputs(slices, presence, positions)
@@ -66,8 +71,9 @@ class IncrementalUtility:
                 raise VprdbError(f"utility state shapes {shapes} do not match {n} places")
         n = slices.shape[0]
         self._allocate(slices.shape[2], _capacity_for(n + 1))
-        self._slices[:, :n] = slices.transpose(1, 0, 2)
-        self._sq_norms[:, :n] = (self._slices[:, :n] ** 2).sum(-1)
+        for c in range(self.num_clusters):  # one cluster at a time: no (N, K, D) float64 temporaries
+            self._slices[c, :n] = slices[:, c]
+            self._sq_norms[c, :n] = (self._slices[c, :n] ** 2).sum(-1)
         self._presence[:n] = presence
         self._positions[:n] = positions
         self._ps_sum[:n] = state.ps_sum
@@ -137,38 +143,101 @@ class IncrementalUtility:
             raise VprdbError(f"slices must be (K, D) = ({k}, {self._dim or 'D'}), got shape {x.shape}")
         if p.shape != (k,) or pos.shape != (2,):
             raise VprdbError(f"presence must be ({k},) and position (2,), got {p.shape} and {pos.shape}")
+        batch = self.add_many(x[None], p[None], pos[None])
+        return UtilityUpdate(
+            batch.ps_sum[0],
+            int(batch.neg_count[0]),
+            batch.touched,
+            batch.ps_delta,
+            batch.neg_delta,
+            batch.es_sum,
+        )
+
+    def add_many(self, slices: np.ndarray, presence: np.ndarray, positions: np.ndarray) -> BatchUpdate:
+        """Insert places in order, as many `add` calls would, and return what they change together.
+
+        The distances of a batch to the stored places are one matrix product per cluster, so the stored
+        slices are read once a batch rather than once a place. O(B N K D).
+        """
+        x = np.asarray(slices, np.float64)
+        p = np.asarray(presence, bool)
+        pos = np.asarray(positions, np.float64)
+        k = self.num_clusters
+        if x.ndim != 3 or x.shape[1] != k or (self._dim is not None and x.shape[2] != self._dim):
+            raise VprdbError(f"slices must be (B, K, D) = (B, {k}, {self._dim or 'D'}), got shape {x.shape}")
+        b = x.shape[0]
+        if p.shape != (b, k) or pos.shape != (b, 2):
+            raise VprdbError(
+                f"presence must be ({b}, {k}) and positions ({b}, 2), got {p.shape} and {pos.shape}"
+            )
+        n0 = self._n
         if self._dim is None:
-            self._allocate(x.shape[1], _capacity_for(1))
-        elif self._n == self.capacity:
+            self._allocate(x.shape[2], _capacity_for(max(b, 1)))
+        while self.capacity < n0 + b:
             self._grow()
+        received = np.zeros((n0, k))  # what the places stored before the batch gain from it
+        gained = np.zeros(n0, np.int64)
+        for s in range(0, b, _MAX_BATCH):
+            self._insert(
+                x[s : s + _MAX_BATCH], p[s : s + _MAX_BATCH], pos[s : s + _MAX_BATCH], received, gained
+            )
+        touched = np.flatnonzero(gained)
+        return BatchUpdate(
+            self._ps_sum[n0 : n0 + b].copy(),
+            self._neg_count[n0 : n0 + b].copy(),
+            touched,
+            received[touched],
+            gained[touched],
+            self._es_sum.copy(),
+        )
 
-        n = self._n
-        touched = np.flatnonzero(negative_mask(self._positions[:n], pos[None], self.radius)[:, 0])
-        x_sq = (x**2).sum(-1)  # (K,)
-        if touched.size:
-            dots = np.matmul(self._slices[:, :n], x[:, :, None])[..., 0]  # (K, n)
-            sq = self._sq_norms[:, :n] + x_sq[:, None] - 2.0 * dots
-            dist = np.sqrt(np.maximum(sq, 0.0, out=sq), out=sq)[:, touched].T  # (T, K)
-        else:
-            dist = np.zeros((0, k))
-        own = dist.sum(0) * p
-        ps_delta = dist * self._presence[touched]
-        neg_delta = np.ones(touched.size, np.int64)
-
-        self._ps_sum[touched] += ps_delta
-        self._neg_count[touched] += 1
-        self._es_sum = self._es_sum + own + ps_delta.sum(0)
-        self._slices[:, n] = x
-        self._sq_norms[:, n] = x_sq
-        self._presence[n] = p
-        self._positions[n] = pos
-        self._ps_sum[n] = own
-        self._neg_count[n] = touched.size
-        self._n = n + 1
-        return UtilityUpdate(own, int(touched.size), touched, ps_delta, neg_delta, self._es_sum.copy())
-
-    def add_many(
-        self, slices: np.ndarray, presence: np.ndarray, positions: np.ndarray
-    ) -> list[UtilityUpdate]:
-        """Insert places in order; one update each, to be applied in the same order."""
-        return [self.add(s, p, q) for s, p, q in zip(slices, presence, positions, strict=True)]
+    def _insert(
+        self, x: np.ndarray, p: np.ndarray, pos: np.ndarray, received: np.ndarray, gained: np.ndarray
+    ) -> None:
+        """Append places x (B, K, D) and add the distance of every (earlier place, new place) negative pair
+        to both sums; the increments of the first len(gained) places are also added to received/gained."""
+        n, b, k = self._n, x.shape[0], self.num_clusters
+        end = n + b
+        x_sq = (x**2).sum(-1).T  # (K, B)
+        self._slices[:, n:end] = x.transpose(1, 0, 2)
+        self._sq_norms[:, n:end] = x_sq
+        self._presence[n:end] = p
+        self._positions[n:end] = pos
+        self._ps_sum[n:end] = 0.0
+        self._neg_count[n:end] = 0
+        columns = x.transpose(1, 2, 0)  # (K, D, B)
+        new_index = np.arange(n, end)
+        own = np.zeros((k, b))
+        own_count = np.zeros(b, np.int64)
+        es_gain = np.zeros(k)
+        step = max(1, _BLOCK_ELEMENTS // (k * b))
+        for r0 in range(0, end - 1, step):
+            r1 = min(end - 1, r0 + step)
+            # a new place pairs with the places before it: stored ones and those earlier in the batch
+            neg = negative_mask(self._positions[r0:r1], pos, self.radius)
+            neg &= np.arange(r0, r1)[:, None] < new_index[None, :]  # (R, B)
+            if not neg.any():
+                continue
+            sq = (
+                self._sq_norms[:, r0:r1, None]
+                + x_sq[:, None, :]
+                - 2.0 * np.matmul(self._slices[:, r0:r1], columns)
+            )
+            dist = np.sqrt(np.maximum(sq, 0.0, out=sq), out=sq)  # (K, R, B)
+            np.copyto(dist, 0.0, where=~neg)
+            own += dist.sum(1)
+            own_count += neg.sum(0)
+            got = dist.sum(2).T * self._presence[r0:r1]  # (R, K)
+            count = neg.sum(1)
+            self._ps_sum[r0:r1] += got
+            self._neg_count[r0:r1] += count
+            es_gain += got.sum(0)
+            m = min(r1, received.shape[0])
+            if r0 < m:
+                received[r0:m] += got[: m - r0]
+                gained[r0:m] += count[: m - r0]
+        own = own.T * p
+        self._ps_sum[n:end] += own
+        self._neg_count[n:end] += own_count
+        self._es_sum = self._es_sum + own.sum(0) + es_gain
+        self._n = end

@@ -16,7 +16,8 @@ def distance_slices(vlad: np.ndarray, residuals: np.ndarray, kind: str = "offici
     """(N, K, D) per-cluster vectors the utility distances are measured on.
 
     "official": the K-th slice of the final (intra- then globally L2-normalised) VLAD vector, as the official
-    code measures them; "raw": the raw residual sums V_K of the paper's wording.
+    code measures them; "raw": the raw residual sums V_K of the paper's wording. For "official" the
+    residuals may be (N, K, 0): only their shape is read, so a caller can leave the stored ones unread.
     """
     residuals = np.asarray(residuals)
     if residuals.ndim != 3:
@@ -27,6 +28,8 @@ def distance_slices(vlad: np.ndarray, residuals: np.ndarray, kind: str = "offici
         raise VprdbError(f"utility distance must be one of {', '.join(SLICE_KINDS)} (got {kind!r})")
     n, k, d = residuals.shape
     vlad = np.asarray(vlad)
+    if d == 0 and vlad.ndim == 2 and k and vlad.shape[1] % k == 0:
+        d = vlad.shape[1] // k
     if vlad.shape != (n, k * d):
         raise VprdbError(f"vlad must be (N, K*D) = ({n}, {k * d}), got shape {vlad.shape}")
     return vlad.reshape(n, k, d)
@@ -51,6 +54,18 @@ class UtilityState:
     @property
     def n(self) -> int:
         return int(self.neg_count.shape[0])
+
+
+@dataclass
+class BatchUpdate:
+    """What inserting several places changes, summed over them: the store persists it in one transaction."""
+
+    ps_sum: np.ndarray  # (B, K) float64, the new places' PS sums once the whole batch is in
+    neg_count: np.ndarray  # (B,) int64, the new places' numbers of negatives
+    touched: np.ndarray  # (T,) int64, places that existed before the batch and gained a negative in it
+    ps_delta: np.ndarray  # (T, K) float64, added to ps_sum[touched]
+    neg_delta: np.ndarray  # (T,) int64, added to neg_count[touched]
+    es_sum: np.ndarray  # (K,) float64, the map's new absolute ES sums
 
 
 @dataclass
