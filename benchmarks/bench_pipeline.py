@@ -1,6 +1,7 @@
 """The pipeline end to end: streaming query latency, ES+PS vs vanilla matching, ingest vs map size, RSS.
 
     python -m benchmarks.bench_pipeline [--out FILE.json] [--quick] [--frames 60] [--sizes 0,1000,5000,10000]
+                                        [--ingest-only]
 
 (a) A map of GardensPoint day_right (built once with the Ingestor, cached under artifacts/bench_cache),
     queried with night_right frames one by one (`localize_frames`, ES+PS, C=20): median end-to-end per
@@ -11,6 +12,7 @@
     (16, 112) residuals, 30x40 cluster map; 128 keypoints x 64-d instead of 2048 per filler place and an
     80x60 JPEG, to keep a 10k map near 300 MB), stored through `MapUtilityState.commit` (MapWriter
     .add_places with exact IncrementalUtility sums). Rate = frames / (Ingestor start-up + run).
+    `--ingest-only` runs (c) alone.
 (d) Peak RSS of a `vprdb query` process over 10 frames against the largest of those maps.
 (e) The incremental utility update at 100k and the batch ratio at 10k: benchmarks.bench_utility.
 """
@@ -284,6 +286,45 @@ def query_rss(map_path: Path, query: Path, every: int) -> dict:
 # ------------------------------------------------------------------------------------------------ main
 
 
+def ingest_targets(rows: list[dict], sizes: list[int]) -> list[dict]:
+    return [
+        target(
+            f"ingest: slowest rate up to {sizes[-1]} places",
+            min(r["rate"] for r in rows),
+            4.0,
+            "img/s",
+            higher_is_better=True,
+        ),
+        target(
+            f"ingest: slowest steady rate up to {sizes[-1]} places",
+            min(r["steady_rate"] for r in rows),
+            4.0,
+            "img/s",
+            higher_is_better=True,
+        ),
+        target(
+            "ingest: growth exponent of the per-place time in N",
+            growth_exponent(rows),
+            1.0,
+            "(t(N) - t(0) ~ N^b)",
+        ),
+    ]
+
+
+def ingest_only(quick: bool, sizes: list[int]) -> dict:
+    """(c) alone: the reference map gives the vocabulary and the probe frames."""
+    data = dataset(quick)
+    map_path, build = reference_map(data)
+    result = {"benchmark": "pipeline", "machine": machine(), "data": data["name"], "reference_build": build}
+    with MapStore.open(map_path, readonly=True) as store:
+        vocabulary = store.vocabulary()
+    probe = list(open_source(str(data["map"])))[: 8 if quick else 24]
+    with tempfile.TemporaryDirectory(dir=CACHE) as tmp:
+        result["ingest"], _ = ingest_scaling(sizes, probe, vocabulary, Path(tmp))
+    result["targets"] = ingest_targets(result["ingest"]["rows"], sizes)
+    return result
+
+
 def main(quick: bool, frames: int, sizes: list[int]) -> dict:
     data = dataset(quick)
     map_path, build = reference_map(data)
@@ -309,26 +350,7 @@ def main(quick: bool, frames: int, sizes: list[int]) -> dict:
         target("query, usac: sustained frames/s", su["fps"], 4.0, "fps", higher_is_better=True),
         target("matching time ES+PS / vanilla", m["time_ratio"], 0.8, "x"),
         target("matching time ES+PS / vanilla, usac", mu["time_ratio"], 0.8, "x"),
-        target(
-            f"ingest: slowest rate up to {sizes[-1]} places",
-            min(r["rate"] for r in ingest),
-            4.0,
-            "img/s",
-            higher_is_better=True,
-        ),
-        target(
-            f"ingest: slowest steady rate up to {sizes[-1]} places",
-            min(r["steady_rate"] for r in ingest),
-            4.0,
-            "img/s",
-            higher_is_better=True,
-        ),
-        target(
-            "ingest: growth exponent of the per-place time in N",
-            growth_exponent(ingest),
-            1.0,
-            "(t(N) - t(0) ~ N^b)",
-        ),
+        *ingest_targets(ingest, sizes),
         target(f"query process peak RSS, {r['places']} places", r["peak_rss_mb"], 2048.0, "MB"),
     ]
     n_ins = u["insert"][-1]
@@ -354,6 +376,10 @@ def print_table(result: dict) -> None:
     print(f"pipeline on {result['data']}; {m['cpu']}, {m['cores']} cores, load {m['load_avg']}")
     b = result["reference_build"]
     print(f"reference map build: {b['ingested']} places at {b['rate']:.2f} img/s")
+    if "streaming" not in result:  # --ingest-only
+        print_ingest(result["ingest"])
+        print_targets(result["targets"])
+        return
     for s in (result["streaming"], result["streaming_usac"]):
         print(
             f"(a) streaming, {s['frames']} frames, ES+PS, C=20, {s['estimator']}: {s['fps']:.2f} frames/s "
@@ -368,20 +394,7 @@ def print_table(result: dict) -> None:
                 f"    {r['mode']:8s} R@1 {r['recall@1']:.3f}  storage {r['storage']:.3f}  "
                 f"time {r['time']:.3f}  match {r['match_ms']:.0f} ms/query"
             )
-    print(
-        f"(c) ingest of real frames into pre-filled maps ({result['ingest']['filler_keypoints']} keypoints "
-        f"per filler place):"
-    )
-    print(
-        f"    {'N':>7} {'frames':>6} {'startup s':>9} {'run s':>7} {'img/s':>6} {'ms/place':>9} "
-        f"{'load s':>7} {'steady img/s':>12} {'fill s':>7}"
-    )
-    for r in result["ingest"]["rows"]:
-        print(
-            f"    {r['places_before']:>7} {r['frames']:>6} {r['startup_s']:9.2f} {r['run_s']:7.2f} "
-            f"{r['rate']:6.2f} {r['ms_per_place']:9.1f} {r['load_s']:7.2f} {r['steady_rate']:12.2f} "
-            f"{r['fill_s']:7.1f}"
-        )
+    print_ingest(result["ingest"])
     r = result["rss"]
     print(
         f"(d) `vprdb query` on {r['places']} places: peak RSS {r['peak_rss_mb']:.0f} MB "
@@ -392,15 +405,36 @@ def print_table(result: dict) -> None:
     print_targets(result["targets"])
 
 
+def print_ingest(ingest: dict) -> None:
+    print(
+        f"(c) ingest of real frames into pre-filled maps ({ingest['filler_keypoints']} keypoints "
+        "per filler place):"
+    )
+    print(
+        f"    {'N':>7} {'frames':>6} {'startup s':>9} {'run s':>7} {'img/s':>6} {'ms/place':>9} "
+        f"{'load s':>7} {'steady img/s':>12} {'fill s':>7}"
+    )
+    for r in ingest["rows"]:
+        print(
+            f"    {r['places_before']:>7} {r['frames']:>6} {r['startup_s']:9.2f} {r['run_s']:7.2f} "
+            f"{r['rate']:6.2f} {r['ms_per_place']:9.1f} {r['load_s']:7.2f} {r['steady_rate']:12.2f} "
+            f"{r['fill_s']:7.1f}"
+        )
+
+
 if __name__ == "__main__":
     p = parser(__doc__)
     p.add_argument("--frames", type=int, default=60, help="query frames streamed in (a)")
     p.add_argument("--sizes", default="0,1000,5000,10000", help="pre-filled map sizes for (c)")
+    p.add_argument("--ingest-only", action="store_true", help="run (c) alone")
     args = p.parse_args()
     import torch
 
     torch.set_num_threads(args.threads)
     sizes = [0, 200] if args.quick else [int(v) for v in args.sizes.split(",")]
-    res = main(args.quick, 8 if args.quick else args.frames, sizes)
+    if args.ingest_only:
+        res = ingest_only(args.quick, sizes)
+    else:
+        res = main(args.quick, 8 if args.quick else args.frames, sizes)
     print_table(res)
     write_json(res, args.out)
