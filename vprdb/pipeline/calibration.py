@@ -100,8 +100,11 @@ def calibrate_map(store: MapStore) -> scoring.Calibration:
 
 def query_calibration(store: MapStore, matcher: Matcher, view: UtilityView) -> scoring.Calibration:
     """The calibration a query verifying with `matcher` ranks by: the stored one if that verifier
-    measured it, else one measured now (in memory: a query opens the map read-only)."""
+    measured it, one measured now if another did (in memory: a query opens the map read-only), and
+    `NEUTRAL` for a map never calibrated (`vprdb calibrate` measures one)."""
     stored = store.calibration()
-    if stored and stored_verifier(stored, store.settings.matcher) == verifier_name(matcher):
+    if not stored:
+        return scoring.NEUTRAL
+    if stored_verifier(stored, store.settings.matcher) == verifier_name(matcher):
         return scoring.Calibration.from_dict(stored)
     return measure_calibration(store, matcher, view=view)
