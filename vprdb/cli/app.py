@@ -196,7 +196,8 @@ EstimatorOpt = Annotated[
     str | None,
     typer.Option(
         help="mnn-ransac's geometric verifier: fundamental (the default: a fundamental matrix by "
-        "MAGSAC++, ~10x faster than RANSAC and 2-3.5 R@1 better on GardensPoint's held-out pair), "
+        "MAGSAC++: 5-10x faster verification than RANSAC, 1.5-2.5 R@1 better on GardensPoint's held-out "
+        "pair), "
         "ransac (the paper's homography; with --scoring paper it reproduces the paper's Table I), "
         "usac_accurate, usac_magsac or usac_default (fast homographies)."
     ),
