@@ -115,7 +115,7 @@ def test_xfeat_equals_the_carrier_implementation(image: np.ndarray) -> None:
 @pytest.mark.parametrize("name", ["aliked-n16", "disk"])
 def test_extractor_recovers_a_known_homography(name: str, image: np.ndarray, warped: np.ndarray) -> None:
     q, r = features_of(name, image, warped)
-    result = get_matcher("mnn-ransac").match(q, r)
+    result = get_matcher("mnn-ransac", estimator="ransac").match(q, r)  # the model the warp follows
     assert result.num_inliers > 300
     assert corner_error(q, r, result) < 1.0
 
@@ -237,11 +237,18 @@ def test_an_empty_side_gives_an_empty_result() -> None:
 def test_float16_stored_descriptors_match_like_fresh_ones(image: np.ndarray, warped: np.ndarray) -> None:
     q, r = features_of("xfeat", image, warped)
     stored = LocalFeatures(r.keypoints, r.descriptors.astype(np.float16), r.scores)
-    for name in ["mnn-ransac", "lighterglue"]:
-        m = get_matcher(name)
+    # (matcher, settings, whether its inliers follow a homography, the model of the warp)
+    cases = [
+        ("mnn-ransac", {}, False),
+        ("mnn-ransac", {"estimator": "ransac"}, True),
+        ("lighterglue", {}, True),
+    ]
+    for name, conf, homography in cases:
+        m = get_matcher(name, **conf)
         fresh, roundtrip = m.match(q, r), m.match(q, stored)
         assert abs(roundtrip.num_inliers - fresh.num_inliers) <= 0.01 * fresh.num_inliers, name
-        assert corner_error(q, r, roundtrip) < 2.0, name
+        if homography:
+            assert corner_error(q, r, roundtrip) < 2.0, name
 
 
 def test_matching_is_deterministic_and_thread_safe(image: np.ndarray, warped: np.ndarray) -> None:
@@ -457,12 +464,13 @@ def test_fewer_ransac_iterations_keep_a_clear_pair_but_lose_one_at_a_night_like_
         p0, p1, k = planted_pair(0.4, seed=seed)
         mask = model_inliers(p0, p1, capped)
         assert mask[:k].sum() >= 0.97 * k and mask[k:].sum() <= 0.02 * len(p0), seed
-        assert np.mean(mask == ransac_inliers(p0, p1)) >= 0.98, seed
+        assert np.mean(mask == ransac_inliers(p0, p1, estimator="ransac")) >= 0.98, seed
         wrong0, wrong1, _ = planted_pair(0.0, seed=seed)
-        chance = ransac_inliers(wrong0, wrong1).sum()
+        chance = ransac_inliers(wrong0, wrong1, estimator="ransac").sum()
         assert model_inliers(wrong0, wrong1, capped).sum() <= chance <= 0.04 * len(wrong0), seed
     p0, p1, k = planted_pair(0.1, seed=1)
-    assert ransac_inliers(p0, p1).sum() >= 0.9 * k and model_inliers(p0, p1, capped).sum() <= 0.25 * k
+    paper = ransac_inliers(p0, p1, estimator="ransac")
+    assert paper.sum() >= 0.9 * k and model_inliers(p0, p1, capped).sum() <= 0.25 * k
 
 
 def test_every_estimator_is_deterministic_across_calls_and_threads() -> None:
