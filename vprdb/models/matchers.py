@@ -46,11 +46,11 @@ class GeometricVerifier:
 # 31-60 ms per candidate on this CPU. A homography is the wrong model for a scene with depth seen from
 # another place: GardensPoint's day_left -> night_right pair crosses the path, and the right candidate's
 # matches lie near their epipolar lines but off any one plane. A fundamental matrix fitted by MAGSAC++
-# (threshold and iterations picked on day_right -> night_right alone; day_left -> night_right held out,
-# benchmarks/bench_ransac.py replaying the same matches, fused ranking) kept day_right's Recall@1
-# (vanilla 94.0, ES+PS 94.0 -> 95.0) and lifted the held-out pair (vanilla 80.0 -> 82.0, ES+PS
-# 79.5 -> 83.0) at 5-6 ms a candidate. The homography USACs are as fast but lost 2.5-5 points held out,
-# as did capped RANSAC (docs/verification.md).
+# (threshold and iterations picked on day_right -> night_right alone with benchmarks/bench_ransac.py;
+# day_left -> night_right held out) measured, in `vprdb eval` with the fused ranking: day_right vanilla
+# 94.0 -> 93.5, ES+PS 94.0 -> 95.0; day_left vanilla 80.0 -> 81.5, ES+PS 79.5 -> 82.0, at 5-7 ms a
+# candidate. The homography USACs are faster still but lost 2.5-5 points held out, as did capped
+# RANSAC (docs/verification.md).
 ESTIMATORS: dict[str, GeometricVerifier] = {
     "ransac": GeometricVerifier(cv2.RANSAC),
     "usac_accurate": GeometricVerifier(cv2.USAC_ACCURATE),
