@@ -105,8 +105,13 @@ def _failed(exc: BaseException) -> int:
         return stdout_gone()
     if isinstance(exc, RuntimeError) and str(exc) == "Query interrupted":  # DuckDB's word for Ctrl-C
         return _say("interrupted", 130)
+    return _say(f"error: internal error ({_named(exc)}); please report it", 1)
+
+
+def _named(exc: BaseException | None, kind: type | None = None) -> str:
+    """`Type: first line of the message`, for one-line reports of an exception."""
     reason = (str(exc).strip().splitlines() or [""])[0]
-    return _say(f"error: internal error ({type(exc).__name__}: {reason}); please report it", 1)
+    return f"{(kind or type(exc)).__name__}: {reason}"
 
 
 def stdout_gone() -> int:
@@ -133,7 +138,7 @@ class _LibraryLog(logging.Handler):
         except Exception:  # a record whose arguments do not fit its format
             line = str(record.msg)
         if exc is not None:
-            line += f" ({type(exc).__name__}: {(str(exc).strip().splitlines() or [''])[0]})"
+            line += f" ({_named(exc)})"
         _say(f"warning: {line}", 0)
 
 
@@ -141,14 +146,12 @@ def _unraisable(args: sys.UnraisableHookArgs) -> None:
     """An exception Python could not raise (in a finaliser, say) as one line instead of its
     traceback; one caused by Ctrl-C is dropped, as for library logs."""
     if args.exc_value is None or isinstance(args.exc_value, Exception):
-        reason = (str(args.exc_value).strip().splitlines() or [""])[0]
-        _say(f"warning: ignored in {args.object!r} ({args.exc_type.__name__}: {reason})", 0)
+        _say(f"warning: ignored in {args.object!r} ({_named(args.exc_value, args.exc_type)})", 0)
 
 
 def _thread_failed(args: threading.ExceptHookArgs) -> None:
     if args.exc_type is not SystemExit:
-        reason = (str(args.exc_value).strip().splitlines() or [""])[0]
-        _say(f"error: internal error in a background thread ({args.exc_type.__name__}: {reason})", 1)
+        _say(f"error: internal error in a background thread ({_named(args.exc_value, args.exc_type)})", 1)
 
 
 app = typer.Typer(
