@@ -483,3 +483,16 @@ def test_every_estimator_is_deterministic_across_calls_and_threads() -> None:
             threaded = list(pool.map(lambda pair, n=name: ransac_inliers(*pair, estimator=n), pairs))
         for s, t in zip(sequential, threaded, strict=True):
             np.testing.assert_array_equal(s, t, err_msg=name)
+
+
+@pytest.mark.parametrize(
+    "points",
+    [np.zeros((20, 2)), np.column_stack([np.arange(20.0), np.arange(20.0)]), np.full((9, 2), 1e30)],
+    ids=["one-point", "collinear", "huge"],
+)
+def test_every_estimator_gives_degenerate_matches_no_model_and_no_error(points: np.ndarray) -> None:
+    from vprdb.models.matchers import ESTIMATORS, ransac_inliers
+
+    # one point repeated, a line, coordinates beyond any image: no model fits, so no candidate verifies
+    for name in ESTIMATORS:
+        assert ransac_inliers(points, points.copy(), estimator=name).sum() == 0, name
