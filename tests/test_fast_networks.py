@@ -4,8 +4,8 @@ Tolerances: both paths compute in float32 and differ only in the order of the su
 at 640x480 with OpenVINO: L2-normalised EfficientNet cells 4e-6, XFeat descriptors 5e-6, scores 4e-6), so
 the bounds below sit ~100x above what was measured and far below what changes a decision; the decisions
 themselves (top-1 place, the reference with most inliers) must be identical. The real networks use the
-user's cache (exported once per machine, checked against PyTorch at every load); the runtime layer's own
-tests use a private one.
+user's cache (exported once per machine, checked against PyTorch once per file, runtime and network code);
+the runtime layer's own tests use a private one.
 """
 
 from __future__ import annotations
@@ -153,6 +153,52 @@ def test_the_cache_is_reused_and_a_corrupt_file_rebuilt(tiny) -> None:
     assert np.abs(third(x)[0].numpy() - want).max() < 1e-5
     assert len(exports) == 2 and third.runtime == first.runtime
     assert not [p for p in exports[0].parent.iterdir() if p.suffix == ".tmp"]
+
+
+def counting_eager(monkeypatch) -> list[tuple[int, ...]]:
+    """The input shape of every eager forward pass a CompiledNetwork makes (its check's among them)."""
+    calls: list[tuple[int, ...]] = []
+    real = CompiledNetwork._eager
+    monkeypatch.setattr(
+        CompiledNetwork, "_eager", lambda self, x: (calls.append(tuple(x.shape)), real(self, x))[1]
+    )
+    return calls
+
+
+def test_a_passed_check_is_remembered_until_the_file_runtime_or_code_change(tiny, monkeypatch) -> None:
+    module, weights, exports = tiny
+    calls = counting_eager(monkeypatch)
+    x = torch.rand(1, 3, 16, 24)
+    first = CompiledNetwork(module, "tiny", weights)
+    accelerated(first)
+    first(x)
+    assert len(calls) == 1  # checked once against PyTorch
+    CompiledNetwork(module, "tiny", weights)(x)
+    assert len(calls) == 1  # the same file, runtime and code: the check is not repeated
+    monkeypatch.setattr(runtime, "runtime_version", lambda name: "another")
+    CompiledNetwork(module, "tiny", weights)(x)
+    assert len(calls) == 2  # a new runtime version checks again
+    monkeypatch.setattr(runtime, "code_fingerprint", lambda module: "changed layers")
+    CompiledNetwork(module, "tiny", weights)(x)
+    assert len(calls) == 3  # so does changed network code
+    assert len(exports) == 1
+
+
+def test_a_cached_file_of_another_network_is_caught_though_a_check_was_remembered(tiny, monkeypatch) -> None:
+    module, weights, exports = tiny
+    x = torch.rand(1, 3, 16, 24)
+    accelerated(CompiledNetwork(module, "tiny", weights))
+    CompiledNetwork(module, "tiny", weights)(x)
+    other = Tiny().eval()
+    with torch.no_grad():
+        other.conv.weight.mul_(-1.0)
+    runtime.export_onnx(other, x, exports[0])  # the cache now holds a network that answers differently
+    calls = counting_eager(monkeypatch)
+    net = CompiledNetwork(module, "tiny", weights)
+    assert np.abs(net(x)[0].numpy() - module(x).detach().numpy()).max() < 1e-5
+    # checked (the file is not the one that passed), found wrong, exported again: the export is the file
+    # that passed before, so its remembered check holds
+    assert len(calls) == 1 and net.runtime != "torch" and len(exports) == 3
 
 
 EXPORT_ONE = """

@@ -7,14 +7,24 @@ meets, the file cached under `cache_dir()` by a hash of the weights, the size an
 loaded by the runtime the caller names. Without the runtime package, or when an export or a compile
 fails, or the compiled network disagrees with PyTorch, it warns once and runs the module eagerly.
 
+A passed check against PyTorch is remembered beside the cached file, keyed by what could change the
+answer: the file's bytes, the runtime's version and the code of every layer class (their source and
+their packages' versions). Checking costs an eager forward pass, seconds at a process's start, so a
+command that starts often (an ingest of a few frames) pays it once per change, not once per run.
+
 OpenVINO runs in f32 (its bf16 default on AMX CPUs is ~3x faster but ~4% off on EfficientNet-Lite).
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import hashlib
+import importlib.metadata
 import importlib.util
+import inspect
 import os
+import sys
 import tempfile
 import threading
 import warnings
@@ -56,6 +66,50 @@ def file_digest(path: Path) -> str:
     return digest.hexdigest()
 
 
+@functools.cache
+def _distributions() -> dict[str, list[str]]:
+    """Top-level import name -> the distributions providing it (a scan of every installed package)."""
+    return importlib.metadata.packages_distributions()
+
+
+@functools.cache
+def package_version(top: str) -> str:
+    """The version of the package imported as `top`: its `__version__`, its distribution's of the same
+    name, else those of the distributions providing it ("" when none is known)."""
+    version = getattr(sys.modules.get(top), "__version__", None)
+    if isinstance(version, str):
+        return version
+    versions = []
+    for name in [top, *_distributions().get(top, [])]:
+        try:
+            versions.append(f"{name}=={importlib.metadata.version(name)}")
+        except importlib.metadata.PackageNotFoundError:
+            continue
+        if name == top:
+            break
+    return ",".join(versions)
+
+
+def code_fingerprint(module: torch.nn.Module) -> str:
+    """sha256 over the source files and package versions of every layer class in `module`."""
+    digest = hashlib.sha256()
+    for cls in sorted({type(m) for m in module.modules()}, key=lambda c: f"{c.__module__}.{c.__qualname__}"):
+        top = cls.__module__.split(".")[0]
+        digest.update(f"{cls.__module__}.{cls.__qualname__}|{package_version(top)}".encode())
+        # a class without a readable source file (a builtin): its name and version stand for it
+        with contextlib.suppress(TypeError, OSError):
+            digest.update(Path(inspect.getsourcefile(cls) or "").read_bytes())
+    return digest.hexdigest()
+
+
+def runtime_version(runtime: str) -> str:
+    """The installed version of a runtime's package ("" when unknown)."""
+    try:
+        return importlib.metadata.version(runtime)
+    except importlib.metadata.PackageNotFoundError:
+        return ""
+
+
 def resolve_runtime(runtime: str) -> str:
     """The runtime to use for a `runtime` setting: "auto" is OpenVINO, else ONNX Runtime, else torch."""
     if runtime not in RUNTIMES:
@@ -93,12 +147,41 @@ def export_onnx(module: torch.nn.Module, example: torch.Tensor, path: Path) -> N
             os.unlink(tmp)
 
 
+def _read_text(path: Path) -> str | None:
+    try:
+        return path.read_text()
+    except (OSError, UnicodeDecodeError):
+        return None
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    """Write `text` to `path` through a temp file; a cache that cannot be written only costs a re-check."""
+    tmp = None
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}-", suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except OSError:
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def load_openvino(path: Path, threads: int) -> Run:
     """An OpenVINO CPU network in f32, one infer request per calling thread (a request is not shareable)."""
     import openvino as ov
 
-    config = {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32"}
-    compiled = ov.Core().compile_model(str(path), "CPU", {**config, "PERFORMANCE_HINT": "LATENCY"})
+    # CACHE_DIR keeps OpenVINO's compiled blob (a later process loads it 2-3x faster than it compiles).
+    # The model is read first: a blob is then keyed by the graph and weights, where one compiled from a
+    # path is keyed by the path and would outlive a re-export of different content.
+    config = {
+        "INFERENCE_NUM_THREADS": threads,
+        "INFERENCE_PRECISION_HINT": "f32",
+        "PERFORMANCE_HINT": "LATENCY",
+        "CACHE_DIR": str(path.parent / "openvino"),
+    }
+    core = ov.Core()
+    compiled = core.compile_model(core.read_model(str(path)), "CPU", config)
     local = threading.local()
 
     def run(x: np.ndarray) -> list[np.ndarray]:
@@ -192,13 +275,23 @@ class CompiledNetwork:
             return self._checked(path, probe)
 
     def _checked(self, path: Path, probe: torch.Tensor) -> Run:
-        """The runtime's network from `path`, once it reproduces PyTorch on `probe`."""
+        """The runtime's network from `path`, once it reproduces PyTorch on `probe` (now or remembered)."""
         run = LOADERS[self.runtime](path, torch.get_num_threads())
+        stamp = path.with_name(f"{path.name}.{self.runtime}.checked")
+        key = self._check_key(path)
+        if _read_text(stamp) == key:
+            return run
         for want, have in zip(self._eager(probe), run(probe.numpy()), strict=True):
             tolerance = AGREEMENT * max(float(want.abs().max()), 1e-6)
             if have.shape != tuple(want.shape) or float(np.abs(have - want.numpy()).max()) > tolerance:
                 raise VprdbError(f"{self.runtime} disagrees with PyTorch at input size {tuple(probe.shape)}")
+        _write_atomically(stamp, key)
         return run
+
+    def _check_key(self, path: Path) -> str:
+        """What a remembered check holds for: this file, this runtime and this network code."""
+        runtime = f"{self.runtime}=={runtime_version(self.runtime)}"
+        return f"{file_digest(path)} {runtime} {code_fingerprint(self.module)}"
 
     def _fall_back(self, reason: str) -> None:
         warnings.warn(f"{self.name}: running eager PyTorch ({reason})", RuntimeWarning, stacklevel=3)
