@@ -32,7 +32,7 @@ import numpy as np
 from vprdb import scoring
 from vprdb.config import QuerySettings, SequenceSettings
 from vprdb.evaluate import Correctness, load_ground_truth
-from vprdb.evaluate.collect import QueryTrace
+from vprdb.evaluate.collect import QueryTrace, ranked_as_queried
 from vprdb.evaluate.table import SequenceRows
 from vprdb.models.matchers import (
     ESTIMATORS,
@@ -180,7 +180,7 @@ def ranked_trace(loc: Localizer, query: Query, pairs: list[Pair], inliers: np.nd
         Candidate(int(i), float(d), float(s), int(k), int(p.n_ref), float(s))
         for i, d, s, k, p in zip(query.ids, query.dists, paper, inliers, pairs, strict=True)
     ]
-    ranked = loc.rank(candidates)
+    ranked, verified = ranked_as_queried(loc, candidates)
     return QueryTrace(
         query.name,
         np.array([c.place_id for c in ranked]),
@@ -189,6 +189,8 @@ def ranked_trace(loc: Localizer, query: Query, pairs: list[Pair], inliers: np.nd
         loc.confidence(ranked),
         np.array([c.inliers for c in ranked]),
         np.array([c.global_distance for c in ranked]),
+        np.array([c.kept_keypoints for c in ranked]),
+        verified,
     )
 
 

@@ -6,9 +6,10 @@ Without MAP and QUERY_FOLDER: bench_pipeline's cached GardensPoint day_right map
 and its night_right frames, or the synthetic street without the real data. Each configuration streams
 the same frames through `answer_stream` (what `vprdb query` runs), after one warm-up frame, in
 alternation with the others so that a busy machine slows them alike: single frame and `--sequence`,
-with the default verifier and with the paper's RANSAC, verifying all candidates or (with `--sequence`)
-only those a trusted track finds plausible. Rates are frames over wall time; "verified" is the mean
-number of candidates matched per frame. The default rows are judged against the real-time targets.
+with the default verifier and with the paper's RANSAC, verifying all candidates or only some: a single
+frame stops at a decisive candidate, a `--sequence` frame verifies those a trusted track finds
+plausible. Rates are frames over wall time; "verified" is the mean number of candidates matched per
+frame. The default rows are judged against the real-time targets.
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ CONFIGS = tuple(
     dict.fromkeys(
         (
             StreamConfig(DEFAULT_ESTIMATOR, False),
+            StreamConfig(DEFAULT_ESTIMATOR, False, verify_all=True),
             StreamConfig("ransac", False),
             StreamConfig(DEFAULT_ESTIMATOR, True),
             StreamConfig(DEFAULT_ESTIMATOR, True, verify_all=True),
@@ -76,7 +78,8 @@ def stream_chunk(store: MapStore, config: StreamConfig, frames: list, tracker_st
     """Localize one chunk of the stream; the tracker (the filter's belief) carries over between chunks."""
     key = config.name
     if key not in tracker_state:
-        localizer = Localizer(store, QuerySettings(estimator=config.estimator))
+        stop = None if config.verify_all else QuerySettings.decisive_z
+        localizer = Localizer(store, QuerySettings(estimator=config.estimator, decisive_z=stop))
         settings = SequenceSettings(verify_reach=None) if config.verify_all else SequenceSettings()
         tracker = TrajectoryTracker(localizer, settings, reset_gap_s=1e9) if config.sequence else None
         list(answer_stream(localizer, frames[:1]))  # warm-up: lazy initialisation in the runtimes

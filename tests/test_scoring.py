@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -77,6 +78,34 @@ def test_a_map_whose_wrong_pairs_verify_well_needs_more_inliers_to_be_convinced(
     assert scoring.verification_gate(inliers, noisy) < 1.0 == scoring.verification_gate(inliers, quiet)
 
 
+def test_a_selection_that_keeps_few_keypoints_meets_a_chance_level_lowered_as_much():
+    rng = np.random.default_rng(3)
+    # Wrong pairs of the map verify with ~30 inliers over all 2048 keypoints of a place (a fundamental
+    # matrix's chance consensus); an ES+PS selection keeps 500 of them, so its wrong candidates verify
+    # with ~7 and its right one, global rank 12, with 25: below the full-keypoint level, far above its own.
+    calibration = scoring.calibrate(rng.poisson(30.0, 300), np.full(300, 2048))
+    kept = np.full(C, 500)
+    right_first = 0
+    for _ in range(100):
+        inliers, distances = rng.poisson(30.0 * 500 / 2048, C), np.sort(rng.uniform(0.9, 1.3, C))
+        inliers[12] = 25
+        assert scoring.verification_gate(inliers, calibration) == 0.0  # unscaled: the gate stays shut
+        assert scoring.verification_gate(inliers, calibration, kept) == 1.0
+        right_first += (
+            scoring.rank_order(scoring.fused_score(inliers, distances, calibration, n_ref=kept))[0] == 12
+        )
+    assert right_first == 100
+    # all keypoints kept: the level is the calibration's own
+    assert scoring.chance_level(calibration, np.full(C, 2048)) == pytest.approx(calibration.level)
+
+
+def test_a_calibration_stored_without_its_keypoints_ranks_as_before():
+    record = {"level": float(np.log1p(30.0)), "spread": 0.2, "floor": float(np.log1p(40.0)), "pairs": 120}
+    legacy = scoring.Calibration.from_dict(record)
+    assert legacy.keypoints == 0.0
+    assert scoring.chance_level(legacy, np.full(C, 500)) == legacy.level
+
+
 def test_flat_shortlists_and_tiny_ones_give_finite_scores_in_retrieval_order():
     distances = np.linspace(1.0, 1.4, C)
     assert list(scoring.rank_order(scoring.fused_score(np.full(C, 10), distances))) == list(range(C))
@@ -86,9 +115,10 @@ def test_flat_shortlists_and_tiny_ones_give_finite_scores_in_retrieval_order():
 
 
 def test_a_calibration_round_trips_through_json():
-    calibration = scoring.calibrate(np.array([5, 9, 11, 300, 7]))
+    calibration = scoring.calibrate(np.array([5, 9, 11, 300, 7]), np.array([2048, 2000, 1990, 2048, 1500]))
     again = scoring.Calibration.from_dict(json.loads(json.dumps(calibration.as_dict())))
     assert again == calibration and calibration.pairs == 5 and calibration.spread >= 0.15
+    assert calibration.keypoints == 2000
 
 
 def test_an_unknown_scoring_is_refused_by_name():
@@ -196,3 +226,46 @@ def test_candidates_built_from_their_inliers_alone_rank_by_them(street_map):
         finally:
             localizer.close()
     assert ranked[0].place_id == 7
+
+
+def test_verification_stops_at_the_first_step_where_a_candidate_is_decisive():
+    calibration = scoring.calibrate(np.random.default_rng(4).poisson(30.0, 300), np.full(300, 2048))
+    kept = np.full(C, 2048)
+    chance = np.full(C, 30)
+    decisive = chance.copy()
+    decisive[10] = 400  # eleventh by retrieval: seen in the step that verifies the 11th and 12th
+    assert scoring.verified_count(decisive, calibration, kept, 8.0, first=8, step=2) == 12
+    assert scoring.verified_count(chance, calibration, kept, 8.0, first=8, step=2) == C
+    decisive[0] = 400  # decisive within the first 8: those are always verified
+    assert scoring.verified_count(decisive, calibration, kept, 8.0, first=8, step=2) == 8
+    # a map without a calibration has no scale for chance: everything is verified
+    assert scoring.verified_count(decisive, scoring.NEUTRAL, kept, 8.0, first=8, step=2) == C
+
+
+def test_a_single_frame_query_stops_where_evaluation_says_it_does(street_map, street):
+    from vprdb.evaluate.collect import ranked_as_queried
+
+    paths = sorted(street.query.glob("*.jpg"))[::3]
+    images = [to_working(decode_image(p.read_bytes(), p.name)) for p in paths]
+    # a low bar, so that the street's verifications are decisive early
+    settings = QuerySettings(mode="vanilla", decisive_z=1.0, min_verified=4)
+    with MapStore.open(street_map, readonly=True) as store:
+        stopping = Localizer(store, settings)
+        full = Localizer(store, dataclasses.replace(settings, decisive_z=None))
+        try:
+            stopped_counts = []
+            for image in images:
+                result = stopping.localize(image)
+                every = full.localize(image)
+                assert len(every.candidates) == full.top_c  # without the stop, all are verified
+                ranked, verified = ranked_as_queried(
+                    stopping, sorted(every.candidates, key=lambda c: c.global_distance)
+                )
+                count = len(every.candidates) if verified is None else verified
+                assert len(result.candidates) == count >= 4
+                assert result.best.place_id == ranked[0].place_id
+                stopped_counts.append(count)
+        finally:
+            stopping.close()
+            full.close()
+    assert min(stopped_counts) < full.top_c  # the stop did cut some shortlists

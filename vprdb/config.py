@@ -128,6 +128,12 @@ class QuerySettings:
     cache_places: int = 256  # kept keypoints of recent candidates held in memory (a stream revisits them)
     scoring: str = "fused"  # "fused": global and local evidence (vprdb/scoring.py); "paper": inliers only
     soft_power: float = 4.0  # a soft mode's inlier weight: PS utility ^ soft_power (docs/soft-weighting.md)
+    # Single frames under the fused ranking: verify the first min_verified candidates by retrieval, then
+    # `threads` at a time, and stop once one stands decisive_z wrong-pair spreads above chance (None:
+    # verify all C). Picked on GardensPoint day_right -> night_right: 13 of 20 verified at the same
+    # Recall@1 in every selection mode (docs/scoring.md).
+    decisive_z: float | None = 8.0
+    min_verified: int = 10
 
     def __post_init__(self) -> None:
         if self.mode not in SELECTION_MODES:
@@ -141,6 +147,9 @@ class QuerySettings:
             raise VprdbError(f"scoring must be one of {', '.join(SCORINGS)} (got {self.scoring!r})")
         if not _is_number(self.soft_power) or not 0 <= self.soft_power <= 64:
             raise VprdbError(f"soft_power must be a number in 0..64 (got {self.soft_power!r})")
+        if self.decisive_z is not None and (not _is_number(self.decisive_z) or not self.decisive_z > 0):
+            raise VprdbError(f"decisive_z must be a positive number or None (got {self.decisive_z!r})")
+        _check_int("min_verified", self.min_verified, 1, 10_000)
         if self.mode == "clusters" and not self.clusters:
             raise VprdbError("mode 'clusters' needs a cluster list (--clusters 0,3,5)")
 

@@ -14,7 +14,10 @@ places are wrong, so the shortlist is the query's own sample of wrong-place valu
 - global: z of the distance below the shortlist's median, in the shortlist's robust spread;
 - fused = gate * local_weight * local + global, where the gate in [0, 1] says how far the shortlist's
   best verification rises above what the map's own wrong pairs reach by chance (their median, in their
-  spread): a shortlist that verifies no better than wrong places do keeps its global order.
+  spread): a shortlist that verifies no better than wrong places do keeps its global order. Chance
+  inliers grow with the keypoints matched, and the wrong pairs were verified over all of a place's
+  keypoints, so a selection that keeps fewer (ES+PS at a small top X) meets a chance level lowered by
+  the share it keeps (`chance_level`); unscaled, the gate closed on right answers at storage 0.5.
 
 Flat verification leaves the global order standing; one decisive verification overrides it. The map
 contributes only its wrong pairs: its positive pairs are same-condition (day against day) and overstate
@@ -36,14 +39,16 @@ MAD_TO_STD = 1.4826
 
 @dataclass(frozen=True)
 class ScoringConf:
-    """Settings of the fused score; `local_weight` was chosen on GardensPoint day_right -> night_right."""
+    """Settings of the fused score; `local_weight` was chosen on GardensPoint day_right -> night_right
+    with the fundamental-matrix verifier (docs/scoring.md)."""
 
-    local_weight: float = 3.0  # local z units per global z unit
+    local_weight: float = 6.0  # local z units per global z unit
     floor_quantile: float = 0.95  # quantile of the wrong pairs' log(1 + inliers) reported as their floor
     min_spread: float = 0.15  # lower bound of any spread of log(1 + inliers)
     # confidence = sigmoid(a * fused top-1 + b * verified z of its inliers + c), fitted by logistic
-    # regression on GardensPoint day_right -> night_right (200 queries); see docs/scoring.md
-    confidence_weights: tuple[float, float, float] = (0.152, 0.198, -1.361)
+    # regression on GardensPoint day_right -> night_right (200 queries, vanilla, this score and verifier);
+    # see docs/scoring.md
+    confidence_weights: tuple[float, float, float] = (0.081, 0.363, -1.402)
 
 
 default_conf = ScoringConf()
@@ -56,13 +61,15 @@ class Calibration:
     level: the wrong pairs' median log(1 + inliers), where the gate starts to open; spread: their robust
     std, the unit of the gate and the lower bound of the local unit; floor: their `floor_quantile`, what
     verification reaches by chance (for people); pairs: how many wrong pairs were verified (0: no
-    evidence, the shortlist is the only null).
+    evidence, the shortlist is the only null); keypoints: the median keypoints their references offered
+    (0: not recorded, as in calibrations stored before it was; the level is then taken as it is).
     """
 
     level: float
     spread: float
     floor: float
     pairs: int
+    keypoints: float = 0.0
 
     def as_dict(self) -> dict[str, float]:
         return dataclasses.asdict(self)
@@ -70,7 +77,11 @@ class Calibration:
     @classmethod
     def from_dict(cls, values: Mapping[str, float | str]) -> Calibration:
         return cls(
-            float(values["level"]), float(values["spread"]), float(values["floor"]), int(values["pairs"])
+            float(values["level"]),
+            float(values["spread"]),
+            float(values["floor"]),
+            int(values["pairs"]),
+            float(values.get("keypoints", 0.0)),
         )
 
 
@@ -90,8 +101,11 @@ def robust_std(values: np.ndarray) -> float:
     return float(MAD_TO_STD * np.median(np.abs(values - np.median(values)))) if values.size else 0.0
 
 
-def calibrate(wrong_pair_inliers: np.ndarray, conf: ScoringConf = default_conf) -> Calibration:
-    """The map's calibration from the inliers (M,) of M verified wrong pairs; none: `NEUTRAL`."""
+def calibrate(
+    wrong_pair_inliers: np.ndarray, keypoints: np.ndarray | None = None, conf: ScoringConf = default_conf
+) -> Calibration:
+    """The map's calibration from the inliers (M,) of M verified wrong pairs and the keypoints (M,) their
+    references offered; none: `NEUTRAL`."""
     values = np.log1p(np.asarray(wrong_pair_inliers, np.float64))
     if values.size == 0:
         return NEUTRAL
@@ -100,7 +114,20 @@ def calibrate(wrong_pair_inliers: np.ndarray, conf: ScoringConf = default_conf) 
         spread=max(robust_std(values), conf.min_spread),
         floor=float(np.quantile(values, conf.floor_quantile)),
         pairs=int(values.size),
+        keypoints=float(np.median(keypoints)) if keypoints is not None and len(keypoints) else 0.0,
     )
+
+
+def chance_level(calibration: Calibration, n_ref: np.ndarray | None = None) -> float:
+    """The wrong pairs' median log(1 + inliers), for a shortlist whose candidates keep `n_ref` (C,)
+    keypoints: chance inliers scale with the keypoints offered, so the level moves by log of the share
+    the shortlist keeps of what the calibration's references offered. Unscaled without either count."""
+    if n_ref is None or calibration.keypoints <= 0 or len(n_ref) == 0:
+        return calibration.level
+    kept = float(np.median(np.asarray(n_ref, np.float64)))
+    if kept <= 0:
+        return calibration.level
+    return calibration.level + float(np.log(kept / calibration.keypoints))
 
 
 def _shortlist_z(values: np.ndarray, min_spread: float = 0.0) -> np.ndarray:
@@ -124,16 +151,19 @@ def global_evidence(distances: np.ndarray) -> np.ndarray:
     return -_shortlist_z(np.asarray(distances, np.float64))
 
 
-def verification_gate(inliers: np.ndarray, calibration: Calibration = NEUTRAL) -> float:
+def verification_gate(
+    inliers: np.ndarray, calibration: Calibration = NEUTRAL, n_ref: np.ndarray | None = None
+) -> float:
     """In [0, 1]: how far the best verification of a shortlist rises above the map's wrong pairs.
 
-    0 when no candidate verifies better than a typical wrong pair of the map (the median), 1 once the
-    best is one wrong-pair spread above it.
+    0 when no candidate verifies better than a typical wrong pair of the map (the median, at the
+    shortlist's kept keypoints `n_ref`), 1 once the best is one wrong-pair spread above it.
     """
     values = np.log1p(np.asarray(inliers, np.float64))
     if values.size == 0:
         return 0.0
-    return float(np.clip((values.max() - calibration.level) / calibration.spread, 0.0, 1.0))
+    level = chance_level(calibration, n_ref)
+    return float(np.clip((values.max() - level) / calibration.spread, 0.0, 1.0))
 
 
 def fused_score(
@@ -141,27 +171,64 @@ def fused_score(
     distances: np.ndarray,
     calibration: Calibration = NEUTRAL,
     conf: ScoringConf = default_conf,
+    n_ref: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(C,) gate * local_weight * local evidence + global evidence; higher is better."""
-    weight = conf.local_weight * verification_gate(inliers, calibration)
+    """(C,) gate * local_weight * local evidence + global evidence; higher is better.
+
+    n_ref: (C,) the candidates' kept keypoints, which set the chance level of the gate.
+    """
+    weight = conf.local_weight * verification_gate(inliers, calibration, n_ref)
     return weight * local_evidence(inliers, calibration, conf) + global_evidence(distances)
 
 
-def verified_z(inliers: float, calibration: Calibration = NEUTRAL) -> float:
-    """How many of the map's wrong-pair spreads one candidate's log(1 + inliers) lies above their median."""
-    return (float(np.log1p(inliers)) - calibration.level) / calibration.spread
+def verified_z(inliers: float, calibration: Calibration = NEUTRAL, n_ref: np.ndarray | None = None) -> float:
+    """How many of the map's wrong-pair spreads one candidate's log(1 + inliers) lies above their median
+    (at the shortlist's kept keypoints `n_ref`)."""
+    return (float(np.log1p(inliers)) - chance_level(calibration, n_ref)) / calibration.spread
+
+
+def is_decisive(
+    inliers: np.ndarray, calibration: Calibration, n_ref: np.ndarray | None, decisive_z: float
+) -> bool:
+    """Whether the best of these verified candidates stands `decisive_z` wrong-pair spreads above chance
+    (at their kept keypoints); never on a map without a calibration, which has no scale for chance."""
+    if not calibration.pairs or len(inliers) == 0:
+        return False
+    return verified_z(float(np.max(inliers)), calibration, n_ref) >= decisive_z
+
+
+def verified_count(
+    inliers: np.ndarray,
+    calibration: Calibration,
+    n_ref: np.ndarray,
+    decisive_z: float,
+    first: int,
+    step: int,
+) -> int:
+    """How many candidates, verified in retrieval order, a decisive stop verifies: the first `first`,
+    then `step` at a time until `is_decisive` holds for those verified (or all are). `inliers` and
+    `n_ref` (C,) are in retrieval order; the query verifies the same way, so this says what it did."""
+    count = min(first, len(inliers))
+    while count < len(inliers) and not is_decisive(inliers[:count], calibration, n_ref[:count], decisive_z):
+        count = min(count + max(step, 1), len(inliers))
+    return count
 
 
 def answer_confidence(
-    top_fused: float, top_inliers: float, calibration: Calibration = NEUTRAL, conf: ScoringConf = default_conf
+    top_fused: float,
+    top_inliers: float,
+    calibration: Calibration = NEUTRAL,
+    conf: ScoringConf = default_conf,
+    n_ref: np.ndarray | None = None,
 ) -> float:
     """In [0, 1]: the probability that a single-frame top-1 is right, from its fused score (how far it
     stands out of its shortlist) and its inliers against the map's wrong pairs (how far it stands out of
-    chance). A shortlist can be flat and its best still unverified, so both are needed.
+    chance, at the shortlist's kept keypoints `n_ref`). A shortlist can be flat and its best still
+    unverified, so both are needed.
     """
     a, b, c = conf.confidence_weights
     # a map never calibrated (no wrong pairs) has no scale for inliers: the fused score alone speaks
-    verified = verified_z(top_inliers, calibration) if calibration.pairs else 0.0
+    verified = verified_z(top_inliers, calibration, n_ref) if calibration.pairs else 0.0
     logit = a * top_fused + b * verified + c
     return float(1.0 / (1.0 + np.exp(-np.clip(logit, -50.0, 50.0))))
 

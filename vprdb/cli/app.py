@@ -231,8 +231,10 @@ VerifyAllOpt = Annotated[
     bool,
     typer.Option(
         "--verify-all",
-        help="Sequence filter: verify every candidate of every frame (by default a trusted track verifies "
-        "only the candidates near it and the first few by retrieval, about half as many).",
+        help="Verify every candidate of every frame. By default a single frame stops once a candidate "
+        "verifies far above chance (after the first 10 by retrieval; about 13 of 20 on GardensPoint), and "
+        "with --sequence a trusted track verifies only the candidates near it and the first few by "
+        "retrieval, about half as many.",
     ),
 ]
 

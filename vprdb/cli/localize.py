@@ -158,6 +158,7 @@ def query(
             threads=threads,
             scoring=scoring,
             soft_power=soft_power,
+            decisive_z=None if verify_all else QUERY_DEFAULTS.decisive_z,
         )
         store = MapStore.open(map, readonly=True)
         done = skipped = 0
@@ -395,6 +396,7 @@ def eval_cmd(
                 estimator=estimator,
                 scoring=scoring,
                 soft_power=soft_power,
+                decisive_z=None if verify_all else QUERY_DEFAULTS.decisive_z,
                 sequence=SequenceSettings(
                     max_speed=max_speed,
                     jump_probability=jump_probability,

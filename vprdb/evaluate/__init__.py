@@ -59,12 +59,14 @@ def evaluate(
     threads: int = QuerySettings.threads,
     scoring: str = QuerySettings.scoring,
     soft_power: float = QuerySettings.soft_power,
+    decisive_z: float | None = QuerySettings.decisive_z,
     progress: Callable[[int], None] | None = None,
 ) -> EvalReport:
     """Run every query once through retrieval and every (matcher, mode) through verification.
 
     `sweep` lists top-X values to run the PS and ES+PS modes among `modes` with (the paper's Fig. 4);
-    `soft_power` is the soft modes' exponent on PS utility.
+    `soft_power` is the soft modes' exponent on PS utility; `decisive_z` the single-frame stop at a
+    decisive candidate (None: every candidate verified), which the single-frame rows follow.
     """
     start = time.perf_counter()
     query = QuerySettings(  # its matcher's verifier is the one the ranking's calibration must fit
@@ -74,6 +76,7 @@ def evaluate(
         scoring=scoring,
         soft_power=soft_power,
         estimator=estimator,
+        decisive_z=decisive_z,
     )
     localizer = Localizer(store, query)
     try:

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..config import QuerySettings
 from ..errors import VprdbError
-from ..pipeline import Localizer, prepare_frame
+from ..pipeline import Candidate, Localizer, prepare_frame
 from ..sources import Frame
 from ..types import LocalFeatures, MatchResult
 from ..utility import DEFAULT_TOP_X, UtilityView, keypoint_mask, keypoint_weights
@@ -29,6 +29,8 @@ class QueryTrace:
     confidence: float = float("nan")
     inliers: np.ndarray | None = None  # (C,) in ranked order, what the sequence filter's pruning re-ranks
     distances: np.ndarray | None = None  # (C,) global distances, in ranked order
+    kept: np.ndarray | None = None  # (C,) the candidates' kept keypoints, in ranked order
+    verified: int | None = None  # how many candidates a single-frame query verified (None: all)
 
     @property
     def top_score(self) -> float:
@@ -134,6 +136,20 @@ class Collected:
     skipped: list[str] = field(default_factory=list)
 
 
+def ranked_as_queried(
+    localizer: Localizer, candidates: list[Candidate]
+) -> tuple[list[Candidate], int | None]:
+    """A fully verified shortlist ranked as `vprdb query` answers a single frame, and how many of it the
+    query verified (None: all). Where the query stops at a decisive candidate, the candidates it would
+    not have verified follow the ranked ones in retrieval order, so Recall@N still reads the shortlist."""
+    retrieval = sorted(range(len(candidates)), key=lambda j: candidates[j].global_distance)
+    count = localizer.verified_count([candidates[j] for j in retrieval])
+    if count >= len(candidates):
+        return localizer.rank(candidates), None
+    ranked = localizer.rank([candidates[j] for j in retrieval[:count]])
+    return ranked + [candidates[j] for j in retrieval[count:]], count
+
+
 def collect(
     localizer: Localizer,
     frames: Iterable[Frame],
@@ -178,7 +194,7 @@ def collect(
             results, seconds = matched[key]
             cfg.match_s += seconds
             candidates = localizer.candidates(features, ids, dists, kept_refs, results, weights)
-            ranked = localizer.rank(candidates)
+            ranked, verified = ranked_as_queried(localizer, candidates)
             ranked_ids = [c.place_id for c in ranked]
             cfg.correct.append(judge.flags(target, ranked_ids))
             cfg.traces.append(
@@ -190,6 +206,8 @@ def collect(
                     localizer.confidence(ranked),
                     np.array([c.evidence for c in ranked]),
                     np.array([c.global_distance for c in ranked]),
+                    np.array([c.kept_keypoints for c in ranked]),
+                    verified,
                 )
             )
         out.queries += 1

@@ -80,7 +80,9 @@ def filter_traces(
 ) -> tuple[list[np.ndarray], np.ndarray]:
     """Run the causal place filter over a query stream's shortlists, in stream order, as `vprdb query
     --sequence` does: once the track is trusted, only the candidates it finds plausible count, ranked
-    anew among themselves (traces without inliers and distances are taken whole).
+    anew among themselves; a frame whose single-frame answer stopped at a decisive candidate is ranked
+    anew over all of them, as the sequence query verifies all (traces without inliers and distances are
+    taken whole).
 
     Returns each frame's ranked answer (the filter's answer first, then the places of highest belief)
     and (Q,) the confidence of each answer (what `vprdb query --sequence` writes).
@@ -93,13 +95,16 @@ def filter_traces(
         if trace.inliers is not None and trace.distances is not None:
             retrieval = np.argsort(trace.distances, kind="stable")
             keep = retrieval[place_filter.plausible(rows[retrieval])]
-            if keep.size < rows.size:
+            if keep.size < rows.size or trace.verified is not None:
                 inliers, distances = trace.inliers[keep], trace.distances[keep]
-                fused = scoring.fused_score(inliers, distances, calibration)
+                kept = trace.kept[keep] if trace.kept is not None else None
+                fused = scoring.fused_score(inliers, distances, calibration, n_ref=kept)
                 order = keep[scoring.rank_order(fused)]
                 rows, scores = rows[order], trace.scores[order]
                 top = int(np.argmax(fused))
-                frame_confidence = scoring.answer_confidence(fused[top], inliers[top], calibration)
+                frame_confidence = scoring.answer_confidence(
+                    fused[top], inliers[top], calibration, n_ref=kept
+                )
         step = place_filter.update(rows, scores)
         top = np.argsort(-place_filter.belief, kind="stable")[: max(RECALL_AT)]
         ranked = [step.answer, *[int(i) for i in top if i != step.answer]][: max(RECALL_AT)]

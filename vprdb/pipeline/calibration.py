@@ -86,7 +86,8 @@ def measure_calibration(
 
     with threadpool_limits(1, user_api="blas"), ThreadPoolExecutor(max(1, threads)) as pool:
         counts = np.array(list(pool.map(inliers, pairs)))
-    return scoring.calibrate(counts)
+    offered = np.array([len(features[int(ids[b])]) for _, b in pairs])
+    return scoring.calibrate(counts, offered)
 
 
 def calibrate_map(store: MapStore) -> scoring.Calibration:

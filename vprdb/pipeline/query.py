@@ -198,6 +198,51 @@ class Localizer:
         results = self.match(features, ids, refs, matcher)
         return self.candidates(features, ids, dists, refs, results, weights), results
 
+    def stops_early(self, plausible: object = None) -> bool:
+        """Whether a single frame's verification stops at a decisive candidate (`QuerySettings.decisive_z`):
+        under the fused ranking only, and not when the sequence filter has chosen what to verify."""
+        return plausible is None and self.query.decisive_z is not None and self.query.scoring == "fused"
+
+    def verified_count(self, candidates: list[Candidate]) -> int:
+        """How many of a shortlist verified in full (retrieval order) the decisive stop would have
+        verified: what `localize` does, for evaluation, which verifies every candidate."""
+        if not self.stops_early():
+            return len(candidates)
+        return scoring.verified_count(
+            np.array([c.inliers for c in candidates]),
+            self.calibration,
+            np.array([c.kept_keypoints for c in candidates]),
+            float(self.query.decisive_z),
+            self.query.min_verified,
+            self.query.threads,
+        )
+
+    def verify_until_decisive(
+        self,
+        features: LocalFeatures,
+        ids: np.ndarray,
+        dists: np.ndarray,
+        refs: dict[int, LocalFeatures],
+        weights: dict[int, np.ndarray] | None = None,
+    ) -> tuple[list[Candidate], list[MatchResult]]:
+        """`verify` in retrieval order: the first `min_verified`, then `threads` at a time until one
+        candidate is decisive (`scoring.is_decisive`); the candidates not verified are left out."""
+        order = np.argsort(dists, kind="stable")
+        ids, dists = ids[order], dists[order]
+        q = self.query
+        count = min(q.min_verified, len(ids))
+        results = self.match(features, ids[:count], refs)
+        n_ref = np.array([len(refs[int(i)]) for i in ids])
+        while count < len(ids):
+            inliers = np.array([r.num_inliers for r in results])
+            if scoring.is_decisive(inliers, self.calibration, n_ref[:count], float(q.decisive_z)):
+                break
+            step = min(count + q.threads, len(ids))
+            results += self.match(features, ids[count:step], refs)
+            count = step
+        ids, dists = ids[:count], dists[:count]
+        return self.candidates(features, ids, dists, refs, results, weights), results
+
     def rank(self, candidates: list[Candidate]) -> list[Candidate]:
         """Score a verified shortlist (in retrieval order) by the query's scoring; best first.
 
@@ -208,6 +253,7 @@ class Localizer:
                 np.array([c.evidence for c in candidates]),
                 np.array([c.global_distance for c in candidates]),
                 self.calibration,
+                n_ref=np.array([c.kept_keypoints for c in candidates]),
             )
             for c, value in zip(candidates, fused, strict=True):
                 c.fused = float(value)
@@ -220,7 +266,8 @@ class Localizer:
         """In [0, 1]: how likely the top of a ranked shortlist is the right place (0 for no candidate)."""
         if not ranked:
             return 0.0
-        return scoring.answer_confidence(ranked[0].fused, ranked[0].evidence, self.calibration)
+        n_ref = np.array([c.kept_keypoints for c in ranked])
+        return scoring.answer_confidence(ranked[0].fused, ranked[0].evidence, self.calibration, n_ref=n_ref)
 
     def rematch(self, image: np.ndarray, place_id: int) -> tuple[LocalFeatures, MatchResult]:
         """The query's keypoints and their matches with one place's kept keypoints (what the view draws)."""
@@ -240,6 +287,8 @@ class Localizer:
 
         `plausible` maps the shortlist's place ids (C,) to a mask (C,) of those worth verifying (the
         sequence filter's prior, see `TrajectoryTracker.plausible`); the others are left out of the answer.
+        Without it, verification stops at a decisive candidate (`stops_early`) and the candidates left
+        unverified are left out the same way.
         """
         t0 = time.perf_counter()
         description, features, t = self.observe(image)
@@ -253,7 +302,11 @@ class Localizer:
         refs = {p: feats for p, (feats, _) in entries.items()}
         weights = self.reference_weights(entries)
         t3 = time.perf_counter()
-        candidates, results = self.verify(features, ids, dists, refs, weights=weights)
+        if self.stops_early(plausible):
+            candidates, results = self.verify_until_decisive(features, ids, dists, refs, weights)
+            ids = np.array([c.place_id for c in candidates], np.int64)
+        else:
+            candidates, results = self.verify(features, ids, dists, refs, weights=weights)
         t4 = time.perf_counter()
         ranked = self.rank(candidates)
         t5 = time.perf_counter()
