@@ -83,6 +83,11 @@ class VprdbGroup(TyperGroup):
             code = _say("interrupted", 130)
         except Exception as exc:  # the last line of defence: never a traceback
             code = _failed(exc)
+        if threading.current_thread() is threading.main_thread():
+            # The command is over and its exit code decided. Python's shutdown resets a handled SIGINT to
+            # the default action, and a Ctrl-C landing in the native libraries' teardown killed the
+            # process (-SIGINT) or crashed it (SIGSEGV); ignored, it changes nothing.
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         sys.exit(code if isinstance(code, int) else 0)
 
 
