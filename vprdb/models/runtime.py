@@ -39,7 +39,8 @@ from ..errors import VprdbError
 RUNTIMES = ("auto", "openvino", "onnxruntime", "torch")
 OPSET = 17
 # Part of every cache key: a new torch, opset or graph convention invalidates the exported files. A changed
-# network behind the same weights (a new kornia) is caught by the check against PyTorch at every load.
+# network behind the same weights (a new kornia, an edited layer) is caught by the check against PyTorch,
+# which a new package version or layer source makes run again (`code_fingerprint`).
 EXPORTER = f"torch-{torch.__version__}-opset{OPSET}-v1"
 # The compiled network must reproduce PyTorch on a probe input within this share of the output's range.
 AGREEMENT = 1e-3
