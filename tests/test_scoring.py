@@ -264,6 +264,8 @@ def test_a_single_frame_query_stops_where_evaluation_says_it_does(street_map, st
                 count = len(every.candidates) if verified is None else verified
                 assert len(result.candidates) == count >= 4
                 assert result.best.place_id == ranked[0].place_id
+                # the unverified count in the shortlist's statistics the same way on both paths
+                assert result.confidence == pytest.approx(stopping.confidence(ranked))
                 stopped_counts.append(count)
         finally:
             stopping.close()

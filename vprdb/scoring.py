@@ -187,6 +187,12 @@ def verified_z(inliers: float, calibration: Calibration = NEUTRAL, n_ref: np.nda
     return (float(np.log1p(inliers)) - chance_level(calibration, n_ref)) / calibration.spread
 
 
+def chance_inliers(calibration: Calibration, n_ref: np.ndarray | None = None) -> float:
+    """The inliers a typical wrong place gets by chance at these kept keypoints: what a candidate left
+    unverified counts as in its shortlist's statistics."""
+    return float(np.expm1(chance_level(calibration, n_ref)))
+
+
 def is_decisive(
     inliers: np.ndarray, calibration: Calibration, n_ref: np.ndarray | None, decisive_z: float
 ) -> bool:

@@ -146,8 +146,10 @@ def ranked_as_queried(
     count = localizer.verified_count([candidates[j] for j in retrieval])
     if count >= len(candidates):
         return localizer.rank(candidates), None
-    ranked = localizer.rank([candidates[j] for j in retrieval[:count]])
-    return ranked + [candidates[j] for j in retrieval[count:]], count
+    verified = [candidates[j] for j in retrieval[:count]]
+    rest = [candidates[j] for j in retrieval[count:]]
+    ranked = localizer.rank(verified, localizer.unverified_stand_ins(verified, rest))
+    return ranked + rest, count
 
 
 def collect(

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -224,9 +224,10 @@ class Localizer:
         dists: np.ndarray,
         refs: dict[int, LocalFeatures],
         weights: dict[int, np.ndarray] | None = None,
-    ) -> tuple[list[Candidate], list[MatchResult]]:
+    ) -> tuple[list[Candidate], list[MatchResult], list[Candidate]]:
         """`verify` in retrieval order: the first `min_verified`, then `threads` at a time until one
-        candidate is decisive (`scoring.is_decisive`); the candidates not verified are left out."""
+        candidate is decisive (`scoring.is_decisive`). Returns the verified candidates, their matches,
+        and the candidates left unverified (see `unverified_stand_ins`)."""
         order = np.argsort(dists, kind="stable")
         ids, dists = ids[order], dists[order]
         q = self.query
@@ -240,21 +241,37 @@ class Localizer:
             step = min(count + q.threads, len(ids))
             results += self.match(features, ids[count:step], refs)
             count = step
-        ids, dists = ids[:count], dists[:count]
-        return self.candidates(features, ids, dists, refs, results, weights), results
+        verified = self.candidates(features, ids[:count], dists[:count], refs, results, weights)
+        rest = [
+            Candidate(int(i), float(d), kept_keypoints=len(refs[int(i)]))
+            for i, d in zip(ids[count:], dists[count:], strict=True)
+        ]
+        return verified, results, self.unverified_stand_ins(verified, rest)
 
-    def rank(self, candidates: list[Candidate]) -> list[Candidate]:
+    def unverified_stand_ins(self, verified: list[Candidate], rest: list[Candidate]) -> list[Candidate]:
+        """Copies of the candidates a stop left unverified, each with the chance inliers of the verified
+        ones' keypoints: they stay in the shortlist's statistics (its median and spread describe wrong
+        places, and most unverified candidates are wrong) but never in the answer."""
+        chance = scoring.chance_inliers(self.calibration, np.array([c.kept_keypoints for c in verified]))
+        return [
+            Candidate(c.place_id, c.global_distance, kept_keypoints=c.kept_keypoints, evidence=chance)
+            for c in rest
+        ]
+
+    def rank(self, candidates: list[Candidate], unverified: Sequence[Candidate] = ()) -> list[Candidate]:
         """Score a verified shortlist (in retrieval order) by the query's scoring; best first.
 
-        Ties keep the global retrieval order.
+        `unverified`: stand-ins of the shortlist's candidates a stop left unverified, which count in the
+        fused score's shortlist statistics only. Ties keep the global retrieval order.
         """
         if candidates:
+            pool = [*candidates, *unverified]
             fused = scoring.fused_score(
-                np.array([c.evidence for c in candidates]),
-                np.array([c.global_distance for c in candidates]),
+                np.array([c.evidence for c in pool]),
+                np.array([c.global_distance for c in pool]),
                 self.calibration,
-                n_ref=np.array([c.kept_keypoints for c in candidates]),
-            )
+                n_ref=np.array([c.kept_keypoints for c in pool]),
+            )[: len(candidates)]
             for c, value in zip(candidates, fused, strict=True):
                 c.fused = float(value)
                 if self.query.scoring == "fused":
@@ -302,13 +319,14 @@ class Localizer:
         refs = {p: feats for p, (feats, _) in entries.items()}
         weights = self.reference_weights(entries)
         t3 = time.perf_counter()
+        unverified: list[Candidate] = []
         if self.stops_early(plausible):
-            candidates, results = self.verify_until_decisive(features, ids, dists, refs, weights)
+            candidates, results, unverified = self.verify_until_decisive(features, ids, dists, refs, weights)
             ids = np.array([c.place_id for c in candidates], np.int64)
         else:
             candidates, results = self.verify(features, ids, dists, refs, weights=weights)
         t4 = time.perf_counter()
-        ranked = self.rank(candidates)
+        ranked = self.rank(candidates, unverified)
         t5 = time.perf_counter()
         timings = {
             "decode": decode_ms,
