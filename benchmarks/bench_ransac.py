@@ -186,7 +186,7 @@ def ranked_trace(loc: Localizer, query: Query, pairs: list[Pair], inliers: np.nd
         np.array([c.place_id for c in ranked]),
         np.array([c.paper_score for c in ranked]),
         np.array([c.score for c in ranked]),
-        loc.confidence(ranked),
+        loc.confidence(ranked[:verified]),
         np.array([c.inliers for c in ranked]),
         np.array([c.global_distance for c in ranked]),
         np.array([c.kept_keypoints for c in ranked]),

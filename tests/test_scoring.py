@@ -248,7 +248,8 @@ def test_a_single_frame_query_stops_where_evaluation_says_it_does(street_map, st
     paths = sorted(street.query.glob("*.jpg"))[::3]
     images = [to_working(decode_image(p.read_bytes(), p.name)) for p in paths]
     # a low bar, so that the street's verifications are decisive early
-    settings = QuerySettings(mode="vanilla", decisive_z=1.0, min_verified=4)
+    # ES+PS: the candidates keep different numbers of keypoints, which set the chance level
+    settings = QuerySettings(mode="es+ps", decisive_z=1.0, min_verified=4)
     with MapStore.open(street_map, readonly=True) as store:
         stopping = Localizer(store, settings)
         full = Localizer(store, dataclasses.replace(settings, decisive_z=None))
@@ -265,7 +266,7 @@ def test_a_single_frame_query_stops_where_evaluation_says_it_does(street_map, st
                 assert len(result.candidates) == count >= 4
                 assert result.best.place_id == ranked[0].place_id
                 # the unverified count in the shortlist's statistics the same way on both paths
-                assert result.confidence == pytest.approx(stopping.confidence(ranked))
+                assert result.confidence == pytest.approx(stopping.confidence(ranked[:count]))
                 stopped_counts.append(count)
         finally:
             stopping.close()

@@ -141,7 +141,8 @@ def ranked_as_queried(
 ) -> tuple[list[Candidate], int | None]:
     """A fully verified shortlist ranked as `vprdb query` answers a single frame, and how many of it the
     query verified (None: all). Where the query stops at a decisive candidate, the candidates it would
-    not have verified follow the ranked ones in retrieval order, so Recall@N still reads the shortlist."""
+    not have verified follow the ranked ones in retrieval order, so Recall@N still reads the shortlist;
+    the query's answer is the first `count` (what its confidence is read from)."""
     retrieval = sorted(range(len(candidates)), key=lambda j: candidates[j].global_distance)
     count = localizer.verified_count([candidates[j] for j in retrieval])
     if count >= len(candidates):
@@ -205,7 +206,7 @@ def collect(
                     np.array(ranked_ids),
                     np.array([c.paper_score for c in ranked]),
                     np.array([c.score for c in ranked]),
-                    localizer.confidence(ranked),
+                    localizer.confidence(ranked[:verified]),
                     np.array([c.evidence for c in ranked]),
                     np.array([c.global_distance for c in ranked]),
                     np.array([c.kept_keypoints for c in ranked]),
