@@ -130,8 +130,8 @@ class QuerySettings:
     soft_power: float = 4.0  # a soft mode's inlier weight: PS utility ^ soft_power (docs/soft-weighting.md)
     # Single frames under the fused ranking: verify the first min_verified candidates by retrieval, then
     # `threads` at a time, and stop once one stands decisive_z wrong-pair spreads above chance (None:
-    # verify all C). Picked on GardensPoint day_right -> night_right: 13 of 20 verified at the same
-    # Recall@1 in every selection mode (docs/scoring.md).
+    # verify all C). Picked on GardensPoint day_right -> night_right: 13 of 20 verified, at the same
+    # Recall@1 in every selection mode on the replayed matches (docs/scoring.md).
     decisive_z: float | None = 8.0
     min_verified: int = 10
 
