@@ -272,3 +272,10 @@ def test_a_single_frame_query_stops_where_evaluation_says_it_does(street_map, st
             stopping.close()
             full.close()
     assert min(stopped_counts) < full.top_c  # the stop did cut some shortlists
+
+
+def test_the_steps_of_a_decisive_stop_cover_the_shortlist_once():
+    assert list(scoring.verification_steps(20, 10, 2)) == [10, 12, 14, 16, 18, 20]
+    assert list(scoring.verification_steps(11, 10, 2)) == [10, 11]
+    assert list(scoring.verification_steps(5, 10, 2)) == [5]
+    assert list(scoring.verification_steps(0, 10, 2)) == []

@@ -29,7 +29,7 @@ and synthetic traces the gate never closed on a correct answer (R@1 within 0.5 o
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -214,10 +214,21 @@ def verified_count(
     """How many candidates, verified in retrieval order, a decisive stop verifies: the first `first`,
     then `step` at a time until `is_decisive` holds for those verified (or all are). `inliers` and
     `n_ref` (C,) are in retrieval order; the query verifies the same way, so this says what it did."""
-    count = min(first, len(inliers))
-    while count < len(inliers) and not is_decisive(inliers[:count], calibration, n_ref[:count], decisive_z):
-        count = min(count + max(step, 1), len(inliers))
-    return count
+    for count in verification_steps(len(inliers), first, step):
+        if count == len(inliers) or is_decisive(inliers[:count], calibration, n_ref[:count], decisive_z):
+            return count
+    return 0
+
+
+def verification_steps(total: int, first: int, step: int) -> Iterator[int]:
+    """The counts of candidates verified after each step of a decisive stop: `first`, then `step` more
+    at a time, up to `total` (nothing for an empty shortlist)."""
+    count = min(first, total)
+    while count < total:
+        yield count
+        count = min(count + max(step, 1), total)
+    if total:
+        yield total
 
 
 def answer_confidence(

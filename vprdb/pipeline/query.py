@@ -231,20 +231,18 @@ class Localizer:
         order = np.argsort(dists, kind="stable")
         ids, dists = ids[order], dists[order]
         q = self.query
-        count = min(q.min_verified, len(ids))
-        results = self.match(features, ids[:count], refs)
         n_ref = np.array([len(refs[int(i)]) for i in ids])
-        while count < len(ids):
+        results: list[MatchResult] = []
+        count = 0
+        for count in scoring.verification_steps(len(ids), q.min_verified, q.threads):
+            results += self.match(features, ids[len(results) : count], refs)
             inliers = np.array([r.num_inliers for r in results])
             if scoring.is_decisive(inliers, self.calibration, n_ref[:count], float(q.decisive_z)):
                 break
-            step = min(count + q.threads, len(ids))
-            results += self.match(features, ids[count:step], refs)
-            count = step
         verified = self.candidates(features, ids[:count], dists[:count], refs, results, weights)
         rest = [
-            Candidate(int(i), float(d), kept_keypoints=len(refs[int(i)]))
-            for i, d in zip(ids[count:], dists[count:], strict=True)
+            Candidate(int(i), float(d), kept_keypoints=int(k))
+            for i, d, k in zip(ids[count:], dists[count:], n_ref[count:], strict=True)
         ]
         return verified, results, self.unverified_stand_ins(verified, rest)
 
