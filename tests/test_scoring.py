@@ -274,6 +274,18 @@ def test_a_single_frame_query_stops_where_evaluation_says_it_does(street_map, st
     assert min(stopped_counts) < full.top_c  # the stop did cut some shortlists
 
 
+def test_a_stored_keypoint_count_that_is_no_count_leaves_the_chance_level_as_measured():
+    for bad in (float("nan"), float("inf"), -5.0):
+        record = {"level": 3.5, "spread": 0.2, "floor": 3.8, "pairs": 120, "keypoints": bad}
+        calibration = scoring.Calibration.from_dict(record)
+        assert scoring.chance_level(calibration, np.full(C, 500)) == 3.5
+        assert np.all(
+            np.isfinite(
+                scoring.fused_score(np.arange(C), np.linspace(1, 2, C), calibration, n_ref=np.full(C, 500))
+            )
+        )
+
+
 def test_the_steps_of_a_decisive_stop_cover_the_shortlist_once():
     assert list(scoring.verification_steps(20, 10, 2)) == [10, 12, 14, 16, 18, 20]
     assert list(scoring.verification_steps(11, 10, 2)) == [10, 11]

@@ -122,7 +122,8 @@ def chance_level(calibration: Calibration, n_ref: np.ndarray | None = None) -> f
     """The wrong pairs' median log(1 + inliers), for a shortlist whose candidates keep `n_ref` (C,)
     keypoints: chance inliers scale with the keypoints offered, so the level moves by log of the share
     the shortlist keeps of what the calibration's references offered. Unscaled without either count."""
-    if n_ref is None or calibration.keypoints <= 0 or len(n_ref) == 0:
+    # not recorded (0), or a stored value that is no count (NaN, inf, negative): the level as measured
+    if n_ref is None or not 0 < calibration.keypoints < np.inf or len(n_ref) == 0:
         return calibration.level
     kept = float(np.median(np.asarray(n_ref, np.float64)))
     if kept <= 0:
