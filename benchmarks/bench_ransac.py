@@ -7,12 +7,13 @@ score with the map's stored calibration, `Localizer.rank`) and the sequence filt
 seconds inside the verification calls, the variants interleaved query by query.
 
 A variant is NAME[:key=value...]: NAME an estimator of `--estimator` or an OpenCV method (ransac, rho,
-usac_accurate, usac_prosac, ...); keys: iters (maxIters), conf (confidence), thr (px), pre (candidates
-with fewer mutual-NN matches get 0 inliers unverified), sort (1: matches by descending descriptor
-similarity first, what PROSAC-style samplers expect), refine (the K candidates with most inliers are
-verified again by the paper's RANSAC, its inliers kept), escalate (a candidate with at least N inliers
-is verified again by the paper's RANSAC), shuffle (the matches in a seeded random order: the same
-estimator with other random samples, what says how much of a difference is the estimator's own luck).
+usac_accurate, usac_prosac, ...); keys: iters (maxIters), conf (confidence), thr (px), model (homography
+or fundamental), pre (candidates with fewer mutual-NN matches get 0 inliers unverified), sort (1: matches
+by descending descriptor similarity first, what PROSAC-style samplers expect), refine (the K candidates
+with most inliers are verified again by the paper's RANSAC, its inliers kept), escalate (a candidate
+with at least N inliers is verified again by the paper's RANSAC), shuffle (the matches in a seeded
+random order: the same estimator with other random samples, what says how much of a difference is the
+estimator's own luck).
 
     python -m benchmarks.bench_ransac MAP QUERY_FOLDER --gt GT.csv [--tolerance 2] [--every 1]
         [--variants ransac,usac_accurate,ransac:iters=500] [--modes vanilla,es+ps] [--pairs F.pkl]
@@ -76,6 +77,8 @@ def parse_variant(text: str) -> Variant:
             spec = dataclasses.replace(spec, confidence=float(value))
         elif key == "thr":
             spec = dataclasses.replace(spec, threshold=float(value))
+        elif key == "model":
+            spec = dataclasses.replace(spec, model=value)
         elif key in ("pre", "refine", "escalate", "shuffle"):
             kw[key] = int(value)
         elif key == "sort":
