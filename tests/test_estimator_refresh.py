@@ -12,7 +12,7 @@ from test_store import make_record
 from vprdb.config import MapSettings
 from vprdb.pipeline import MapUtilityState, SampledMapState, switch_estimator
 from vprdb.reports import utility_report
-from vprdb.store import MapStore, downgrade_map, upgrade_map
+from vprdb.store import MapStore, downgrade_map, migrate, upgrade_map
 from vprdb.store.blobs import to_blob
 from vprdb.utility.estimator import staleness_bound
 
@@ -83,7 +83,7 @@ def test_a_sampled_map_from_before_refresh_upgrades_keeps_its_es_and_passes_the_
     # that release stored the sum of the places' PS values as the ES sum, scaled by pairs per place
     values = rows.ps_sum / np.maximum(rows.neg_count, 1)[:, None]  # 0 without negatives
     sql_blob(target, to_blob(values.sum(0), "f8"))
-    assert upgrade_map(target) == ("0003", "0004")
+    assert upgrade_map(target) == ("0003", migrate.head())
     with MapStore.open(target) as store:
         assert store.settings.utility_refresh == 2
         es_sum, _ = store.es_state()

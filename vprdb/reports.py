@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 
 from . import utility
-from .store import MapStore
+from .store import EXACT_INDEX_BELOW, MapStore
 from .utility.estimator import batch_sampled, replay_sampled, staleness_bound
 
 
@@ -35,7 +35,17 @@ def map_info(target: str) -> dict:
             },
             "clusters_per_place": float(view.presence.sum(1).mean()) if n else 0.0,
             "utility_estimator": store.utility_engine(),
+            "global_index": global_index_info(store),
         }
+
+
+def global_index_info(store: MapStore) -> dict:
+    """How a query of the map retrieves: an exact scan, or a compressed index stored or fitted."""
+    fitted_at, coded, n = store.index_status()
+    kind = "stored" if fitted_at is not None else "fitted at query start"
+    if n < EXACT_INDEX_BELOW:
+        kind = "exact"
+    return {"kind": kind, "fitted_at": fitted_at, "coded": coded, "exact_below": EXACT_INDEX_BELOW}
 
 
 def utility_report(target: str, recompute: bool = False) -> dict:

@@ -203,6 +203,8 @@ def ingest(
             report = Ingestor(store, batch_size=batch_size, strict=strict, events=on_event).run(
                 frames, traverse, conditions
             )
+            if store.index_due():
+                bar.console.print(index_line(*_store_index(store, bar, refit=False)))
             if report.ingested or (store.place_count() and store.calibration() is None):
                 bar.console.print(calibration_line(calibrate_map(store)))
     err.print(
@@ -211,6 +213,49 @@ def ingest(
     )
     if report.bad and not report.ingested and not report.duplicates:
         fail(f"{source}: no frame could be ingested ({report.bad} skipped; see the reasons above)")
+
+
+def _store_index(store, bar, refit: bool) -> tuple[bool, int, int]:
+    """Store the map's compressed global index with a progress bar; (fitted, codes written, places)."""
+    task = bar.add_task("global index", total=None, rate="")
+    fitted, coded = store.store_global_index(
+        refit=refit, progress=lambda done, total: bar.update(task, completed=done, total=total)
+    )
+    return fitted, coded, store.place_count()
+
+
+def index_line(fitted: bool, coded: int, places: int) -> str:
+    what = "fitted the global index on a sample of the map and stored it" if fitted else "global index"
+    return f"{what}: {coded} places coded ({places} in the map; new places are coded as they come)"
+
+
+@app.command("index")
+def index_cmd(
+    map: MapArg,
+    refit: Annotated[
+        bool,
+        typer.Option(help="Fit the index again on today's map and re-code every place (once it grew a lot)."),
+    ] = False,
+) -> None:
+    """Store a large map's compressed global index in the map, so that a query reads it at its start.
+
+    From 50000 places a query retrieves through a compressed index (PCA to 128 dimensions, coarse
+    lists): fitted once on a sample of the map, each place coded with 512 bytes. `ingest` stores it
+    when a map reaches that size, and codes each new place as it stores it; without it every query
+    fits the index and projects every place's descriptor at its start (23.6 s at 100k places on 2
+    cores). This command stores it for a map made before, finishes an interrupted one, or refits it.
+    A smaller map is searched exactly and does not read the stored index until it grows.
+    """
+    from ..store import EXACT_INDEX_BELOW, MapStore
+
+    with user_errors(), MapStore.open(map) as store:
+        if store.place_count() < 2:
+            raise VprdbError(f"{map}: a global index needs at least 2 places")
+        with progress_bar() as bar:
+            line = index_line(*_store_index(store, bar, refit=refit))
+        err.print(line)
+        if store.place_count() < EXACT_INDEX_BELOW:
+            err.print(f"(below {EXACT_INDEX_BELOW} places queries scan every descriptor exactly)")
 
 
 def calibration_line(calibration) -> str:
@@ -288,6 +333,16 @@ def info(
     err.print(table)
     err.print("settings: " + ", ".join(f"{k}={v}" for k, v in data["settings"].items()))
     err.print("bytes: " + ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in data["bytes"].items()))
+    index = data["global_index"]
+    if index["kind"] == "exact":
+        err.print(f"global index: exact scan (below {index['exact_below']} places)")
+    elif index["kind"] == "stored":
+        err.print(
+            f"global index: compressed, stored in the map (fitted at {index['fitted_at']} places; "
+            f"{index['coded']} of {data['places']} coded)"
+        )
+    else:
+        err.print("global index: compressed, fitted at each query start (`vprdb index MAP` stores it)")
     if data["es"]["values"]:
         err.print("ES bins (low-utility clusters): " + str(data["es"]["low_clusters"]))
         err.print(

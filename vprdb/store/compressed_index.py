@@ -15,6 +15,8 @@ Build it in one go (`CompressedIndex(place_ids, vectors)`) or stream a map that 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.linalg
 
@@ -56,6 +58,20 @@ def fit_pca(sample: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
     return mean, np.ascontiguousarray(comps, np.float32)
 
 
+@dataclass(frozen=True)
+class IndexModel:
+    """What a compressed index was fitted to, without its vectors: settings, projection, coarse lists.
+
+    A map stores it once and each place's code (`CompressedIndex.encode`), so a query rebuilds the
+    index by reading codes (`from_model` + `add_encoded`) instead of fitting and projecting.
+    """
+
+    conf: dict
+    mean: np.ndarray  # (D,) float32
+    components: np.ndarray  # (d, D) float32
+    centroids: np.ndarray  # (lists, coarse d) float32
+
+
 class CompressedIndex:
     def __init__(self, place_ids: np.ndarray, vectors: np.ndarray, conf: dict | None = None) -> None:
         """Fit on the map's own vectors and index all of them (the map fits in memory)."""
@@ -71,23 +87,38 @@ class CompressedIndex:
         index._setup(_matrix(sample, len(sample)), size_hint, conf)
         return index
 
+    @classmethod
+    def from_model(cls, model: IndexModel) -> CompressedIndex:
+        """An empty index of a stored model; fill it with `add_encoded` (or `add`)."""
+        index = cls.__new__(cls)
+        index._start(model.conf, model.mean, model.components, model.centroids)
+        return index
+
     def _setup(self, sample: np.ndarray, size_hint: int, conf: dict | None) -> None:
-        self.conf = {**default_conf, **(conf or {})}
+        conf = {**default_conf, **(conf or {})}
         if len(sample) < 2:
             raise VprdbError("a compressed index needs at least 2 vectors to fit on")
-        self._input_dim = int(sample.shape[1])
-        self.mean, self.components = fit_pca(sample[: self.conf["pca_samples"]], int(self.conf["dim"]))
-        reduced = self._project(sample[: self.conf["train_size"]])
-        lists = self.conf["lists"] or int(round(np.sqrt(max(size_hint, 1))))
+        mean, components = fit_pca(sample[: conf["pca_samples"]], int(conf["dim"]))
+        reduced = (sample[: conf["train_size"]] - mean) @ components.T
+        lists = conf["lists"] or int(round(np.sqrt(max(size_hint, 1))))
         lists = int(np.clip(lists, 1, len(reduced)))
-        self._coarse_dim = min(int(self.conf["coarse_dim"]), reduced.shape[1])
-        self.centroids = fit_kmeans(
-            reduced[:, : self._coarse_dim],
+        coarse_dim = min(int(conf["coarse_dim"]), reduced.shape[1])
+        centroids = fit_kmeans(
+            reduced[:, :coarse_dim],
             lists,
-            seed=int(self.conf["seed"]),
+            seed=int(conf["seed"]),
             max_cells=None,  # train_size already caps the sample
-            iterations=int(self.conf["iterations"]),
+            iterations=int(conf["iterations"]),
         )
+        self._start(conf, mean, components, centroids)
+
+    def _start(self, conf: dict, mean: np.ndarray, components: np.ndarray, centroids: np.ndarray) -> None:
+        self.conf = {**default_conf, **conf}
+        self.mean = np.asarray(mean, np.float32)
+        self.components = np.asarray(components, np.float32)
+        self.centroids = np.asarray(centroids, np.float32)
+        self._input_dim = int(self.mean.shape[0])
+        self._coarse_dim = int(self.centroids.shape[1])
         empty = np.zeros(0, np.int64)
         full = np.zeros((0, self._input_dim), np.float32) if self.conf["keep_full"] else None
         self._chunks: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = [
@@ -95,19 +126,39 @@ class CompressedIndex:
         ]
         self._built = False
 
+    @property
+    def model(self) -> IndexModel:
+        return IndexModel(dict(self.conf), self.mean, self.components, self.centroids)
+
     def _project(self, x: np.ndarray) -> np.ndarray:
         return (np.asarray(x, np.float32) - self.mean) @ self.components.T
+
+    def encode(self, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lists (N,) int64, reduced (N, d) float32) of vectors: what `add_encoded` files."""
+        x = _matrix(vectors, len(vectors))
+        if x.shape[1] != self._input_dim:
+            raise VprdbError(f"vectors have dimension {x.shape[1]}, the index {self._input_dim}")
+        reduced = self._project(x)
+        return nearest(reduced[:, : self._coarse_dim], self.centroids), reduced
 
     def add(self, place_ids: np.ndarray, vectors: np.ndarray) -> None:
         """Project and file a chunk of vectors (the full ones are dropped unless `keep_full`)."""
         ids = np.asarray(place_ids, np.int64)
         x = _matrix(vectors, len(ids))
-        if x.shape[1] != self._input_dim:
-            raise VprdbError(f"vectors have dimension {x.shape[1]}, the index {self._input_dim}")
-        reduced = self._project(x)
-        lists = nearest(reduced[:, : self._coarse_dim], self.centroids)
+        lists, reduced = self.encode(x)
         full = np.array(x, np.float32) if self.conf["keep_full"] else None
         self._chunks.append((ids, reduced.astype(self.conf["dtype"]), lists, full))
+        self._built = False
+
+    def add_encoded(self, place_ids: np.ndarray, lists: np.ndarray, reduced: np.ndarray) -> None:
+        """File a chunk `encode` gave (an index that keeps the full vectors needs `add`)."""
+        if self.conf["keep_full"]:
+            raise VprdbError("an index that keeps the full vectors is filled with add()")
+        ids = np.asarray(place_ids, np.int64)
+        reduced = _matrix(reduced, len(ids))
+        if reduced.shape[1] != self.components.shape[0]:
+            raise VprdbError(f"codes have dimension {reduced.shape[1]}, the index {self.components.shape[0]}")
+        self._chunks.append((ids, reduced.astype(self.conf["dtype"]), np.asarray(lists, np.int64), None))
         self._built = False
 
     def _build(self) -> None:

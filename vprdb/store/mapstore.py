@@ -25,10 +25,10 @@ from ..utility import UtilityState, UtilityView
 from . import engine as eng
 from . import migrate
 from .blobs import from_blob, stack_blobs, to_blob
-from .compressed_index import CompressedIndex
+from .compressed_index import CompressedIndex, IndexModel
 from .compressed_index import default_conf as compressed_default_conf
 from .index import GlobalIndex
-from .reads import columns, keypoints_of, place_index, slices_of, utility_rows
+from .reads import codes_in, columns, keypoints_of, place_index, slices_of, stored_index_model, utility_rows
 from .records import PlaceIndex, PlaceInfo, TraverseInfo, UtilityRows
 from .schema import (
     MAP_TABLES,
@@ -36,6 +36,7 @@ from .schema import (
     keypoints,
     map_meta,
     place_clusters,
+    place_codes,
     place_ranks,
     places,
     traverses,
@@ -47,6 +48,8 @@ from .writer import MapWriter
 PG_WRITE_LOCK_KEY = 0x7670726462
 # Maps this large get a compressed global index (an exact scan of 50k x 1792 float32 is ~360 MB).
 EXACT_INDEX_BELOW = 50_000
+# The places whose compressed-index code is not stored yet.
+_uncoded = ~sa.exists().where(place_codes.c.place_id == places.c.id)
 
 
 def _reads_stored_arrays(method: Callable) -> Callable:
@@ -304,8 +307,9 @@ class MapStore:
     ) -> GlobalIndex | CompressedIndex:
         """Every place's VLAD vector in memory: exact below `exact_below` places, else compressed.
 
-        A compressed index is fitted on an even sample of the map, then filled `chunk` places at a time,
-        so the full vectors of a large map never sit in memory together (1M x 1792 float32 = 7.2 GB).
+        A compressed index is read from the map's stored model and codes when it has them (places
+        without a code, stored before the model or by an older vprdb, are projected from their VLADs);
+        otherwise, or with `conf`, it is fitted now on an even sample of the map (`fit_global_index`).
         Reads go about `chunk` places at a time: a read holds its blobs about three times over (the
         result, the bytes, the matrix).
         """
@@ -313,14 +317,76 @@ class MapStore:
         if n < exact_below:
             ids, vectors = self._vlads(sa.true())
             return GlobalIndex(ids, vectors)
+        stored = self.stored_index()
+        if stored is None or conf is not None:
+            index = self.fit_global_index(n, conf, chunk)
+            for ids, vectors in self._vlad_chunks(sa.true(), chunk):
+                index.add(ids, vectors)
+            return index
+        index = CompressedIndex.from_model(stored[0])
+        dim = stored[0].components.shape[0]
+        with self._read() as conn:
+            top = int(conn.execute(sa.select(sa.func.max(place_codes.c.place_id))).scalar() or 0)
+        for lo in range(0, top, chunk):
+            with self._read() as conn:
+                ids, lists, codes = codes_in(conn, lo + 1, lo + chunk, dim)
+            index.add_encoded(ids, lists, codes)
+        if len(index) < n:
+            for ids, vectors in self._vlad_chunks(_uncoded, chunk):
+                index.add(ids, vectors)
+        return index
+
+    def fit_global_index(self, n: int, conf: dict | None = None, chunk: int = 10_000) -> CompressedIndex:
+        """An empty compressed index fitted on an even sample of the map's n places, read `chunk`
+        ranges at a time, so the full vectors of a large map never sit in memory together (1M x 1792
+        float32 = 7.2 GB)."""
         conf = {**compressed_default_conf, **(conf or {})}
         step = max(1, n // max(conf["train_size"], conf["pca_samples"]))
         sample = np.concatenate([v for _, v in self._vlad_chunks(places.c.id % step == 0, step * chunk)])
-        index = CompressedIndex.fit(sample, n, conf)
-        del sample
-        for ids, vectors in self._vlad_chunks(sa.true(), chunk):
-            index.add(ids, vectors)
-        return index
+        return CompressedIndex.fit(sample, n, conf)
+
+    @_reads_stored_arrays
+    def stored_index(self) -> tuple[IndexModel, int] | None:
+        """The stored compressed-index model and the map size it was fitted at (None: not stored)."""
+        with self._read() as conn:
+            return stored_index_model(conn)
+
+    def index_due(self, above: int = EXACT_INDEX_BELOW) -> bool:
+        """Whether the map is large enough for a compressed index and lacks it or some codes of it."""
+        fitted_at, coded, n = self.index_status()
+        return n >= above and (fitted_at is None or coded < n)
+
+    def index_status(self) -> tuple[int | None, int, int]:
+        """(map size the stored index was fitted at or None, places with a code, places)."""
+        stored = self.stored_index()
+        with self._read() as conn:
+            coded = int(conn.execute(sa.select(sa.func.count()).select_from(place_codes)).scalar_one())
+        return (None if stored is None else stored[1]), coded, self.place_count()
+
+    def store_global_index(
+        self, refit: bool = False, chunk: int = 10_000, progress: Callable[[int, int], None] | None = None
+    ) -> tuple[bool, int]:
+        """Fit the compressed index and store it in the map (when it has none, or with `refit`), then
+        write the code of every place that lacks one, `chunk` places a transaction: an interrupted
+        run keeps what it wrote, and readers project the rest. Returns (fitted, codes written).
+
+        Once stored, each new place gets its code with the place (`MapWriter.add_places`)."""
+        n = self.place_count()
+        fitted = refit or self.stored_index() is None
+        if fitted:
+            model = self.fit_global_index(n, None, chunk).model
+            with self.writer() as w:
+                w.set_index_model(model, n)
+        model = self.stored_index()[0]
+        index = CompressedIndex.from_model(model)
+        done = 0
+        for ids, vectors in self._vlad_chunks(_uncoded, chunk):
+            with self.writer() as w:
+                w.add_codes(index, ids, vectors)
+            done += len(ids)
+            if progress is not None:
+                progress(done, n)
+        return fitted, done
 
     def _vlad_chunks(
         self, where: sa.ColumnElement, ids_per_chunk: int

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -10,9 +11,10 @@ from sqlalchemy.engine import Connection
 
 from ..errors import VprdbError
 from ..types import LocalFeatures
-from .blobs import stack_blobs
+from .blobs import from_blob, stack_blobs, to_blob
+from .compressed_index import IndexModel
 from .records import PlaceIndex, UtilityRows
-from .schema import KEY_STRIDE, keypoints, place_clusters, place_ranks, places
+from .schema import KEY_STRIDE, index_model, keypoints, place_clusters, place_codes, place_ranks, places
 
 # DuckDB answers `key IN (...)` from the key's index for at most 2048 rows (its index_scan_max_count;
 # or 0.1% of the table's rows if more), else it scans the whole table, keypoint blobs included: 2560
@@ -203,3 +205,58 @@ def _features(rows: list, dim: int) -> tuple[LocalFeatures, np.ndarray]:
     scores = stack_blobs([r[6] for r in rows], "f2", (-1,)).astype(np.float32)
     clusters = np.repeat(np.array([r[1] for r in rows], np.int16), [r[2] for r in rows])
     return LocalFeatures(xy, desc, scores), clusters
+
+
+def stored_index_model(conn: Connection) -> tuple[IndexModel, int] | None:
+    """The map's stored compressed-index model and the map size it was fitted at; None without one."""
+    row = conn.execute(
+        sa.select(
+            index_model.c.conf,
+            index_model.c.fitted_places,
+            index_model.c.mean,
+            index_model.c.components,
+            index_model.c.centroids,
+        )
+    ).one_or_none()
+    if row is None:
+        return None
+    record = json.loads(row.conf)
+    dim, shape = int(record["input_dim"]), record["centroids"]
+    model = IndexModel(
+        record["settings"],
+        from_blob(row.mean, "f4", (dim,)),
+        from_blob(row.components, "f4", (-1, dim)),
+        from_blob(row.centroids, "f4", (int(shape[0]), int(shape[1]))),
+    )
+    return model, int(row.fitted_places)
+
+
+def index_model_row(model: IndexModel, fitted_places: int) -> dict:
+    """The stored form of a model (`stored_index_model` reads it back)."""
+    record = {
+        "settings": model.conf,
+        "input_dim": int(model.mean.shape[0]),
+        "centroids": [int(n) for n in model.centroids.shape],
+    }
+    return {
+        "id": 1,
+        "conf": json.dumps(record, sort_keys=True),
+        "fitted_places": int(fitted_places),
+        "mean": to_blob(model.mean, "f4"),
+        "components": to_blob(model.components, "f4"),
+        "centroids": to_blob(model.centroids, "f4"),
+    }
+
+
+def codes_in(conn: Connection, lo: int, hi: int, dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(place ids, lists, (n, dim) float32 codes) of the places lo <= id <= hi that have a code."""
+    stmt = (
+        sa.select(place_codes.c.place_id, place_codes.c.list, place_codes.c.code)
+        .where(place_codes.c.place_id.between(int(lo), int(hi)))
+        .order_by(place_codes.c.place_id)
+    )
+    ids, lists, codes = columns(conn, stmt)
+    if not len(ids):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, dim), np.float32)
+    vectors = stack_blobs(list(codes), "f4", (len(ids), dim))
+    return np.asarray(ids, np.int64), np.asarray(lists, np.int64), vectors

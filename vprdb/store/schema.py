@@ -126,6 +126,30 @@ keypoints = sa.Table(
     sa.Column("scores", sa.LargeBinary, nullable=False, info=UNCOMPRESSED),  # (n,) float16
 )
 
+# A large map's compressed global index (`compressed_index.py`), kept in the map so that a query reads
+# each place's reduced vector instead of fitting the index and projecting every VLAD at its start. One
+# model row (id = 1): the projection and coarse lists, fitted once on a sample of the map; then a code
+# row a place, written with the place. Tables of their own, so a downgrade drops them.
+index_model = sa.Table(
+    "index_model",
+    metadata,
+    sa.Column("id", sa.SmallInteger, primary_key=True, autoincrement=False),
+    sa.Column("conf", sa.Text, nullable=False),  # JSON: the index's settings
+    sa.Column("fitted_places", sa.BigInteger, nullable=False),  # the map's size when it was fitted
+    sa.Column("created_at", sa.DateTime, nullable=False),  # UTC
+    sa.Column("mean", sa.LargeBinary, nullable=False),  # (D,) float32
+    sa.Column("components", sa.LargeBinary, nullable=False),  # (d, D) float32
+    sa.Column("centroids", sa.LargeBinary, nullable=False),  # (lists, coarse d) float32
+)
+
+place_codes = sa.Table(
+    "place_codes",
+    metadata,
+    sa.Column("place_id", sa.BigInteger, primary_key=True, autoincrement=False),
+    sa.Column("list", sa.Integer, nullable=False),  # the coarse list the place is filed in
+    sa.Column("code", sa.LargeBinary, nullable=False),  # (d,) float32 reduced vector
+)
+
 MAP_TABLES: tuple[str, ...] = tuple(metadata.tables)
 
 

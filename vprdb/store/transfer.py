@@ -27,9 +27,11 @@ from . import migrate
 from .blobs import stack_blobs, to_blob
 from .schema import (
     MAP_TABLES,
+    index_model,
     keypoints,
     map_meta,
     place_clusters,
+    place_codes,
     place_id_seq,
     place_ranks,
     places,
@@ -48,6 +50,8 @@ _ORDER: tuple[tuple[sa.Table, sa.Column], ...] = (
     (place_clusters, place_clusters.c.place_id),
     (keypoints, keypoints.c.key),
     (place_ranks, place_ranks.c.place_id),
+    (index_model, index_model.c.id),
+    (place_codes, place_codes.c.place_id),
 )
 _SEQUENCES = ((traverse_id_seq, traverses_table.c.id), (place_id_seq, places.c.id))
 CHUNK_BYTES = 32 << 20  # rows read and written per round trip: about this many bytes of blobs
@@ -254,11 +258,12 @@ class SalvageReport:
 def salvage_map(src: str | Path, dst: str | Path, damage: str) -> SalvageReport:
     """Copy what can be read of a damaged map into a new one: every place whose rows read and fit.
 
-    The settings, the vocabulary and the traverses must read (without them no place means anything).
-    Places are read a chunk at a time; a chunk that fails is split until the places that fail are
-    alone, and those are left out. Leaving places out changes the others' utility, so it is recomputed
-    exactly over the places kept (the copy follows the exact engine and passes `vprdb utility --check`;
-    the reservoir ranks are given again when it moves to the sampled estimator).
+        The settings, the vocabulary and the traverses must read (without them no place means anything).
+        Places are read a chunk at a time; a chunk that fails is split until the places that fail are
+        alone, and those are left out. Leaving places out changes the others' utility, so it is recomputed
+        exactly over the places kept (the copy follows the exact engine and passes `vprdb utility --check`;
+        the reservoir ranks are given again when it moves to the sampled estimator, and a large map's global
+    index is stored again by its next ingest or `vprdb index`).
     """
     src_name, src_url = eng.resolve(src)
     dst_name, dst_url = eng.resolve(dst)

@@ -22,14 +22,24 @@ from ..config import MapSettings
 from ..errors import VprdbError
 from ..types import LocalFeatures
 from .blobs import from_blob, to_blob
+from .compressed_index import CompressedIndex, IndexModel
 from .engine import utf8
-from .reads import place_index, slices_of, unranked_places, utility_rows
+from .reads import (
+    index_model_row,
+    place_index,
+    slices_of,
+    stored_index_model,
+    unranked_places,
+    utility_rows,
+)
 from .records import PlaceIndex, PlaceRecord, UtilityRows
 from .schema import (
     KEY_STRIDE,
+    index_model,
     keypoints,
     map_meta,
     place_clusters,
+    place_codes,
     place_id_seq,
     place_ranks,
     places,
@@ -44,6 +54,7 @@ class MapWriter:
     def __init__(self, conn: Connection, settings: MapSettings) -> None:
         self._conn = conn
         self._k = settings.num_clusters
+        self._index: CompressedIndex | None | bool = False  # False: the stored model not read yet
 
     # ------------------------------------------------------------------------------ map metadata
     def vocabulary(self) -> np.ndarray | None:
@@ -178,6 +189,9 @@ class MapWriter:
                 if rec.sample_rank is not None
             ]
             insert_rows(self._conn, place_ranks, ranks)
+            index = self._stored_index()
+            if index is not None:
+                self.add_codes(index, np.array(ids), np.stack([rec.description.vlad for rec in records]))
         except (sa.exc.IntegrityError, duckdb.ConstraintException) as e:
             reason = str(getattr(e, "orig", None) or e).splitlines()[0]
             raise VprdbError(
@@ -185,6 +199,31 @@ class MapWriter:
                 f"by sha256): {reason}"
             ) from None
         return ids
+
+    # ------------------------------------------------------------------- the stored global index
+    def _stored_index(self) -> CompressedIndex | None:
+        """An empty index of the map's stored model (None without one), read once a transaction."""
+        if self._index is False:
+            stored = stored_index_model(self._conn)
+            self._index = None if stored is None else CompressedIndex.from_model(stored[0])
+        return self._index
+
+    def set_index_model(self, model: IndexModel, fitted_places: int) -> None:
+        """Store a compressed-index model, replacing any earlier one and every code made by it."""
+        self._conn.execute(sa.delete(place_codes))
+        self._conn.execute(sa.delete(index_model))
+        row = {**index_model_row(model, fitted_places), "created_at": utc_now()}
+        insert_rows(self._conn, index_model, [row])
+        self._index = CompressedIndex.from_model(model)
+
+    def add_codes(self, index: CompressedIndex, place_ids: np.ndarray, vlads: np.ndarray) -> None:
+        """Store the codes of places (their VLADs encoded by `index`, the stored model's)."""
+        lists, reduced = index.encode(vlads)
+        rows = [
+            {"place_id": int(pid), "list": int(lst), "code": to_blob(code, "f4")}
+            for pid, lst, code in zip(place_ids, lists, reduced, strict=True)
+        ]
+        insert_rows(self._conn, place_codes, rows)
 
     def _allocate_ids(self, n: int) -> list[int]:
         stmt = sa.select(place_id_seq.next_value()).select_from(sa.func.generate_series(1, n))
