@@ -242,9 +242,10 @@ def index_cmd(
     From 50000 places a query retrieves through a compressed index (PCA to 128 dimensions, coarse
     lists): fitted once on a sample of the map, each place coded with 512 bytes. `ingest` stores it
     when a map reaches that size, and codes each new place as it stores it; without it every query
-    fits the index and projects every place's descriptor at its start (23.6 s at 100k places on 2
-    cores). This command stores it for a map made before, finishes an interrupted one, or refits it.
-    A smaller map is searched exactly and does not read the stored index until it grows.
+    fits the index and projects every place's descriptor at its start (at 100k places on 2 cores,
+    a start of 11 s instead of 3). This command stores it for a map made before, finishes an
+    interrupted one, or refits it. A smaller map is searched exactly and does not read the stored
+    index until it grows.
     """
     from ..store import EXACT_INDEX_BELOW, MapStore
 
