@@ -25,9 +25,10 @@
     as in (c) to N (cached in `--cache-dir`), then `vprdb query` and `vprdb ingest --frame-positions` of
     the first 24 night_right frames, each a process of its own (the ingest on a copy): images/s with
     and past start-up (the run time the ingest reports), peak RSS (wait4), the query's first answer
-    less its median time a frame, its retrieval ms, the map file's bytes a place; and in a process of
-    its own, on the ingested copy, what the ingest's start-up, its calibration and the query's
-    start-up read.
+    less its median time a frame, its retrieval ms, the map file's bytes a place; from 50k places the
+    same query again on a copy that stores its compressed index (`vprdb index`, timed); and in a
+    process of its own, on the ingested copy, what the ingest's start-up, its calibration and the
+    query's start-up read.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vprdb.store import EXACT_INDEX_BELOW
 from vprdb.utility import IncrementalUtility, batch_utility, es_bins, es_values, ps_ranking, ps_values
 from vprdb.utility.estimator import Moments, SampledUtility, batch_sampled, replay_sampled, reservoir_of
 from vprdb.utility.selection import select_clusters_rows
@@ -392,25 +394,21 @@ def cli_run(n: int, cache: Path) -> dict:
     out["file_bytes_per_place"] = out["file_bytes"] / out["places"]
     load = [os.getloadavg()[0]]
 
-    wall, rss, lines, _ = _run_measured(_cli("query", str(path), str(probe)))
+    out["query"] = query_run(path, probe)
     load.append(os.getloadavg()[0])
-    answers = [json.loads(line) for _, line in lines if line.startswith("{")]
-    per_frame = float(np.median([a["timings_ms"]["total"] for a in answers[1:]])) / 1e3
-    first = next(t for t, line in lines if line.startswith("{"))
-    out["query"] = {
-        "frames": len(answers),
-        "wall_s": wall,
-        "peak_rss_bytes": rss,
-        "first_answer_s": first,
-        "per_frame_s_median": per_frame,
-        "startup_s": first - per_frame,
-        "retrieve_ms_median": float(np.median([a["timings_ms"]["retrieve"] for a in answers])),
-        "load_ms_median": float(np.median([a["timings_ms"]["load"] for a in answers])),
-        "timings_ms_median": {
-            k: float(np.median([a["timings_ms"][k] for a in answers[1:]])) for k in answers[0]["timings_ms"]
-        },
-    }
     print(f"  query N={out['places']}: {out['query']}", flush=True)
+    if out["places"] >= EXACT_INDEX_BELOW:  # the same query once the map stores its compressed index
+        stored = cache / f"indexed_{n}.vprdb"
+        shutil.copyfile(path, stored)
+        try:
+            t0 = time.perf_counter()
+            subprocess.run(_cli("index", str(stored)), check=True, capture_output=True, cwd=REPO)
+            out["index_store_s"] = time.perf_counter() - t0
+            out["query_stored_index"] = query_run(stored, probe)
+        finally:
+            stored.unlink(missing_ok=True)
+        load.append(os.getloadavg()[0])
+        print(f"  query N={out['places']}, index stored: {out['query_stored_index']}", flush=True)
 
     target = cache / f"ingest_{n}.vprdb"  # the cached map stays as it was filled
     shutil.copyfile(path, target)
@@ -441,6 +439,28 @@ def cli_run(n: int, cache: Path) -> dict:
     out["load_avg_1min"] = load
     print(f"  ingest N={out['places']}: {out['ingest']}", flush=True)
     return out
+
+
+def query_run(path: Path, probe: Path) -> dict:
+    """`vprdb query` of the probe frames as a process of its own: its start-up, RSS, times a frame."""
+    wall, rss, lines, _ = _run_measured(_cli("query", str(path), str(probe)))
+    answers = [json.loads(line) for _, line in lines if line.startswith("{")]
+    per_frame = float(np.median([a["timings_ms"]["total"] for a in answers[1:]])) / 1e3
+    first = next(t for t, line in lines if line.startswith("{"))
+    return {
+        "frames": len(answers),
+        "wall_s": wall,
+        "peak_rss_bytes": rss,
+        "first_answer_s": first,
+        "per_frame_s_median": per_frame,
+        "startup_s": first - per_frame,
+        "retrieve_ms_median": float(np.median([a["timings_ms"]["retrieve"] for a in answers])),
+        "load_ms_median": float(np.median([a["timings_ms"]["load"] for a in answers])),
+        "timings_ms_median": {
+            k: float(np.median([a["timings_ms"][k] for a in answers[1:]])) for k in answers[0]["timings_ms"]
+        },
+        "answers": [a["place"]["id"] for a in answers],
+    }
 
 
 def ingest_phases(path: Path | str) -> dict:
@@ -536,6 +556,14 @@ def print_table(result: dict) -> None:
             f"peak RSS {q['peak_rss_bytes'] / 2**20:.0f} MB, retrieval {q['retrieve_ms_median']:.2f} ms a "
             f"frame, {q['per_frame_s_median'] * 1e3:.0f} ms a frame in all; load {r['load_avg_1min']}"
         )
+        if "query_stored_index" in r:
+            s = r["query_stored_index"]
+            same = "the same" if s["answers"] == q["answers"] else "other"
+            print(
+                f"  with the index stored (`vprdb index`, {r['index_store_s']:.1f} s): query start-up "
+                f"{s['startup_s']:.1f} s, peak RSS {s['peak_rss_bytes'] / 2**20:.0f} MB, retrieval "
+                f"{s['retrieve_ms_median']:.2f} ms a frame, {same} answers"
+            )
 
 
 if __name__ == "__main__":
