@@ -377,15 +377,15 @@ class MapStore:
             model = self.fit_global_index(n, None, chunk).model
             with self.writer() as w:
                 w.set_index_model(model, n)
-        model = self.stored_index()[0]
-        index = CompressedIndex.from_model(model)
+        _, coded, n = self.index_status()
+        index = CompressedIndex.from_model(self.stored_index()[0])
         done = 0
         for ids, vectors in self._vlad_chunks(_uncoded, chunk):
             with self.writer() as w:
                 w.add_codes(index, ids, vectors)
             done += len(ids)
             if progress is not None:
-                progress(done, n)
+                progress(done, n - coded)
         return fitted, done
 
     def _vlad_chunks(
