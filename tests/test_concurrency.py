@@ -24,6 +24,7 @@ from mapcheck import (
     write_traverses,
 )
 
+from vprdb.store import MapStore
 from vprdb.store.transfer import copy_map
 
 pytest_plugins = ["pgserver"]
@@ -93,6 +94,28 @@ def test_concurrent_ingests_into_one_postgresql_map_lose_no_utility_update(
     order = place_traverse_order(pg_database)
     switches = int(np.count_nonzero(np.diff(order[FRAMES:])))
     print(f"{writers} writers: the traverse changes {switches} times along the commit order")
+
+
+def test_four_postgresql_writers_under_the_sampled_estimator_leave_a_map_that_checks_and_is_coded(
+    traverses, base_map, pg_database, tmp_path
+):
+    """A fleet on the bounded-cost path: the sampled estimator and a stored global index. Each writer
+    estimates its places and codes them in its own transactions; the replay in commit order must give
+    the stored sums, and every place must have its code."""
+    sampled = str(tmp_path / "sampled.vprdb")
+    copy_map(base_map, sampled)
+    run_cli("utility", sampled, "--estimator", "sampled", "--samples", "4")
+    run_cli("index", sampled)
+    copy_map(sampled, pg_database)
+    run_together(pg_database, traverses, TEAMS)
+
+    assert traverse_counts(pg_database) == {"first": FRAMES, **dict.fromkeys(TEAMS, FRAMES)}
+    assert map_problems(pg_database) == []
+    check = run_cli("utility", pg_database, "--check", check=False)
+    assert check.returncode == 0, check.stderr
+    with MapStore.open(pg_database, readonly=True) as store:
+        assert store.utility_engine() == "sampled"
+        assert store.index_status() == (FRAMES, 5 * FRAMES, 5 * FRAMES)
 
 
 HOLD_WRITER = """
