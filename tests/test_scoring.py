@@ -154,7 +154,8 @@ def test_a_query_ranks_by_a_calibration_its_own_verifier_measured(street_map, tm
         )
         for localizer in localizers.values():
             localizer.close()
-    assert localizers["ransac"].calibration == scoring.Calibration.from_dict(legacy)  # the paper's RANSAC
+    legacy_ransac = dataclasses.replace(scoring.Calibration.from_dict(legacy), sample_inliers=4)
+    assert localizers["ransac"].calibration == legacy_ransac  # the paper's RANSAC, its 4-point sample
     assert localizers[None].calibration == stored  # measured afresh, as ingest had stored it
     assert localizers["usac_accurate"].calibration == usac != stored
 
@@ -291,3 +292,40 @@ def test_the_steps_of_a_decisive_stop_cover_the_shortlist_once():
     assert list(scoring.verification_steps(11, 10, 2)) == [10, 11]
     assert list(scoring.verification_steps(5, 10, 2)) == [5]
     assert list(scoring.verification_steps(0, 10, 2)) == []
+
+
+def test_a_few_inliers_over_few_kept_keypoints_stand_no_higher_than_the_verifiers_minimal_sample():
+    """Places keeping 128 keypoints against the calibration's 2048: scaled alone, chance would be about
+    one inlier, and 11 (a fundamental matrix's 7-point sample and a few) would be decisive and sure."""
+    measured = scoring.Calibration(
+        level=float(np.log1p(32)), spread=0.17, floor=float(np.log1p(42)), pairs=120, keypoints=2048.0
+    )
+    sampled = dataclasses.replace(measured, sample_inliers=7.0)
+    kept = np.full(5, 128)
+    inliers = np.array([11, 8, 7, 9, 8])
+    assert scoring.chance_level(sampled, kept) == pytest.approx(np.log1p(7))
+    assert scoring.chance_level(measured, kept) == pytest.approx(np.log1p(32) + np.log(128 / 2048))
+    assert scoring.is_decisive(inliers, measured, kept, 8.0)
+    assert not scoring.is_decisive(inliers, sampled, kept, 8.0)
+    fused = scoring.fused_score(inliers, np.linspace(1.0, 1.4, 5), sampled, n_ref=kept)
+    sure = scoring.answer_confidence(float(fused.max()), 11, measured, n_ref=kept)
+    unsure = scoring.answer_confidence(float(fused.max()), 11, sampled, n_ref=kept)
+    assert sure > 0.95 and unsure < 0.7
+    # where the selection keeps most keypoints, the sample does not bind: the level scales as before
+    many = np.full(5, 1500)
+    assert scoring.chance_level(sampled, many) == scoring.chance_level(measured, many)
+
+
+def test_each_verifier_names_its_minimal_sample_and_a_stored_calibration_gets_it(street_map):
+    from vprdb.models import get_matcher
+    from vprdb.pipeline.calibration import query_calibration
+
+    assert get_matcher("mnn-ransac").sample_inliers == 7  # the fundamental matrix, the default
+    assert get_matcher("mnn-ransac", estimator="ransac").sample_inliers == 4
+    assert get_matcher("lighterglue", extractor="xfeat").sample_inliers == 0
+    with MapStore.open(street_map, readonly=True) as store:
+        view = store.utility_view()
+        stored = query_calibration(store, get_matcher(store.settings.matcher), view)
+        measured = query_calibration(store, get_matcher(store.settings.matcher, estimator="ransac"), view)
+    assert stored.level == store.calibration()["level"] and stored.sample_inliers == 7
+    assert measured.sample_inliers == 4

@@ -62,7 +62,9 @@ class Calibration:
     std, the unit of the gate and the lower bound of the local unit; floor: their `floor_quantile`, what
     verification reaches by chance (for people); pairs: how many wrong pairs were verified (0: no
     evidence, the shortlist is the only null); keypoints: the median keypoints their references offered
-    (0: not recorded, as in calibrations stored before it was; the level is then taken as it is).
+    (0: not recorded, as in calibrations stored before it was; the level is then taken as it is);
+    sample_inliers: the points the verifier's model fits exactly (7 for a fundamental matrix, 4 for a
+    homography), which any pair given a model verifies with, however few keypoints it offers.
     """
 
     level: float
@@ -70,6 +72,7 @@ class Calibration:
     floor: float
     pairs: int
     keypoints: float = 0.0
+    sample_inliers: float = 0.0
 
     def as_dict(self) -> dict[str, float]:
         return dataclasses.asdict(self)
@@ -82,6 +85,7 @@ class Calibration:
             float(values["floor"]),
             int(values["pairs"]),
             float(values.get("keypoints", 0.0)),
+            float(values.get("sample_inliers", 0.0)),
         )
 
 
@@ -121,14 +125,21 @@ def calibrate(
 def chance_level(calibration: Calibration, n_ref: np.ndarray | None = None) -> float:
     """The wrong pairs' median log(1 + inliers), for a shortlist whose candidates keep `n_ref` (C,)
     keypoints: chance inliers scale with the keypoints offered, so the level moves by log of the share
-    the shortlist keeps of what the calibration's references offered. Unscaled without either count."""
+    the shortlist keeps of what the calibration's references offered. Unscaled without either count.
+
+    The scaling stops at the verifier's minimal sample (`sample_inliers`), or at the measured level if
+    that is lower: a model fits its own sample exactly, so a few kept keypoints still verify with that
+    many by chance (a map whose places keep 128 keypoints against the calibration's 2048 would
+    otherwise put chance at 1 inlier, and an answer with 11 at a confidence of 0.9999).
+    """
     # not recorded (0), or a stored value that is no count (NaN, inf, negative): the level as measured
     if n_ref is None or not 0 < calibration.keypoints < np.inf or len(n_ref) == 0:
         return calibration.level
     kept = float(np.median(np.asarray(n_ref, np.float64)))
     if kept <= 0:
         return calibration.level
-    return calibration.level + float(np.log(kept / calibration.keypoints))
+    scaled = calibration.level + float(np.log(kept / calibration.keypoints))
+    return max(scaled, min(calibration.level, float(np.log1p(max(calibration.sample_inliers, 0.0)))))
 
 
 def _shortlist_z(values: np.ndarray, min_spread: float = 0.0) -> np.ndarray:

@@ -27,6 +27,9 @@ RANSAC_THRESHOLD_PX = 3.0
 RANSAC_MAX_ITERS = 2000
 RANSAC_CONFIDENCE = 0.995
 MIN_MODEL_MATCHES = {"homography": 4, "fundamental": 8}
+# The matches a model fits exactly (a fundamental matrix from 7 points): any pair given a model verifies
+# with at least these, by chance or not.
+MODEL_SAMPLE = {"homography": 4, "fundamental": 7}
 
 
 @dataclass(frozen=True)
@@ -144,6 +147,12 @@ class MNNRansacMatcher:
         self.name = name
         self.conf = merge_conf(name, self.default_conf, conf)
 
+    @property
+    def sample_inliers(self) -> int:
+        """The inliers any verified pair reaches: its model's minimal sample."""
+        estimator = self.conf["estimator"]
+        return MODEL_SAMPLE[ESTIMATORS[estimator].model] if estimator in ESTIMATORS else 0
+
     def match(
         self, q: LocalFeatures, r: LocalFeatures, image_size: tuple[int, int] = WORK_SIZE
     ) -> MatchResult:
@@ -176,6 +185,11 @@ class LearnedMatcher:
         self.name = name
         self.conf = merge_conf(name, self.default_conf, conf)
         self.net = self._build().eval()
+
+    @property
+    def sample_inliers(self) -> int:
+        """The inliers any pair given a model reaches: 0 when every match the network keeps counts."""
+        return MODEL_SAMPLE["homography"] if self.conf["ransac"] else 0
 
     def _build(self) -> torch.nn.Module:
         raise NotImplementedError

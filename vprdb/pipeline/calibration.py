@@ -12,6 +12,7 @@ differs measures its own.
 
 from __future__ import annotations
 
+import dataclasses
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -87,7 +88,12 @@ def measure_calibration(
     with threadpool_limits(1, user_api="blas"), ThreadPoolExecutor(max(1, threads)) as pool:
         counts = np.array(list(pool.map(inliers, pairs)))
     offered = np.array([len(features[int(ids[b])]) for _, b in pairs])
-    return scoring.calibrate(counts, offered)
+    return dataclasses.replace(scoring.calibrate(counts, offered), sample_inliers=sample_inliers(matcher))
+
+
+def sample_inliers(matcher: Matcher) -> int:
+    """The inliers the matcher's verifier gives any pair it fits a model to (0 when unknown)."""
+    return int(getattr(matcher, "sample_inliers", 0))
 
 
 def calibrate_map(store: MapStore) -> scoring.Calibration:
@@ -107,5 +113,6 @@ def query_calibration(store: MapStore, matcher: Matcher, view: UtilityView) -> s
     if not stored:
         return scoring.NEUTRAL
     if stored_verifier(stored, store.settings.matcher) == verifier_name(matcher):
-        return scoring.Calibration.from_dict(stored)
+        calibration = scoring.Calibration.from_dict(stored)  # one stored before it recorded the sample
+        return dataclasses.replace(calibration, sample_inliers=sample_inliers(matcher))
     return measure_calibration(store, matcher, view=view)
