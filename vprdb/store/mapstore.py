@@ -32,6 +32,7 @@ from .reads import codes_in, columns, keypoints_of, place_index, slices_of, stor
 from .records import PlaceIndex, PlaceInfo, TraverseInfo, UtilityRows
 from .schema import (
     MAP_TABLES,
+    index_model,
     keypoint_bytes,
     keypoints,
     map_meta,
@@ -358,10 +359,10 @@ class MapStore:
 
     def index_status(self) -> tuple[int | None, int, int]:
         """(map size the stored index was fitted at or None, places with a code, places)."""
-        stored = self.stored_index()
         with self._read() as conn:
+            fitted_at = conn.execute(sa.select(index_model.c.fitted_places)).scalar()
             coded = int(conn.execute(sa.select(sa.func.count()).select_from(place_codes)).scalar_one())
-        return (None if stored is None else stored[1]), coded, self.place_count()
+        return (None if fitted_at is None else int(fitted_at)), coded, self.place_count()
 
     def store_global_index(
         self, refit: bool = False, chunk: int = 10_000, progress: Callable[[int, int], None] | None = None
@@ -371,14 +372,16 @@ class MapStore:
         run keeps what it wrote, and readers project the rest. Returns (fitted, codes written).
 
         Once stored, each new place gets its code with the place (`MapWriter.add_places`)."""
-        n = self.place_count()
-        fitted = refit or self.stored_index() is None
-        if fitted:
+        stored = None if refit else self.stored_index()
+        if stored is None:
+            n = self.place_count()
             model = self.fit_global_index(n, None, chunk).model
             with self.writer() as w:
                 w.set_index_model(model, n)
+        else:
+            model = stored[0]
         _, coded, n = self.index_status()
-        index = CompressedIndex.from_model(self.stored_index()[0])
+        index = CompressedIndex.from_model(model)
         done = 0
         for ids, vectors in self._vlad_chunks(_uncoded, chunk):
             with self.writer() as w:
@@ -386,7 +389,7 @@ class MapStore:
             done += len(ids)
             if progress is not None:
                 progress(done, n - coded)
-        return fitted, done
+        return stored is None, done
 
     def _vlad_chunks(
         self, where: sa.ColumnElement, ids_per_chunk: int
