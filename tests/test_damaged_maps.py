@@ -115,8 +115,9 @@ def test_every_command_on_a_damaged_map_says_it_is_damaged_in_one_line(tiny_map,
         "query": ["query", str(target), frame],
         "ingest": ["ingest", str(target), route, "--traverse", "night", "--frame-positions"],
         "copy": ["copy", str(target), str(tmp_path / "copy.vprdb")],
+        "index": ["index", str(target)],
     }
-    if damage == "a table dropped":  # info and query never read the keypoints' table
+    if damage == "a table dropped":  # info, query and index never read the keypoints' table
         commands = {k: v for k, v in commands.items() if k in ("copy", "ingest")} | {
             "compact": ["compact", str(target), "--dry-run"]
         }

@@ -147,3 +147,16 @@ def test_vprdb_index_stores_it_and_info_says_so(map_of_300):
     assert "fitted the global index" in run_cli("index", path, "--refit").stderr
     info = run_cli("info", path, "--json").stdout
     assert '"fitted_at": 300' in info and '"coded": 300' in info
+
+
+def test_vprdb_index_refuses_a_missing_or_empty_map_in_one_line(tmp_path):
+    missing = str(tmp_path / "none.vprdb")
+    out = run_cli("index", missing, check=False)
+    assert out.returncode == 1 and out.stderr.strip().splitlines() == [f"error: map {missing} does not exist"]
+    empty = str(tmp_path / "empty.vprdb")
+    MapStore.create(empty, SETTINGS).close()
+    out = run_cli("index", empty, check=False)
+    assert out.returncode == 1
+    assert out.stderr.strip().splitlines() == [f"error: {empty}: a global index needs at least 2 places"]
+    with MapStore.open(empty, readonly=True) as store:
+        assert store.index_status() == (None, 0, 0)
