@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 import subprocess
@@ -164,6 +165,29 @@ def test_rows_read_for_one_kind_of_slices_leave_the_other_column_out(target):
         np.testing.assert_array_equal(rows.presence, full.presence)
     with store.writer() as w:
         np.testing.assert_array_equal(w.rows_after(ids[1], slice_kind="official").vlad, full.vlad[2:])
+    store.close()
+
+
+def test_utility_rows_read_in_pieces_are_the_rows_read_at_once(target, monkeypatch):
+    from vprdb.store import reads
+
+    store, ids, _ = build_map(target, n=7)
+    asked = [ids[5], ids[0], ids[3], ids[6]]  # not in id order, with gaps between them
+    reads_of = {
+        "all": lambda: store.utility_rows(),
+        "after": lambda: store.utility_rows(after_id=ids[1], slice_kind="raw"),
+        "view": lambda: store.utility_rows(slices=False),
+    }
+    with store.writer() as w:
+        reads_of["named"] = lambda: w.rows_of(asked)
+        whole = {name: read() for name, read in reads_of.items()}
+        monkeypatch.setattr(reads, "CLUSTER_READ_PLACES", 3)  # pieces of 3, the last one shorter
+        pieces = {name: read() for name, read in reads_of.items()}
+    np.testing.assert_array_equal(whole["named"].place_ids, sorted(asked))
+    for name, rows in whole.items():
+        for field in dataclasses.fields(rows):
+            np.testing.assert_array_equal(getattr(pieces[name], field.name), getattr(rows, field.name))
+    assert whole["after"].residuals.shape == (5, K, D)
     store.close()
 
 

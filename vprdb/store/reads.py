@@ -20,6 +20,9 @@ from .schema import KEY_STRIDE, index_model, keypoints, place_clusters, place_co
 # or 0.1% of the table's rows if more), else it scans the whole table, keypoint blobs included: 2560
 # keys of a 100k-place map took 1.5 s and a 1.9 GB process peak, in pieces of 2048 0.19 s and 0.22 GB.
 INDEX_KEYS = 2048
+# Places whose cluster rows one read fetches: reading a 1M-place map's 16M rows at once held them several
+# times over (the database's result, numpy's columns, the ownership check's sort).
+CLUSTER_READ_PLACES = 50_000
 
 
 def columns(conn: Connection, stmt: sa.Select) -> list[Sequence]:
@@ -94,9 +97,11 @@ def utility_rows(
     slices: bool = True,
     ids: Sequence[int] | None = None,
     slice_kind: str | None = None,
+    chunk: int | None = None,
 ) -> UtilityRows:
-    """Every place with id > after_id (or the places `ids` names): two queries, one over places and one
-    over their cluster rows.
+    """Every place with id > after_id (or the places `ids` names): one query over places, then their
+    cluster rows `chunk` places at a time (None: CLUSTER_READ_PLACES), each piece placed in the result
+    as it arrives.
 
     `slices=False` leaves out the VLAD vectors and residuals (empty (N, 0) and (N, K, 0) arrays): the
     14 kB a place that only the utility update reads, not the query's view of the utility or the
@@ -107,54 +112,72 @@ def utility_rows(
     with_vlad = slices and slice_kind != "raw"
     with_residuals = slices and slice_kind != "official"
     place_cols = [places.c[c] for c in ("id", "traverse_id", "seq_index", "x", "y", "neg_count")]
-    cluster_cols = [place_clusters.c.place_id, place_clusters.c.present, place_clusters.c.ps_sum]
     if with_vlad:
         place_cols.append(places.c.vlad)
-    if with_residuals:
-        cluster_cols.append(place_clusters.c.residual)
-    if ids is None:
-        which, which_clusters = places.c.id > int(after_id), place_clusters.c.place_id > int(after_id)
-    else:
-        chosen = sorted({int(i) for i in ids})
-        which, which_clusters = places.c.id.in_(chosen), place_clusters.c.place_id.in_(chosen)
-    ids, tids, seqs, xs, ys, negs, *vlads = columns(
+    which = places.c.id > int(after_id) if ids is None else places.c.id.in_(sorted({int(i) for i in ids}))
+    place_ids, tids, seqs, xs, ys, negs, *vlads = columns(
         conn, sa.select(*place_cols).where(which).order_by(places.c.id)
     )
-    owners, present, ps, *residuals = columns(
-        conn,
-        sa.select(*cluster_cols)
-        .where(which_clusters)
-        .order_by(place_clusters.c.place_id, place_clusters.c.cluster),
-    )
-    # The two reads are two snapshots where the database reads committed data (PostgreSQL): a place
-    # another writer commits between them has cluster rows but no place row here, and is left out.
-    n = len(ids)
-    mine = np.isin(np.asarray(owners, np.int64), np.asarray(ids, np.int64))
-    if not mine.all():
-        present, ps = np.asarray(present)[mine], np.asarray(ps)[mine]
-        residuals = [[r for r, keep in zip(residuals[0], mine, strict=True) if keep]] if residuals else []
-    if len(present) != n * k:
-        raise VprdbError(f"the map holds {len(present)} cluster rows for {n} places of {k} clusters")
-    if n and with_residuals:
-        dim = len(residuals[0][0]) // 4
-    elif n and with_vlad:
-        dim = len(vlads[0][0]) // 4 // k
-    else:
-        dim = 0
+    place_ids = np.asarray(place_ids, np.int64)
+    n = len(place_ids)
+    presence = np.zeros((n, k), bool)
+    ps_sum = np.zeros((n, k), np.float64)
+    residuals = None
+    chunk = max(1, chunk or CLUSTER_READ_PLACES)
+    for lo in range(0, n, chunk):
+        part = place_ids[lo : lo + chunk]
+        present, ps, blobs = _cluster_rows(conn, k, part, with_residuals, every_between=ids is None)
+        presence[lo : lo + len(part)] = present
+        ps_sum[lo : lo + len(part)] = ps
+        if with_residuals:
+            rows = stack_blobs(blobs, "f4", (len(part), k, -1))
+            if residuals is None:
+                residuals = np.empty((n, k, rows.shape[2]), np.float32)
+            residuals[lo : lo + len(part)] = rows
+    dim = len(vlads[0][0]) // 4 // k if n and with_vlad else 0
     return UtilityRows(
-        place_ids=np.asarray(ids, np.int64),
+        place_ids=place_ids,
         traverse_ids=np.asarray(tids, np.int64),
         seq_index=np.asarray(seqs, np.int64),
         positions=np.array([xs, ys], np.float64).T.reshape(n, 2),  # None becomes NaN
-        presence=np.asarray(present, bool).reshape(n, k),
+        presence=presence,
         vlad=stack_blobs(vlads[0], "f4", (n, k * dim)) if with_vlad else np.zeros((n, 0), np.float32),
-        residuals=(
-            stack_blobs(residuals[0], "f4", (n, k, dim))
-            if with_residuals
-            else np.zeros((n, k, 0), np.float32)
-        ),
-        ps_sum=np.asarray(ps, np.float64).reshape(n, k),
+        residuals=residuals if residuals is not None else np.zeros((n, k, 0), np.float32),
+        ps_sum=ps_sum,
         neg_count=np.asarray(negs, np.int64),
+    )
+
+
+def _cluster_rows(
+    conn: Connection, k: int, place_ids: np.ndarray, with_residuals: bool, every_between: bool
+) -> tuple[np.ndarray, np.ndarray, Sequence[bytes]]:
+    """((n, K) presence, (n, K) PS sums, n * K residual blobs or ()) of places given in id order;
+    `every_between`: they are all the map's places from the first to the last (read as a range)."""
+    cols = [place_clusters.c.place_id, place_clusters.c.present, place_clusters.c.ps_sum]
+    if with_residuals:
+        cols.append(place_clusters.c.residual)
+    owner = place_clusters.c.place_id
+    if every_between:
+        span = owner.between(int(place_ids[0]), int(place_ids[-1]))
+    else:
+        span = owner.in_([int(i) for i in place_ids])
+    stmt = sa.select(*cols).where(span).order_by(owner, place_clusters.c.cluster)
+    owners, present, ps, *blobs = columns(conn, stmt)
+    # The place rows and these are two snapshots where the database reads committed data (PostgreSQL):
+    # a place another writer commits between them has cluster rows but no place row, and is left out;
+    # so is a place between two of those asked for.
+    mine = np.isin(np.asarray(owners, np.int64), place_ids)
+    if not mine.all():
+        present, ps = np.asarray(present)[mine], np.asarray(ps)[mine]
+        blobs = [[b for b, keep in zip(blobs[0], mine, strict=True) if keep]] if blobs else []
+    n = len(place_ids)
+    if len(present) != n * k:
+        raise VprdbError(f"the map holds {len(present)} cluster rows for {n} places of {k} clusters")
+    shape = (n, k)
+    return (
+        np.asarray(present, bool).reshape(shape),
+        np.asarray(ps, np.float64).reshape(shape),
+        (blobs[0] if blobs else ()),
     )
 
 
