@@ -68,15 +68,15 @@ def measure_calibration(
 ) -> scoring.Calibration:
     """Verify a seeded sample of the map's wrong pairs; `NEUTRAL` when the map has none.
 
-    `view`: the map's utility view when the caller holds one already (it is read otherwise).
+    `view`: the map's utility view when the caller holds one already; otherwise only the places' ids
+    and positions are read (the utility's cluster rows are 16 a place).
     """
-    view = view if view is not None else store.utility_view()
+    ids, positions = (view.place_ids, view.positions) if view is not None else _places(store)
     settings = store.settings
     rng = np.random.default_rng(settings.seed)
-    pairs = wrong_pairs(view.positions, settings.positive_radius, rng, anchors, per_anchor)
+    pairs = wrong_pairs(positions, settings.positive_radius, rng, anchors, per_anchor)
     if not pairs:
         return scoring.NEUTRAL
-    ids = view.place_ids
     needed = sorted({int(ids[r]) for pair in pairs for r in pair})
     features = {pid: feats for pid, (feats, _) in store.keypoints(needed).items()}
     size = (settings.width, settings.height)
@@ -89,6 +89,12 @@ def measure_calibration(
         counts = np.array(list(pool.map(inliers, pairs)))
     offered = np.array([len(features[int(ids[b])]) for _, b in pairs])
     return dataclasses.replace(scoring.calibrate(counts, offered), sample_inliers=sample_inliers(matcher))
+
+
+def _places(store: MapStore) -> tuple[np.ndarray, np.ndarray]:
+    """(ids (N,), positions (N, 2)) of every place, in id order."""
+    index = store.place_index()
+    return index.place_ids, index.positions
 
 
 def sample_inliers(matcher: Matcher) -> int:
