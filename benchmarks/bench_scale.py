@@ -394,56 +394,106 @@ def cli_run(n: int, cache: Path) -> dict:
     out["file_bytes_per_place"] = out["file_bytes"] / out["places"]
     load = [os.getloadavg()[0]]
 
-    out["query"] = query_run(path, probe)
+    out["query"] = query_run(str(path), probe)
     load.append(os.getloadavg()[0])
     print(f"  query N={out['places']}: {out['query']}", flush=True)
     if out["places"] >= EXACT_INDEX_BELOW:  # the same query once the map stores its compressed index
         stored = cache / f"indexed_{n}.vprdb"
         shutil.copyfile(path, stored)
         try:
-            t0 = time.perf_counter()
-            subprocess.run(_cli("index", str(stored)), check=True, capture_output=True, cwd=REPO)
-            out["index_store_s"] = time.perf_counter() - t0
-            out["query_stored_index"] = query_run(stored, probe)
+            out.update(indexed_query_run(str(stored), probe))
         finally:
             stored.unlink(missing_ok=True)
         load.append(os.getloadavg()[0])
-        print(f"  query N={out['places']}, index stored: {out['query_stored_index']}", flush=True)
 
     target = cache / f"ingest_{n}.vprdb"  # the cached map stays as it was filled
     shutil.copyfile(path, target)
     try:
-        args = ("ingest", str(target), str(probe), "--traverse", "probe", "--frame-positions")
-        wall, rss, _, stderr = _run_measured(_cli(*args))
-        load.append(os.getloadavg()[0])
-        run_s = float(re.search(r"ingested \d+, .* in ([\d.]+) s", stderr).group(1))
-        out["ingest"] = {
-            "frames": PROBE_FRAMES,
-            "wall_s": wall,
-            "run_s": run_s,
-            "peak_rss_bytes": rss,
-            "rate_with_startup": PROBE_FRAMES / wall,
-            "rate_past_startup": PROBE_FRAMES / run_s,
-            "startup_and_calibration_s": wall - run_s,
-        }
-        code = (
-            "import json; from benchmarks.bench_scale import ingest_phases as f; "
-            f"print(json.dumps(f({str(target)!r})))"
-        )
-        phases = subprocess.run(
-            [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True
-        )
-        out["ingest"].update(json.loads(phases.stdout.splitlines()[-1]))  # in a process of its own, as above
+        out["ingest"] = ingest_run(str(target), probe)
     finally:
         target.unlink(missing_ok=True)
+    load.append(os.getloadavg()[0])
     out["load_avg_1min"] = load
-    print(f"  ingest N={out['places']}: {out['ingest']}", flush=True)
     return out
 
 
-def query_run(path: Path, probe: Path) -> dict:
+def pg_run(n: int, cache: Path, server: str) -> dict:
+    """The same on PostgreSQL: the filled map of n places copied (`vprdb copy`) into a fresh database
+    of the server at `server` (an URL whose user may create databases), measured, then dropped."""
+    import sqlalchemy as sa
+
+    path, _ = filled_map(n, cache)
+    probe = probe_folder(cache)
+    name = f"vprdb_scale_{n}"
+    admin = sa.create_engine(server, isolation_level="AUTOCOMMIT")
+    url = sa.make_url(server).set(database=name).render_as_string(hide_password=False)
+    with admin.connect() as conn:
+        conn.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        conn.execute(sa.text(f'CREATE DATABASE "{name}"'))
+    try:
+        t0 = time.perf_counter()
+        subprocess.run(_cli("copy", str(path), url), check=True, capture_output=True, cwd=REPO)
+        out = {"n": n, "backend": "postgresql", "copy_s": time.perf_counter() - t0}
+        with admin.connect() as conn:
+            size = conn.execute(sa.text(f"SELECT pg_database_size('{name}')")).scalar_one()
+        out["places"] = n
+        out["file_bytes_per_place"] = size / n
+        load = [os.getloadavg()[0]]
+        out["query"] = query_run(url, probe)
+        load.append(os.getloadavg()[0])
+        print(f"  PostgreSQL query N={n}: {out['query']}", flush=True)
+        if n >= EXACT_INDEX_BELOW:
+            out.update(indexed_query_run(url, probe))
+            load.append(os.getloadavg()[0])
+        out["ingest"] = ingest_run(url, probe)
+        load.append(os.getloadavg()[0])
+        out["load_avg_1min"] = load
+    finally:
+        with admin.connect() as conn:
+            conn.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+    return out
+
+
+def indexed_query_run(target: str, probe: Path) -> dict:
+    """`vprdb index` on a map (timed), then the query of `query_run` again."""
+    t0 = time.perf_counter()
+    subprocess.run(_cli("index", target), check=True, capture_output=True, cwd=REPO)
+    out = {"index_store_s": time.perf_counter() - t0, "query_stored_index": query_run(target, probe)}
+    print(f"  query, index stored: {out['query_stored_index']}", flush=True)
+    return out
+
+
+def ingest_run(target: str, probe: Path) -> dict:
+    """`vprdb ingest` of the probe frames into a map (which it changes): images/s with and past its
+    start-up, peak RSS, and in a process of its own what its start-up and its end read."""
+    args = ("ingest", target, str(probe), "--traverse", "probe", "--frame-positions")
+    wall, rss, _, stderr = _run_measured(_cli(*args))
+    run_s = float(re.search(r"ingested \d+, .* in ([\d.]+) s", stderr).group(1))
+    out = {
+        "frames": PROBE_FRAMES,
+        "wall_s": wall,
+        "run_s": run_s,
+        "peak_rss_bytes": rss,
+        "rate_with_startup": PROBE_FRAMES / wall,
+        "rate_past_startup": PROBE_FRAMES / run_s,
+        "startup_and_calibration_s": wall - run_s,
+    }
+    code = (
+        "import json; from benchmarks.bench_scale import ingest_phases as f; "
+        f"print(json.dumps(f({target!r})))"
+    )
+    phases = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True
+    )
+    out.update(json.loads(phases.stdout.splitlines()[-1]))
+    print(f"  ingest: {out}", flush=True)
+    return out
+
+
+def query_run(target: str, probe: Path) -> dict:
     """`vprdb query` of the probe frames as a process of its own: its start-up, RSS, times a frame."""
-    wall, rss, lines, _ = _run_measured(_cli("query", str(path), str(probe)))
+    wall, rss, lines, _ = _run_measured(_cli("query", target, str(probe)))
     answers = [json.loads(line) for _, line in lines if line.startswith("{")]
     per_frame = float(np.median([a["timings_ms"]["total"] for a in answers[1:]])) / 1e3
     first = next(t for t, line in lines if line.startswith("{"))
@@ -490,7 +540,16 @@ def ingest_phases(path: Path | str) -> dict:
 
 
 def main(
-    sizes, sampled_sizes, refresh, agreement_n, grown_refresh, store_n, cli_sizes=(), cache=None
+    sizes,
+    sampled_sizes,
+    refresh,
+    agreement_n,
+    grown_refresh,
+    store_n,
+    cli_sizes=(),
+    cache=None,
+    pg_sizes=(),
+    pg=None,
 ) -> dict:
     result = {"benchmark": "scale", "machine": machine()}
     result["insert"] = inserts(sizes, sampled_sizes, refresh)
@@ -503,6 +562,9 @@ def main(
     if cli_sizes:
         cache.mkdir(parents=True, exist_ok=True)
         result["cli"] = [cli_run(n, cache) for n in cli_sizes]
+    if pg_sizes:
+        cache.mkdir(parents=True, exist_ok=True)
+        result["cli"] = [*result.get("cli", []), *(pg_run(n, cache, pg) for n in pg_sizes)]
     result["machine_after"] = machine()
     return result
 
@@ -547,9 +609,11 @@ def print_table(result: dict) -> None:
 
     for r in result.get("cli", []):
         q, i = r["query"], r["ingest"]
+        made = f"copied in {r['copy_s']:.0f} s" if "copy_s" in r else f"filled in {r['fill']['fill_s']:.0f} s"
         print(
-            f"CLI on {r['places']} places ({r['file_bytes_per_place'] / 1e3:.1f} kB a place; filled in "
-            f"{r['fill']['fill_s']:.0f} s): ingest {i['rate_with_startup']:.2f} img/s with start-up, "
+            f"CLI on {r['places']} places, {r.get('backend', 'duckdb')} "
+            f"({r['file_bytes_per_place'] / 1e3:.1f} kB a place; {made}): "
+            f"ingest {i['rate_with_startup']:.2f} img/s with start-up, "
             f"{i['rate_past_startup']:.2f} past it, start-up + calibration "
             f"{i['startup_and_calibration_s']:.1f} s, peak RSS {i['peak_rss_bytes'] / 2**20:.0f} MB; "
             f"query start-up {q['startup_s']:.1f} s, "
@@ -575,6 +639,12 @@ if __name__ == "__main__":
     p.add_argument("--grown-refresh", default="0,1,2,4", help="R of the grown maps in (b)")
     p.add_argument("--store", type=int, default=10_000, help="N of (c); 0 leaves it out")
     p.add_argument("--cli", default="", help="N of (d): `vprdb ingest` and `vprdb query` on maps of N places")
+    p.add_argument("--pg", default="", help="N of (d) again on PostgreSQL (a copy of the filled DuckDB map)")
+    p.add_argument(
+        "--pg-url",
+        default=os.environ.get("VPRDB_BENCH_PG_URL", ""),
+        help="a PostgreSQL server for --pg, as an URL whose user may create databases (VPRDB_BENCH_PG_URL)",
+    )
     p.add_argument(
         "--cache-dir",
         type=Path,
@@ -582,6 +652,8 @@ if __name__ == "__main__":
         help="where (d) keeps its filled maps (a 100k map takes ~7 GB)",
     )
     args = p.parse_args()
+    if args.pg and not args.pg_url:
+        p.error("--pg needs --pg-url (or VPRDB_BENCH_PG_URL)")
     ints = lambda text: [int(v) for v in text.split(",") if v]  # noqa: E731
     if args.quick:
         res = main([2000], [], [0, 2], 1000, [0, 2], 600)
@@ -595,6 +667,8 @@ if __name__ == "__main__":
             args.store,
             ints(args.cli),
             args.cache_dir,
+            ints(args.pg),
+            args.pg_url,
         )
     print_table(res)
     write_json(res, args.out)
