@@ -25,19 +25,57 @@ INDEX_KEYS = 2048
 CLUSTER_READ_PLACES = 50_000
 
 
-def columns(conn: Connection, stmt: sa.Select) -> list[Sequence]:
+def columns(conn: Connection, stmt: sa.Select, fixed: Sequence[str] | None = None) -> list[Sequence]:
     """The result of `stmt` column by column, for big reads.
 
     DuckDB: straight from the raw connection into numpy (no per-row Python objects; NULLs become NaN in
-    float columns); `stmt` must only bind plain numbers, rendered literally. Elsewhere: rows, transposed.
+    float columns); `stmt` must only bind plain numbers, rendered literally. `fixed`: the columns'
+    numpy dtypes ("i8", "i4", "i2", "f8", "?") when every one is fixed-width and never NULL, which
+    PostgreSQL then sends as a binary COPY that numpy parses (`_copied_columns`). Elsewhere: rows,
+    transposed.
     """
     width = len(stmt.selected_columns)
+    if conn.dialect.name == "postgresql" and fixed is not None:
+        return _copied_columns(conn, stmt, fixed)
     if conn.dialect.name != "duckdb":
         rows = conn.execute(stmt).all()
         return list(zip(*rows, strict=True)) if rows else [()] * width
     sql = str(stmt.compile(dialect=conn.dialect, compile_kwargs={"literal_binds": True}))
     out = list(conn.connection.dbapi_connection.execute(sql).fetchnumpy().values())
     return [c.filled(np.nan) if isinstance(c, np.ma.MaskedArray) else c for c in out]
+
+
+_COPY_SIGNATURE = b"PGCOPY\n\xff\r\n\x00"
+
+
+def _copied_columns(conn: Connection, stmt: sa.Select, dtypes: Sequence[str]) -> list[np.ndarray]:
+    """`columns` of fixed-width, non-NULL columns on PostgreSQL, in the connection's transaction.
+
+    The binary COPY format is a header, then per row a field count (int16) and per field its length
+    (int32) and big-endian value, then -1: rows of one fixed size, one numpy record each. Turned into
+    Python rows instead, the 1.6M cluster rows of a 100k-place map took 6 s of a 9 s read.
+    """
+    sql = str(stmt.compile(dialect=conn.dialect, compile_kwargs={"literal_binds": True}))
+    with (
+        conn.connection.dbapi_connection.cursor() as cur,
+        cur.copy(f"COPY ({sql}) TO STDOUT (FORMAT BINARY)") as copy,
+    ):
+        data = b"".join(bytes(block) for block in copy)
+    fields = [np.dtype(d).newbyteorder(">") for d in dtypes]
+    record = np.dtype(
+        [("count", ">i2")] + [f for i, d in enumerate(fields) for f in ((f"size{i}", ">i4"), (f"v{i}", d))]
+    )
+    if not data.startswith(_COPY_SIGNATURE):
+        raise VprdbError("PostgreSQL sent a COPY without its binary signature")
+    start = 19 + int.from_bytes(data[15:19], "big")  # signature, flags, header extension and its length
+    body = data[start : len(data) - 2]  # the trailer is a field count of -1
+    if len(body) % record.itemsize:
+        raise VprdbError(f"PostgreSQL sent rows that are not {len(dtypes)} fixed-width values")
+    rows = np.frombuffer(body, record)
+    sizes_ok = all((rows[f"size{i}"] == f.itemsize).all() for i, f in enumerate(fields))
+    if not (rows["count"] == len(fields)).all() or not sizes_ok:
+        raise VprdbError(f"PostgreSQL sent rows that are not {len(dtypes)} fixed-width values")
+    return [rows[f"v{i}"].astype(np.dtype(d)) for i, d in enumerate(dtypes)]
 
 
 def place_index(conn: Connection, after_id: int = 0) -> PlaceIndex:
@@ -153,23 +191,28 @@ def _cluster_rows(
 ) -> tuple[np.ndarray, np.ndarray, Sequence[bytes]]:
     """((n, K) presence, (n, K) PS sums, n * K residual blobs or ()) of places given in id order;
     `every_between`: they are all the map's places from the first to the last (read as a range)."""
-    cols = [place_clusters.c.place_id, place_clusters.c.present, place_clusters.c.ps_sum]
+    owner, cluster = place_clusters.c.place_id, place_clusters.c.cluster
+    cols = [owner, cluster, place_clusters.c.present, place_clusters.c.ps_sum]
     if with_residuals:
         cols.append(place_clusters.c.residual)
-    owner = place_clusters.c.place_id
     if every_between:
         span = owner.between(int(place_ids[0]), int(place_ids[-1]))
     else:
         span = owner.in_([int(i) for i in place_ids])
-    stmt = sa.select(*cols).where(span).order_by(owner, place_clusters.c.cluster)
-    owners, present, ps, *blobs = columns(conn, stmt)
+    stmt = sa.select(*cols).where(span)
+    in_order = conn.dialect.name == "duckdb"
+    if in_order:  # PostgreSQL's sort of a piece's 800k rows spilled to disk: numpy orders them there
+        stmt = stmt.order_by(owner, cluster)
+    fixed = None if with_residuals else ("i8", "i2", "?", "f8")
+    owners, clusters, present, ps, *blobs = columns(conn, stmt, fixed=fixed)
+    owners = np.asarray(owners, np.int64)
+    order = np.arange(len(owners)) if in_order else np.lexsort((np.asarray(clusters, np.int64), owners))
     # The place rows and these are two snapshots where the database reads committed data (PostgreSQL):
     # a place another writer commits between them has cluster rows but no place row, and is left out;
     # so is a place between two of those asked for.
-    mine = np.isin(np.asarray(owners, np.int64), place_ids)
-    if not mine.all():
-        present, ps = np.asarray(present)[mine], np.asarray(ps)[mine]
-        blobs = [[b for b, keep in zip(blobs[0], mine, strict=True) if keep]] if blobs else []
+    order = order[np.isin(owners[order], place_ids)]
+    present, ps = np.asarray(present)[order], np.asarray(ps)[order]
+    blobs = [[blobs[0][i] for i in order]] if blobs else []
     n = len(place_ids)
     if len(present) != n * k:
         raise VprdbError(f"the map holds {len(present)} cluster rows for {n} places of {k} clusters")
