@@ -31,12 +31,12 @@ def columns(conn: Connection, stmt: sa.Select, fixed: Sequence[str] | None = Non
     DuckDB: straight from the raw connection into numpy (no per-row Python objects; NULLs become NaN in
     float columns); `stmt` must only bind plain numbers, rendered literally. `fixed`: the columns'
     numpy dtypes ("i8", "i4", "i2", "f8", "?") when every one is fixed-width and never NULL, which
-    PostgreSQL then sends as a binary COPY that numpy parses (`_copied_columns`). Elsewhere: rows,
-    transposed.
+    PostgreSQL then sends in binary straight into a numpy record array (`_binary_columns`). Elsewhere:
+    rows, transposed.
     """
     width = len(stmt.selected_columns)
     if conn.dialect.name == "postgresql" and fixed is not None:
-        return _copied_columns(conn, stmt, fixed)
+        return _binary_columns(conn, stmt, fixed)
     if conn.dialect.name != "duckdb":
         rows = conn.execute(stmt).all()
         return list(zip(*rows, strict=True)) if rows else [()] * width
@@ -45,37 +45,17 @@ def columns(conn: Connection, stmt: sa.Select, fixed: Sequence[str] | None = Non
     return [c.filled(np.nan) if isinstance(c, np.ma.MaskedArray) else c for c in out]
 
 
-_COPY_SIGNATURE = b"PGCOPY\n\xff\r\n\x00"
-
-
-def _copied_columns(conn: Connection, stmt: sa.Select, dtypes: Sequence[str]) -> list[np.ndarray]:
-    """`columns` of fixed-width, non-NULL columns on PostgreSQL, in the connection's transaction.
-
-    The binary COPY format is a header, then per row a field count (int16) and per field its length
-    (int32) and big-endian value, then -1: rows of one fixed size, one numpy record each. Turned into
-    Python rows instead, the 1.6M cluster rows of a 100k-place map took 6 s of a 9 s read.
-    """
+def _binary_columns(conn: Connection, stmt: sa.Select, dtypes: Sequence[str]) -> list[np.ndarray]:
+    """`columns` of fixed-width, non-NULL columns on PostgreSQL, in the connection's transaction:
+    fetched in binary and made one numpy record array. Through SQLAlchemy's rows and a transpose, the
+    1.6M cluster rows of a 100k-place map took 6 s of a 9 s read; a binary COPY parsed by numpy came
+    out slower than this (psycopg hands a COPY over one row at a time)."""
     sql = str(stmt.compile(dialect=conn.dialect, compile_kwargs={"literal_binds": True}))
-    with (
-        conn.connection.dbapi_connection.cursor() as cur,
-        cur.copy(f"COPY ({sql}) TO STDOUT (FORMAT BINARY)") as copy,
-    ):
-        data = b"".join(bytes(block) for block in copy)
-    fields = [np.dtype(d).newbyteorder(">") for d in dtypes]
-    record = np.dtype(
-        [("count", ">i2")] + [f for i, d in enumerate(fields) for f in ((f"size{i}", ">i4"), (f"v{i}", d))]
-    )
-    if not data.startswith(_COPY_SIGNATURE):
-        raise VprdbError("PostgreSQL sent a COPY without its binary signature")
-    start = 19 + int.from_bytes(data[15:19], "big")  # signature, flags, header extension and its length
-    body = data[start : len(data) - 2]  # the trailer is a field count of -1
-    if len(body) % record.itemsize:
-        raise VprdbError(f"PostgreSQL sent rows that are not {len(dtypes)} fixed-width values")
-    rows = np.frombuffer(body, record)
-    sizes_ok = all((rows[f"size{i}"] == f.itemsize).all() for i, f in enumerate(fields))
-    if not (rows["count"] == len(fields)).all() or not sizes_ok:
-        raise VprdbError(f"PostgreSQL sent rows that are not {len(dtypes)} fixed-width values")
-    return [rows[f"v{i}"].astype(np.dtype(d)) for i, d in enumerate(dtypes)]
+    with conn.connection.dbapi_connection.cursor(binary=True) as cur:
+        cur.execute(sql)
+        rows = cur.fetchall()
+    table = np.array(rows, dtype=[(f"c{i}", d) for i, d in enumerate(dtypes)])
+    return [table[f"c{i}"] for i in range(len(dtypes))]
 
 
 def place_index(conn: Connection, after_id: int = 0) -> PlaceIndex:
