@@ -148,10 +148,9 @@ def utility_rows(
         presence[lo : lo + len(part)] = present
         ps_sum[lo : lo + len(part)] = ps
         if with_residuals:
-            rows = stack_blobs(blobs, "f4", (len(part), k, -1))
-            if residuals is None:
-                residuals = np.empty((n, k, rows.shape[2]), np.float32)
-            residuals[lo : lo + len(part)] = rows
+            if residuals is None:  # every residual has the first one's size, or the read fails
+                residuals = np.empty((n, k, len(blobs[0]) // 4), np.float32)
+            residuals[lo : lo + len(part)] = stack_blobs(blobs, "f4", (len(part), *residuals.shape[1:]))
     dim = len(vlads[0][0]) // 4 // k if n and with_vlad else 0
     return UtilityRows(
         place_ids=place_ids,
