@@ -3,7 +3,7 @@
     python -m benchmarks.bench_scale [--out FILE.json] [--sizes 10000,100000] [--sampled-sizes 1000000]
                                      [--refresh 0,2] [--grown-refresh 0,1,2,4]
                                      [--agreement 10000] [--store 10000] [--cli 10000,100000]
-                                     [--cache-dir DIR] [--quick]
+                                     [--pg 100000 --pg-url URL] [--cache-dir DIR] [--quick]
 
 (a) insert: the utility work of one new place into a map already holding N places (synthetic places
     with real shapes, benchmarks/synthetic_vlad.py: K=16, D=112, one place a frame, P=2): median wall
@@ -28,7 +28,8 @@
     less its median time a frame, its retrieval ms, the map file's bytes a place; from 50k places the
     same query again on a copy that stores its compressed index (`vprdb index`, timed); and in a
     process of its own, on the ingested copy, what the ingest's start-up, its calibration and the
-    query's start-up read.
+    query's start-up read. `--pg`: the same on PostgreSQL, the filled map copied (`vprdb copy`) into a
+    fresh database of the `--pg-url` server (dropped after).
 """
 
 from __future__ import annotations
