@@ -74,6 +74,15 @@ def positions_of(start: int, stop: int) -> np.ndarray:
 # ----------------------------------------------------------------------------------------- (a) insert
 
 
+def in_own_process(call: str) -> dict:
+    """The JSON answer of `call`, a call of one of this module's functions, run in a process of its own
+    (so that its peak RSS and timings are its own)."""
+    name = call.split("(", 1)[0]
+    code = f"import json; from benchmarks.bench_scale import {name}; print(json.dumps({call}))"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
+    return json.loads(proc.stdout.splitlines()[-1])
+
+
 def one_insert_run(engine: str, n: int, repeats: int, refresh: int = 0) -> dict:
     """In this process: pre-fill the state of an n-place map, time `repeats` inserts, report RSS."""
     gen = SyntheticVlad()
@@ -147,14 +156,7 @@ def inserts(sizes: list[int], sampled_sizes: list[int], refresh: list[int]) -> l
     out = []
     for engine, n, r in runs:
         repeats = max(10, min(50, 500_000 // n))
-        code = (
-            "import json, sys; from benchmarks.bench_scale import one_insert_run; "
-            f"print(json.dumps(one_insert_run({engine!r}, {n}, {repeats}, {r})))"
-        )
-        proc = subprocess.run(
-            [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True
-        )
-        out.append(json.loads(proc.stdout.splitlines()[-1]))
+        out.append(in_own_process(f"one_insert_run({engine!r}, {n}, {repeats}, {r})"))
         print(
             f"  insert {engine} N={n} R={r}: {out[-1]['median_ms']:.2f} ms, "
             f"{out[-1]['places_written_per_insert']:.1f} places written, {out[-1]['peak_rss_mb']:.0f} MB",
@@ -480,14 +482,7 @@ def ingest_run(target: str, probe: Path) -> dict:
         "rate_past_startup": PROBE_FRAMES / run_s,
         "startup_and_calibration_s": wall - run_s,
     }
-    code = (
-        "import json; from benchmarks.bench_scale import ingest_phases as f; "
-        f"print(json.dumps(f({target!r})))"
-    )
-    phases = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True
-    )
-    out.update(json.loads(phases.stdout.splitlines()[-1]))
+    out.update(in_own_process(f"ingest_phases({target!r})"))
     print(f"  ingest: {out}", flush=True)
     return out
 
