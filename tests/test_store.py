@@ -188,7 +188,7 @@ def test_utility_rows_read_in_pieces_are_the_rows_read_at_once(target, monkeypat
         for field in dataclasses.fields(rows):
             np.testing.assert_array_equal(getattr(pieces[name], field.name), getattr(rows, field.name))
     assert whole["after"].residuals.shape == (5, K, D)
-    # without slices, PostgreSQL reads the cluster rows by a binary COPY instead of as rows
+    # without slices, PostgreSQL fetches the cluster rows in binary into numpy instead of as rows
     np.testing.assert_array_equal(whole["view"].presence, whole["all"].presence)
     np.testing.assert_array_equal(whole["view"].ps_sum, whole["all"].ps_sum)
     store.close()

@@ -115,11 +115,9 @@ def utility_rows(
     slices: bool = True,
     ids: Sequence[int] | None = None,
     slice_kind: str | None = None,
-    chunk: int | None = None,
 ) -> UtilityRows:
     """Every place with id > after_id (or the places `ids` names): one query over places, then their
-    cluster rows `chunk` places at a time (None: CLUSTER_READ_PLACES), each piece placed in the result
-    as it arrives.
+    cluster rows CLUSTER_READ_PLACES places at a time, each piece placed in the result as it arrives.
 
     `slices=False` leaves out the VLAD vectors and residuals (empty (N, 0) and (N, K, 0) arrays): the
     14 kB a place that only the utility update reads, not the query's view of the utility or the
@@ -141,7 +139,7 @@ def utility_rows(
     presence = np.zeros((n, k), bool)
     ps_sum = np.zeros((n, k), np.float64)
     residuals = None
-    chunk = max(1, chunk or CLUSTER_READ_PLACES)
+    chunk = CLUSTER_READ_PLACES
     for lo in range(0, n, chunk):
         part = place_ids[lo : lo + chunk]
         present, ps, blobs = _cluster_rows(conn, k, part, with_residuals, every_between=ids is None)
