@@ -45,6 +45,23 @@ def test_asking_for_more_candidates_than_places_returns_every_place():
     assert found.shape == (1, 3) and found[0, 0] == 6 and dists[0, 0] == pytest.approx(0.0, abs=1e-6)
 
 
+def test_distances_between_near_duplicates_are_exact_not_lost_to_cancellation():
+    # unit vectors 1e-3 apart: ||q||^2 + ||x||^2 - 2 q.x cancels to a few float32 ulps of 2, so the
+    # expanded form alone says 0 or 1e-3-ish noise; both indexes give the distance from the differences
+    rng = np.random.default_rng(5)
+    base = routes(400, dim=1024, seed=5)
+    near = base[:8] + 1e-3 / np.sqrt(1024) * rng.choice([-1.0, 1.0], (8, 1024))
+    near = (near / np.linalg.norm(near, axis=1, keepdims=True)).astype(np.float32)
+    want = np.linalg.norm(near.astype(np.float64) - base[:8], axis=1)
+    found, dists = GlobalIndex(np.arange(400), base).search(near, 3)
+    np.testing.assert_array_equal(found[:, 0], np.arange(8))
+    np.testing.assert_allclose(dists[:, 0], want, rtol=0.02)
+    index = CompressedIndex(np.arange(400), base, {"dim": 1024, "coarse_dim": 16, "probe": 400})
+    found, dists = index.search(base[:8], 3)
+    np.testing.assert_array_equal(found[:, 0], np.arange(8))
+    np.testing.assert_allclose(dists[:, 0], 0.0, atol=1e-6)
+
+
 def test_compressed_search_finds_the_exact_nearest_neighbour_at_a_high_rate():
     n = 6000
     x = routes(n + 200)

@@ -97,7 +97,9 @@ def test_places_without_a_code_are_projected_at_read_and_coded_by_the_next_store
         _, vectors = vlads(store)
         (got, got_d), (want, want_d) = search(partial, vectors[:20]), search(whole, vectors[:20])
         np.testing.assert_array_equal(got, want)
-        np.testing.assert_allclose(got_d, want_d, rtol=1e-6)  # the same rows, filed in another order
+        # the same rows, filed in another order; a code projected alone and one projected in a batch
+        # differ in float32's last bits (the BLAS kernel blocks them differently)
+        np.testing.assert_allclose(got_d, want_d, rtol=1e-6, atol=1e-5)
         assert store.store_global_index() == (False, 30)
         assert store.index_status() == (300, 300, 300)
 

@@ -233,9 +233,14 @@ class CompressedIndex:
                 diff = self.full[rows] - q[b]
                 sq = np.einsum("ij,ij->i", diff, diff)
             best = _smallest(sq, c)
-            best = best[np.argsort(sq[best], kind="stable")]
-            ids[b] = self.place_ids[rows[best]]
-            dists[b] = np.sqrt(np.maximum(sq[best], 0.0))
+            if self.full is None:  # the scan's expanded form loses ~1e-5 to cancellation (index.py)
+                diff = self.reduced[rows[best]].astype(np.float32) - reduced[b]
+                best_sq = np.einsum("ij,ij->i", diff, diff)
+            else:
+                best_sq = sq[best]
+            order = np.argsort(best_sq, kind="stable")
+            ids[b] = self.place_ids[rows[best[order]]]
+            dists[b] = np.sqrt(np.maximum(best_sq[order], 0.0))
         return ids, dists
 
     def _scan(self, lists: np.ndarray, q: np.ndarray, c: int) -> tuple[np.ndarray, np.ndarray]:

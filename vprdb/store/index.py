@@ -1,6 +1,9 @@
 """The in-memory global index: every place's VLAD vector in one contiguous float32 matrix.
 
-Exact L2 search through one matrix product, ||q - x||^2 = ||q||^2 + ||x||^2 - 2 q.x, then a partial sort.
+Exact L2 search: the nearest found through one matrix product, ||q - x||^2 = ||q||^2 + ||x||^2 - 2 q.x,
+and a partial sort; their distances then computed again from the differences. In float32 the expanded
+form loses up to ~1e-5 of a squared distance to cancellation, and how much depends on the BLAS kernel:
+a place's own vector came out 0.0055 from itself on an AVX2 machine, 0 on others.
 """
 
 from __future__ import annotations
@@ -41,8 +44,11 @@ class GlobalIndex:
             part = np.argpartition(sq, c - 1, axis=1)[:, :c]
         else:
             part = np.broadcast_to(np.arange(len(self)), sq.shape)
-        part_sq = np.take_along_axis(sq, part, axis=1)
+        part_sq = np.empty(part.shape, np.float32)
+        for b in range(len(q)):  # one query at a time keeps the (C, dim) differences small
+            diff = self.vectors[part[b]] - q[b]
+            part_sq[b] = np.einsum("ij,ij->i", diff, diff)
         order = np.argsort(part_sq, axis=1, kind="stable")
         rows = np.take_along_axis(part, order, axis=1)
-        dist = np.sqrt(np.maximum(np.take_along_axis(part_sq, order, axis=1), 0.0))
+        dist = np.sqrt(np.take_along_axis(part_sq, order, axis=1))
         return self.place_ids[rows], dist.astype(np.float32)
