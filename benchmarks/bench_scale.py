@@ -3,7 +3,8 @@
     python -m benchmarks.bench_scale [--out FILE.json] [--sizes 10000,100000] [--sampled-sizes 1000000]
                                      [--refresh 0,2] [--grown-refresh 0,1,2,4]
                                      [--agreement 10000] [--store 10000] [--cli 10000,100000]
-                                     [--pg 100000 --pg-url URL] [--cache-dir DIR] [--quick]
+                                     [--pg 100000 --pg-url URL [--pg-writers 1,2,4]]
+                                     [--cache-dir DIR] [--quick]
 
 (a) insert: the utility work of one new place into a map already holding N places (synthetic places
     with real shapes, benchmarks/synthetic_vlad.py: K=16, D=112, one place a frame, P=2): median wall
@@ -29,7 +30,11 @@
     same query again on a copy that stores its compressed index (`vprdb index`, timed); and in a
     process of its own, on the ingested copy, what the ingest's start-up, its calibration and the
     query's start-up read. `--pg`: the same on PostgreSQL, the filled map copied (`vprdb copy`) into a
-    fresh database of the `--pg-url` server (dropped after).
+    fresh database of the `--pg-url` server (dropped after). `--pg-writers 1,2,4`: then W `vprdb ingest`
+    processes at once into that map, each of 24 other night_right frames (one torch thread each), one
+    W after another: wall from launch to the last exit, images/s in all and each writer's past its
+    start-up, how often the commit order switches writer, and, polled every 20 ms, the share of the
+    time a writer held the map's write lock and how many waited for it.
 """
 
 from __future__ import annotations
@@ -420,7 +425,87 @@ def cli_run(n: int, cache: Path) -> dict:
     return out
 
 
-def pg_run(n: int, cache: Path, server: str) -> dict:
+def writer_folders(cache: Path, count: int) -> list[Path]:
+    """`count` folders of PROBE_FRAMES night_right frames each (links), none shared with the probe or
+    each other: a frame already in the map would be skipped as a duplicate."""
+    frames = sorted((GARDENS / "query").glob("*.jpg"))
+    if PROBE_FRAMES * (count + 1) > len(frames):
+        need = PROBE_FRAMES * (count + 1)
+        raise SystemExit(f"{count} writer folders need {need} frames, {len(frames)} here")
+    folders = []
+    for k in range(count):
+        folder = cache / f"writer_{k}"
+        folder.mkdir(exist_ok=True)
+        for src in frames[PROBE_FRAMES * (k + 1) : PROBE_FRAMES * (k + 2)]:
+            if not (folder / src.name).exists():
+                (folder / src.name).symlink_to(src)
+        folders.append(folder)
+    return folders
+
+
+def writers_run(url: str, folders: list[Path], name: str) -> dict:
+    """len(folders) `vprdb ingest` processes at once into the PostgreSQL map at `url`, each its own
+    traverse, the map's advisory write lock polled while they run."""
+    import sqlalchemy as sa
+
+    from vprdb.store.mapstore import PG_WRITE_LOCK_KEY
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "COLUMNS": "200"}
+    engine = sa.create_engine(url, isolation_level="AUTOCOMMIT")
+    lock = sa.text(
+        "SELECT count(*) FILTER (WHERE granted), count(*) FILTER (WHERE NOT granted) FROM pg_locks "
+        "WHERE locktype = 'advisory' AND classid::bigint = :hi AND objid::bigint = :lo AND objsubid = 1"
+    )  # a bigint advisory key shows as its high and low 32 bits
+    key = {"hi": PG_WRITE_LOCK_KEY >> 32, "lo": PG_WRITE_LOCK_KEY & 0xFFFFFFFF}
+    with engine.connect() as conn:
+        first_id = conn.execute(sa.text("SELECT coalesce(max(id), 0) FROM places")).scalar_one()
+        held, waiting = [], []
+        t0 = time.perf_counter()
+        procs = [
+            subprocess.Popen(
+                _cli("ingest", url, str(f), "--traverse", f"{name}_{k}", "--frame-positions"),
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+                cwd=REPO,
+                env=env,
+            )
+            for k, f in enumerate(folders)
+        ]
+        while any(p.poll() is None for p in procs):
+            g, w = conn.execute(lock, key).one()
+            held.append(g > 0)
+            waiting.append(w)
+            time.sleep(0.02)
+        wall = time.perf_counter() - t0
+        order = conn.execute(
+            sa.text("SELECT traverse_id FROM places WHERE id > :first ORDER BY id"), {"first": first_id}
+        ).scalars()
+        order = np.array(list(order))
+    engine.dispose()
+    counts, rates = [], []
+    for p in procs:
+        err = p.stderr.read()
+        if p.returncode:
+            raise RuntimeError(f"a writer failed ({p.returncode}): {err[-2000:]}")
+        found = re.search(r"ingested (\d+), .* in ([\d.]+) s", err)
+        counts.append(int(found.group(1)))
+        rates.append(int(found.group(1)) / float(found.group(2)))
+    out = {
+        "writers": len(folders),
+        "frames": sum(counts),
+        "wall_s": wall,
+        "aggregate_img_per_s": sum(counts) / wall,
+        "writer_img_per_s_past_startup": rates,
+        "commit_order_switches": int(np.count_nonzero(np.diff(order))) if len(order) else 0,
+        "lock_held_share": float(np.mean(held)) if held else 0.0,
+        "writers_waiting_mean": float(np.mean(waiting)) if waiting else 0.0,
+    }
+    print(f"  {len(folders)} PostgreSQL writer(s): {out}", flush=True)
+    return out
+
+
+def pg_run(n: int, cache: Path, server: str, writers: tuple[int, ...] = ()) -> dict:
     """The same on PostgreSQL: the filled map of n places copied (`vprdb copy`) into a fresh database
     of the server at `server` (an URL whose user may create databases), measured, then dropped."""
     import sqlalchemy as sa
@@ -450,6 +535,11 @@ def pg_run(n: int, cache: Path, server: str) -> dict:
             load.append(os.getloadavg()[0])
         out["ingest"] = ingest_run(url, probe)
         load.append(os.getloadavg()[0])
+        folders = iter(writer_folders(cache, sum(writers)))
+        out["writers"] = []
+        for w in writers:  # one map, grown by each run: 24 W places on 100k change nothing measured
+            out["writers"].append(writers_run(url, [next(folders) for _ in range(w)], f"w{w}"))
+            load.append(os.getloadavg()[0])
         out["load_avg_1min"] = load
     finally:
         with admin.connect() as conn:
@@ -546,6 +636,7 @@ def main(
     cache=None,
     pg_sizes=(),
     pg=None,
+    pg_writers=(),
 ) -> dict:
     result = {"benchmark": "scale", "machine": machine()}
     result["insert"] = inserts(sizes, sampled_sizes, refresh)
@@ -560,7 +651,7 @@ def main(
         result["cli"] = [cli_run(n, cache) for n in cli_sizes]
     if pg_sizes:
         cache.mkdir(parents=True, exist_ok=True)
-        result["cli"] = [*result.get("cli", []), *(pg_run(n, cache, pg) for n in pg_sizes)]
+        result["cli"] = [*result.get("cli", []), *(pg_run(n, cache, pg, pg_writers) for n in pg_sizes)]
     result["machine_after"] = machine()
     return result
 
@@ -616,6 +707,14 @@ def print_table(result: dict) -> None:
             f"peak RSS {q['peak_rss_bytes'] / 2**20:.0f} MB, retrieval {q['retrieve_ms_median']:.2f} ms a "
             f"frame, {q['per_frame_s_median'] * 1e3:.0f} ms a frame in all; load {r['load_avg_1min']}"
         )
+        for w in r.get("writers", []):
+            print(
+                f"  {w['writers']} writer(s) at once: {w['frames']} frames in {w['wall_s']:.1f} s, "
+                f"{w['aggregate_img_per_s']:.2f} img/s in all, each past start-up "
+                f"{', '.join(f'{v:.2f}' for v in w['writer_img_per_s_past_startup'])}; write lock held "
+                f"{100 * w['lock_held_share']:.0f}% of the time, {w['writers_waiting_mean']:.2f} waiting "
+                f"on average; {w['commit_order_switches']} writer switches in commit order"
+            )
         if "query_stored_index" in r:
             s = r["query_stored_index"]
             same = "the same" if s["answers"] == q["answers"] else "other"
@@ -641,6 +740,7 @@ if __name__ == "__main__":
         default=os.environ.get("VPRDB_BENCH_PG_URL", ""),
         help="a PostgreSQL server for --pg, as an URL whose user may create databases (VPRDB_BENCH_PG_URL)",
     )
+    p.add_argument("--pg-writers", default="", help="W of several writers at once on the --pg map")
     p.add_argument(
         "--cache-dir",
         type=Path,
@@ -665,6 +765,7 @@ if __name__ == "__main__":
             args.cache_dir,
             ints(args.pg),
             args.pg_url,
+            tuple(ints(args.pg_writers)),
         )
     print_table(res)
     write_json(res, args.out)
