@@ -74,6 +74,43 @@ def test_compacting_keeps_exactly_the_keypoints_of_the_kept_clusters(copy_of, mo
         assert all(store.place(p).num_keypoints == len(expected[p][0]) for p in expected)
 
 
+def strongest(kept: dict, limit: int) -> dict:
+    """Of each place's kept keypoints, its `limit` strongest by score (stored order on ties), in order."""
+    out = {}
+    for p, (f, c) in kept.items():
+        keep = np.sort(np.argsort(-f.scores, kind="stable")[:limit])
+        out[p] = (f.subset(keep), c[keep])
+    return out
+
+
+@pytest.mark.parametrize(("mode", "limit"), [("vanilla", 40), ("es+ps", 30)])
+def test_a_keypoint_budget_keeps_each_places_strongest_of_the_kept_clusters(copy_of, mode, limit):
+    expected = strongest(kept_keypoints(copy_of, mode), limit)
+    dry = compact_map(copy_of, mode, max_keypoints=limit, dry_run=True)
+    report = compact_map(copy_of, mode, max_keypoints=limit, batch_size=5)
+    assert_same_keypoints(all_keypoints(copy_of), expected)
+    assert report.keypoints_after == dry.keypoints_after == sum(len(f) for f, _ in expected.values())
+    assert report.places_changed == dry.places_changed == 12
+    assert all(len(f) <= limit for f, _ in expected.values()) and report.ratio < 0.5
+    assert map_problems(str(copy_of)) == []
+    with MapStore.open(copy_of, readonly=True) as store:
+        assert all(store.place(p).num_keypoints == len(expected[p][0]) for p in expected)
+    again = compact_map(copy_of, mode, max_keypoints=limit)
+    assert again.places_changed == 0 and again.keypoints_after == report.keypoints_after
+    assert_same_keypoints(all_keypoints(copy_of), expected)
+
+
+def test_the_cli_compacts_to_a_keypoint_budget(copy_of):
+    out = json.loads(
+        run_cli("compact", str(copy_of), "--mode", "vanilla", "--max-keypoints", "64", "--json").stdout
+    )
+    assert out["max_keypoints"] == 64 and out["keypoints_after"] <= 64 * out["places"]
+    assert out["keypoints_after"] == sum(len(f) for f, _ in all_keypoints(copy_of).values())
+    proc = run_cli("compact", str(copy_of), "--max-keypoints", "0", check=False)
+    assert proc.returncode == 1 and proc.stderr.count("\n") == 1
+    assert "--max-keypoints must be >= 1" in proc.stderr
+
+
 def test_a_compacted_map_answers_vanilla_queries_as_the_original_answers_es_ps(small_map, copy_of):
     compact_map(copy_of, "es+ps")
     with (
@@ -165,6 +202,8 @@ def test_compact_refuses_a_missing_a_foreign_or_a_read_only_map(copy_of, tmp_pat
         compact_map(copy_of, "es+ps-soft")  # a soft mode reads what its cut keeps
     with pytest.raises(VprdbError, match="0 would delete every keypoint"):
         compact_map(copy_of, top_x=0)
+    with pytest.raises(VprdbError, match="0 would delete every keypoint"):
+        compact_map(copy_of, "vanilla", max_keypoints=0)
 
 
 @pytest.fixture(params=["duckdb", "postgresql"])
@@ -192,3 +231,29 @@ def test_dropped_keypoint_groups_leave_the_map_and_the_counts_follow(target):
             assert store.place(pid).num_keypoints == keep.sum() == len(read[pid][0])
             assert set(read[pid][1].tolist()) == set(rec.keypoint_clusters[keep].tolist())
     assert gone == sum(int(dropped[i][r.keypoint_clusters].sum()) for i, r in enumerate(records))
+
+
+def test_a_keypoint_budget_rewrites_the_rows_and_the_counts_follow(target):
+    store, ids, records = build_map(target, n=4)
+    kept = np.ones((len(ids), K), bool)
+    kept[:, 0] = False  # cluster 0 goes whatever its scores
+    with store, store.writer() as w:
+        gone = w.keep_strongest_keypoints(np.array(ids), kept, 5)
+    with MapStore.open(target) as store:
+        with store.writer() as w:
+            assert w.keep_strongest_keypoints(np.array(ids), kept, 5) == 0  # already within the budget
+        _, counts = store.keypoint_counts()
+        read = store.keypoints(ids)
+        total = 0
+        for i, (pid, rec) in enumerate(zip(ids, records, strict=True)):
+            scores = rec.features.scores.astype(np.float16).astype(np.float32)  # stored in float16
+            order = np.argsort(rec.keypoint_clusters, kind="stable")  # stored grouped by cluster
+            candidates = order[kept[i][rec.keypoint_clusters[order]]]
+            want = candidates[np.argsort(-scores[candidates], kind="stable")[:5]]
+            total += len(rec.features) - len(want)
+            f, c = read[pid]
+            assert store.place(pid).num_keypoints == len(want) == len(f)
+            np.testing.assert_array_equal(counts[i], np.bincount(rec.keypoint_clusters[want], minlength=K))
+            np.testing.assert_array_equal(np.sort(f.scores), np.sort(scores[want]))
+            assert 0 not in c.tolist()
+    assert gone == total

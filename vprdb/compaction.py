@@ -8,6 +8,11 @@ selects the same clusters and drops nothing more; afterwards a vanilla query rea
 query of the original map read. Places ingested later change the utility of the old ones: compacting
 again keeps, of each old place, what the new selection keeps of what is left.
 
+With a keypoint budget (`max_keypoints`) each place keeps, of what the mode keeps (every keypoint under
+vanilla), at most that many: its strongest by detection score. A re-run with the same budget changes
+nothing. Below 0.6 of the keypoints the scores keep more of the recall than a smaller top X does
+(docs/selection-budget.md).
+
 DuckDB does not shrink a file on DELETE (later writes reuse the freed blocks); `copy_map` into a new
 file writes only the rows that are left.
 """
@@ -34,6 +39,7 @@ class CompactionReport:
     mode: str
     top_x: int | None
     dry_run: bool
+    max_keypoints: int | None = None
     places: int = 0
     places_changed: int = 0  # places that lose keypoints (or lost them, unless a dry run)
     keypoints_before: int = 0
@@ -70,20 +76,26 @@ def compact(
     mode: str = "es+ps",
     top_x: int | None = None,
     *,
+    max_keypoints: int | None = None,
     dry_run: bool = False,
     batch_size: int = 64,
     progress: Progress | None = None,
 ) -> CompactionReport:
-    """Drop every place's keypoints outside the clusters `mode` keeps; a dry run only counts them."""
+    """Drop every place's keypoints outside the clusters `mode` keeps, and beyond its `max_keypoints`
+    strongest of those; a dry run only counts them."""
+    if max_keypoints is not None and max_keypoints < 1:
+        raise VprdbError(f"--max-keypoints must be >= 1 (got {max_keypoints}; 0 would delete every keypoint)")
+    if mode == "vanilla" and max_keypoints is None:
+        raise VprdbError("vanilla keeps every keypoint: compact with a selection mode or --max-keypoints")
     if mode in SOFT_CUTS:
         raise VprdbError(
             f"{mode} drops no cluster of its own: it weighs the keypoints {SOFT_CUTS[mode]} keeps "
             f"(compact with --mode {SOFT_CUTS[mode]}; vanilla keeps every keypoint)"
         )
-    if mode not in UTILITY_MODES:
+    if mode not in UTILITY_MODES and mode != "vanilla":
         raise VprdbError(
-            f"compaction mode must be one of {', '.join(UTILITY_MODES)} (got {mode!r}); "
-            "vanilla keeps every keypoint"
+            f"compaction mode must be one of {', '.join(UTILITY_MODES)}, or vanilla with --max-keypoints "
+            f"(got {mode!r})"
         )
     if top_x is not None and top_x < 1:
         raise VprdbError(f"top X must be >= 1 for compaction (got {top_x}; 0 would delete every keypoint)")
@@ -92,25 +104,38 @@ def compact(
     if store.readonly and not dry_run:
         raise VprdbError(f"map {store.target} is open read-only; compaction deletes keypoints in place")
     start = time.perf_counter()
-    report = CompactionReport(store.target, mode, top_x, dry_run, file_bytes_before=store.file_bytes())
+    report = CompactionReport(
+        store.target, mode, top_x, dry_run, max_keypoints, file_bytes_before=store.file_bytes()
+    )
     place_ids, counts = store.keypoint_counts()
     report.places = len(place_ids)
     report.bytes_per_keypoint = store.bytes_per_keypoint()
     report.keypoints_before = int(counts.sum())
-    if report.places:
+    if mode == "vanilla":
+        kept = np.ones(counts.shape, bool)
+    elif report.places:
         view = store.utility_view()
         kept = view.kept_masks(mode, top_x)[[view.row[int(p)] for p in place_ids]]
     else:
         kept = np.zeros(counts.shape, bool)
     dropped = dropped_clusters(counts, kept)
-    changed = np.flatnonzero(dropped.any(axis=1))
+    left = (counts * ~dropped).sum(axis=1)
+    if max_keypoints is not None:
+        over = left > max_keypoints
+        left = np.minimum(left, max_keypoints)
+    else:
+        over = np.zeros(len(left), bool)
+    changed = np.flatnonzero(dropped.any(axis=1) | over)
     report.places_changed = len(changed)
-    report.keypoints_after = int((counts * ~dropped).sum())
+    report.keypoints_after = int(left.sum())
     if not dry_run:
         for i in range(0, len(changed), batch_size):
             rows = changed[i : i + batch_size]
             with store.writer() as w:
-                w.drop_keypoints(place_ids[rows], dropped[rows])
+                if max_keypoints is None:
+                    w.drop_keypoints(place_ids[rows], dropped[rows])
+                else:
+                    w.keep_strongest_keypoints(place_ids[rows], kept[rows], max_keypoints)
             if progress is not None:
                 progress(i + len(rows), len(changed))
         ids_now, counts_now = store.keypoint_counts()
@@ -125,10 +150,19 @@ def compact_map(
     mode: str = "es+ps",
     top_x: int | None = None,
     *,
+    max_keypoints: int | None = None,
     dry_run: bool = False,
     batch_size: int = 64,
     progress: Progress | None = None,
 ) -> CompactionReport:
     """`compact` on the map at `target` (opened read-only for a dry run)."""
     with MapStore.open(target, readonly=dry_run) as store:
-        return compact(store, mode, top_x, dry_run=dry_run, batch_size=batch_size, progress=progress)
+        return compact(
+            store,
+            mode,
+            top_x,
+            max_keypoints=max_keypoints,
+            dry_run=dry_run,
+            batch_size=batch_size,
+            progress=progress,
+        )

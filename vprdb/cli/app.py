@@ -307,8 +307,25 @@ def _check_writable_folder(folder: Path, option: str, named: Path, create: bool)
         raise VprdbError(f"{option} {named}: cannot write in {existing}")
 
 
+class _ShownWithItsFirstTask(Progress):
+    """A progress display that starts with its first task: a command that fails before any (a bad
+    argument, a map that cannot be read) prints its one-line error and no blank line of an empty bar."""
+
+    def __enter__(self) -> _ShownWithItsFirstTask:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.live.is_started:
+            self.stop()
+
+    def add_task(self, *args, **kwargs):
+        if not self.live.is_started:
+            self.start()
+        return super().add_task(*args, **kwargs)
+
+
 def progress_bar() -> Progress:
-    return Progress(
+    return _ShownWithItsFirstTask(
         TextColumn("{task.description}", style="bold", markup=False),
         BarColumn(),
         MofNCompleteColumn(),

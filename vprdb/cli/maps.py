@@ -472,10 +472,21 @@ def copy(
 def compact(
     map: MapArg,
     mode: Annotated[
-        str, typer.Option(help=f"Selection whose kept clusters stay: {', '.join(UTILITY_MODES)}.")
+        str,
+        typer.Option(
+            help=f"Selection whose kept clusters stay: {', '.join(UTILITY_MODES)}; vanilla (every "
+            "cluster) with --max-keypoints."
+        ),
     ] = QUERY_DEFAULTS.mode,
     top_x: Annotated[
         int | None, typer.Option(help="Clusters kept by ps / es+ps (default 10 / X'-1), as in query.")
+    ] = None,
+    max_keypoints: Annotated[
+        int | None,
+        typer.Option(
+            help="Keep at most N keypoints a place: its strongest by detection score among those the "
+            "mode keeps (--mode vanilla: among all)."
+        ),
     ] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Count what would go; write nothing.")] = False,
     batch_size: Annotated[int, typer.Option(help="Places per transaction.")] = 64,
@@ -484,9 +495,11 @@ def compact(
     """Delete, for good, each place's keypoints outside the clusters a selection mode keeps.
 
     The selection is the one `query --mode MODE` makes now; afterwards a vanilla query reads what an
-    ES+PS query read before. A killed run leaves each place whole or compacted; re-running it changes
-    nothing. DuckDB does not shrink a file on delete (later ingests reuse the space): `vprdb copy MAP
-    NEW.vprdb` writes a compact file.
+    ES+PS query read before. `--max-keypoints N` also keeps no more than each place's N strongest (with
+    `--mode vanilla`, of all its keypoints): for a map cut to half its keypoints or less, that keeps more
+    of the recall than a smaller --top-x. A killed run leaves each place whole or compacted; re-running
+    it changes nothing. DuckDB does not shrink a file on delete (later ingests reuse the space): `vprdb
+    copy MAP NEW.vprdb` writes a compact file.
     """
     from ..compaction import compact as compact_store
     from ..store import MapStore
@@ -501,13 +514,23 @@ def compact(
             elapsed = bar.tasks[task].elapsed or 1e-9
             bar.update(task, completed=done, total=total, rate=f"{done / elapsed:.0f} places/s")
 
-        report = compact_store(store, mode, top_x, dry_run=dry_run, batch_size=batch_size, progress=on_batch)
+        report = compact_store(
+            store,
+            mode,
+            top_x,
+            max_keypoints=max_keypoints,
+            dry_run=dry_run,
+            batch_size=batch_size,
+            progress=on_batch,
+        )
     if as_json:
         emit(report.as_dict())
     verb = "would drop" if dry_run else "dropped"
     before, after = report.keypoints_before, report.keypoints_after
     err.print(
-        f"{map} ({mode}, top X {'default' if top_x is None else top_x}): {report.places} places, "
+        f"{map} ({mode}, top X {'default' if top_x is None else top_x}"
+        + (f", at most {max_keypoints} keypoints a place" if max_keypoints is not None else "")
+        + f"): {report.places} places, "
         f"{verb} keypoints of {report.places_changed}; keypoints {before} -> {after} ({report.ratio:.3f}x)"
     )
     err.print(

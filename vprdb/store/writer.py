@@ -26,6 +26,7 @@ from .compressed_index import CompressedIndex, IndexModel
 from .engine import utf8
 from .reads import (
     index_model_row,
+    keypoints_of,
     place_index,
     slices_of,
     stored_index_model,
@@ -325,6 +326,54 @@ class MapWriter:
         place_delta = np.bincount(which, weights=count).astype(np.int64)
         apply(self._conn, places, "num_keypoints", {"id": ids, "delta": -place_delta})
         return int(count.sum())
+
+    def keep_strongest_keypoints(self, place_ids: np.ndarray, kept: np.ndarray, limit: int) -> int:
+        """Keep, of each place, at most `limit` keypoints: its strongest by detection score among those
+        of its `kept` (T, K) clusters; the rest are deleted and the counts follow.
+
+        Compaction's verb for a keypoint budget. A place already within it loses nothing, so a second
+        call with the same arguments changes nothing. Returns how many keypoints were deleted.
+        """
+        place_ids = np.asarray(place_ids, np.int64)
+        kept = np.asarray(kept, bool)
+        if kept.shape != (place_ids.shape[0], self._k):
+            raise VprdbError(
+                f"kept clusters must be ({place_ids.shape[0]}, {self._k}), got shape {kept.shape}"
+            )
+        if limit < 1:
+            raise VprdbError(f"a keypoint budget must be >= 1 (got {limit})")
+        stored = keypoints_of(self._conn, self._k, [int(p) for p in place_ids], None)
+        keys, rows, owners, cluster_ids, deltas, lost = [], [], [], [], [], []
+        for pid, keep_clusters in zip(place_ids, kept, strict=True):
+            if int(pid) not in stored:
+                continue
+            features, clusters = stored[int(pid)]
+            candidates = np.flatnonzero(keep_clusters[clusters])
+            # strongest first; ties keep the stored order, so a re-run picks the same ones
+            strongest = candidates[np.argsort(-features.scores[candidates], kind="stable")[:limit]]
+            if len(strongest) == len(features):
+                continue
+            keep = np.sort(strongest)
+            before = np.bincount(clusters, minlength=self._k)
+            after = np.bincount(clusters[keep], minlength=self._k)
+            keys += [int(pid) * KEY_STRIDE + int(c) for c in np.flatnonzero(before)]
+            rows += _keypoint_rows(int(pid), features.subset(keep), clusters[keep], after)
+            changed = np.flatnonzero(before != after)
+            owners.append(np.full(len(changed), int(pid), np.int64))
+            cluster_ids.append(changed.astype(np.int16))
+            deltas.append((after - before)[changed].astype(np.int64))
+            lost.append((int(pid), len(features) - len(keep)))
+        if not lost:
+            return 0
+        self._conn.execute(sa.delete(keypoints).where(keypoints.c.key.in_(keys)))
+        insert_rows(self._conn, keypoints, rows)
+        apply = _apply_duckdb if self._conn.dialect.name == "duckdb" else _apply_generic
+        stage = {"place_id": np.concatenate(owners), "cluster": np.concatenate(cluster_ids)}
+        apply(self._conn, place_clusters, "num_keypoints", {**stage, "delta": np.concatenate(deltas)})
+        ids, counts = (np.array(v, np.int64) for v in zip(*lost, strict=True))
+        apply(self._conn, places, "num_keypoints", {"id": ids, "delta": -counts})
+        deleted = int(counts.sum())
+        return deleted
 
 
 def _rows(pid: int, rec: PlaceRecord, k: int) -> tuple[dict, list[dict], list[dict]]:
