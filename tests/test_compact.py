@@ -145,25 +145,32 @@ def counts_of(path) -> np.ndarray:
         return store.keypoint_counts()[1]
 
 
+@pytest.mark.parametrize(
+    ("verb", "how"),
+    [
+        ("drop_keypoints", {"mode": "es+ps"}),
+        ("keep_strongest_keypoints", {"mode": "vanilla", "max_keypoints": 40}),
+    ],
+)
 def test_a_killed_compaction_leaves_each_place_whole_and_a_re_run_finishes_it(
-    small_map, copy_of, tmp_path, monkeypatch
+    small_map, copy_of, tmp_path, monkeypatch, verb, how
 ):
     clean = tmp_path / "clean.vprdb"
     shutil.copy(copy_of, clean)
-    compact_map(clean, "es+ps")
-    real = MapWriter.drop_keypoints
+    compact_map(clean, **how)
+    real = getattr(MapWriter, verb)
     batches = []
 
-    def dies_in_the_second_batch(self, place_ids, dropped):
-        deleted = real(self, place_ids, dropped)
+    def dies_in_the_second_batch(self, place_ids, *args):
+        deleted = real(self, place_ids, *args)
         batches.append(len(place_ids))
         if len(batches) == 2:
             raise KeyboardInterrupt  # the rows are gone, the transaction has not committed
         return deleted
 
-    monkeypatch.setattr(MapWriter, "drop_keypoints", dies_in_the_second_batch)
+    monkeypatch.setattr(MapWriter, verb, dies_in_the_second_batch)
     with pytest.raises(KeyboardInterrupt):
-        compact_map(copy_of, "es+ps", batch_size=3)
+        compact_map(copy_of, batch_size=3, **how)
     monkeypatch.undo()
     assert map_problems(str(copy_of)) == []
     original, done, killed = counts_of(small_map), counts_of(clean), counts_of(copy_of)
@@ -171,7 +178,7 @@ def test_a_killed_compaction_leaves_each_place_whole_and_a_re_run_finishes_it(
     untouched = np.all(killed == original, axis=1)
     assert (compacted | untouched).all()
     assert (compacted & ~untouched).sum() == 3  # the first batch committed, the second rolled back
-    compact_map(copy_of, "es+ps")
+    compact_map(copy_of, **how)
     assert_same_keypoints(all_keypoints(copy_of), all_keypoints(clean))
 
 
