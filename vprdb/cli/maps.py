@@ -497,7 +497,8 @@ def compact(
     The selection is the one `query --mode MODE` makes now; afterwards a vanilla query reads what an
     ES+PS query read before. `--max-keypoints N` also keeps no more than each place's N strongest (with
     `--mode vanilla`, of all its keypoints): for a map cut to half its keypoints or less, that keeps more
-    of the recall than a smaller --top-x. A killed run leaves each place whole or compacted; re-running
+    of the recall than a smaller --top-x (`--mode vanilla --max-keypoints 1024` halves a map of XFeat's
+    2048 keypoints a place). A killed run leaves each place whole or compacted; re-running
     it changes nothing. DuckDB does not shrink a file on delete (later ingests reuse the space): `vprdb
     copy MAP NEW.vprdb` writes a compact file.
     """
