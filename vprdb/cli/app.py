@@ -17,7 +17,7 @@ from typing import Annotated, Any
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 from rich.text import Text
 from typer.core import TyperGroup
 
@@ -318,7 +318,7 @@ class _ShownWithItsFirstTask(Progress):
         if self.live.is_started:
             self.stop()
 
-    def add_task(self, *args, **kwargs):
+    def add_task(self, *args: Any, **kwargs: Any) -> TaskID:
         if not self.live.is_started:
             self.start()
         return super().add_task(*args, **kwargs)

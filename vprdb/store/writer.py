@@ -372,8 +372,7 @@ class MapWriter:
         apply(self._conn, place_clusters, "num_keypoints", {**stage, "delta": np.concatenate(deltas)})
         ids, counts = (np.array(v, np.int64) for v in zip(*lost, strict=True))
         apply(self._conn, places, "num_keypoints", {"id": ids, "delta": -counts})
-        deleted = int(counts.sum())
-        return deleted
+        return int(counts.sum())
 
 
 def _rows(pid: int, rec: PlaceRecord, k: int) -> tuple[dict, list[dict], list[dict]]:
