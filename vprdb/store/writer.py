@@ -252,11 +252,10 @@ class MapWriter:
         }
         nz = np.flatnonzero(neg_delta)
         neg_stage = {"id": place_ids[nz], "delta": neg_delta[nz]}
-        apply = _apply_duckdb if self._conn.dialect.name == "duckdb" else _apply_generic
         if rows.size:
-            apply(self._conn, place_clusters, "ps_sum", ps_stage)
+            apply_deltas(self._conn, place_clusters, "ps_sum", ps_stage)
         if nz.size:
-            apply(self._conn, places, "neg_count", neg_stage)
+            apply_deltas(self._conn, places, "neg_count", neg_stage)
 
     def set_estimates(
         self, place_ids: np.ndarray, ps_sum: np.ndarray, neg_count: np.ndarray, estimated_at: np.ndarray
@@ -273,16 +272,15 @@ class MapWriter:
             raise VprdbError(f"estimates must name {t} places once, with ({t}, {self._k}) PS sums")
         if not t:
             return
-        apply = _apply_duckdb if self._conn.dialect.name == "duckdb" else _apply_generic
         ps_stage = {
             "place_id": np.repeat(place_ids, self._k),
             "cluster": np.tile(np.arange(self._k, dtype=np.int16), t),
             "delta": ps_sum.ravel(),
         }
-        apply(self._conn, place_clusters, "ps_sum", ps_stage, add=False)
-        apply(self._conn, places, "neg_count", {"id": place_ids, "delta": neg_count}, add=False)
+        apply_deltas(self._conn, place_clusters, "ps_sum", ps_stage, add=False)
+        apply_deltas(self._conn, places, "neg_count", {"id": place_ids, "delta": neg_count}, add=False)
         stage = {"place_id": place_ids, "delta": estimated_at}
-        apply(self._conn, place_ranks, "estimated_at", stage, add=False)
+        apply_deltas(self._conn, place_ranks, "estimated_at", stage, add=False)
 
     def set_estimated_at(self, size: int | None) -> None:
         """Every place's estimate made at map size `size` (moving the map to the estimator), or none."""
@@ -315,16 +313,15 @@ class MapWriter:
         self._conn.execute(sa.delete(keypoints).where(keypoints.c.key.in_([int(r[0]) for r in found])))
         owner = np.array([r[1] for r in found], np.int64)
         count = np.array([r[3] for r in found], np.int64)
-        apply = _apply_duckdb if self._conn.dialect.name == "duckdb" else _apply_generic
         cluster_stage = {
             "place_id": owner,
             "cluster": np.array([r[2] for r in found], np.int16),
             "delta": -count,
         }
-        apply(self._conn, place_clusters, "num_keypoints", cluster_stage)
+        apply_deltas(self._conn, place_clusters, "num_keypoints", cluster_stage)
         ids, which = np.unique(owner, return_inverse=True)
         place_delta = np.bincount(which, weights=count).astype(np.int64)
-        apply(self._conn, places, "num_keypoints", {"id": ids, "delta": -place_delta})
+        apply_deltas(self._conn, places, "num_keypoints", {"id": ids, "delta": -place_delta})
         return int(count.sum())
 
     def keep_strongest_keypoints(self, place_ids: np.ndarray, kept: np.ndarray, limit: int) -> int:
@@ -367,11 +364,10 @@ class MapWriter:
             return 0
         self._conn.execute(sa.delete(keypoints).where(keypoints.c.key.in_(keys)))
         insert_rows(self._conn, keypoints, rows)
-        apply = _apply_duckdb if self._conn.dialect.name == "duckdb" else _apply_generic
         stage = {"place_id": np.concatenate(owners), "cluster": np.concatenate(cluster_ids)}
-        apply(self._conn, place_clusters, "num_keypoints", {**stage, "delta": np.concatenate(deltas)})
+        apply_deltas(self._conn, place_clusters, "num_keypoints", {**stage, "delta": np.concatenate(deltas)})
         ids, counts = (np.array(v, np.int64) for v in zip(*lost, strict=True))
-        apply(self._conn, places, "num_keypoints", {"id": ids, "delta": -counts})
+        apply_deltas(self._conn, places, "num_keypoints", {"id": ids, "delta": -counts})
         return int(counts.sum())
 
 
@@ -479,6 +475,14 @@ def _insert_duckdb(conn: Connection, table: sa.Table, rows: list[dict]) -> None:
     table_data = {c: np.array([row[c] for row in rows], dtype=object) for c in columns}
     with _registered(conn, table_data) as (raw, name):
         raw.execute(f"INSERT INTO {table.name} ({listed}) SELECT {listed} FROM {name}")
+
+
+def apply_deltas(
+    conn: Connection, table: sa.Table, column: str, stage: dict[str, np.ndarray], add: bool = True
+) -> None:
+    """Add each staged "delta" to `column` of the rows its key columns name (or, with `add=False`, set
+    it), in one UPDATE, the fastest way the backend has."""
+    (_apply_duckdb if conn.dialect.name == "duckdb" else _apply_generic)(conn, table, column, stage, add)
 
 
 def _apply_duckdb(
