@@ -502,10 +502,9 @@ def compact(
     it changes nothing. DuckDB does not shrink a file on delete (later ingests reuse the space): `vprdb
     copy MAP NEW.vprdb` writes a compact file.
     """
-    from ..compaction import compact as compact_store
-    from ..store import MapStore
+    from ..compaction import compact_map
 
-    with user_errors(), MapStore.open(map, readonly=dry_run) as store, progress_bar() as bar:
+    with user_errors(), progress_bar() as bar:
         tasks: list = []  # the bar appears with the first batch: none for a dry run or a compacted map
 
         def on_batch(done: int, total: int) -> None:
@@ -515,8 +514,8 @@ def compact(
             elapsed = bar.tasks[task].elapsed or 1e-9
             bar.update(task, completed=done, total=total, rate=f"{done / elapsed:.0f} places/s")
 
-        report = compact_store(
-            store,
+        report = compact_map(
+            map,
             mode,
             top_x,
             max_keypoints=max_keypoints,
