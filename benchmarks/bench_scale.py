@@ -53,8 +53,25 @@ from pathlib import Path
 import numpy as np
 
 from vprdb.store import EXACT_INDEX_BELOW
-from vprdb.utility import IncrementalUtility, batch_utility, es_bins, es_values, ps_ranking, ps_values
-from vprdb.utility.estimator import Moments, SampledUtility, batch_sampled, replay_sampled, reservoir_of
+from vprdb.utility import (
+    IncrementalUtility,
+    UtilityState,
+    batch_utility,
+    es_bins,
+    es_values,
+    ps_ranking,
+    ps_values,
+)
+from vprdb.utility.estimator import (
+    FreshEstimates,
+    Moments,
+    SampledState,
+    SampledUtility,
+    batch_sampled,
+    replay_sampled,
+    reservoir_of,
+    sampled_state,
+)
 from vprdb.utility.selection import select_clusters_rows
 
 from .common import CACHE, GARDENS, REPO, machine, parser, write_json
@@ -177,6 +194,18 @@ def kept(ps: np.ndarray, presence: np.ndarray, high: np.ndarray) -> np.ndarray:
     return select_clusters_rows("es+ps", ps_ranking(ps, presence), presence, high)
 
 
+def read_fresh(grown: SampledState, args: tuple) -> SampledState:
+    """A grown map as its readers see it (`MapStore.utility_view`): each place's PS estimated when asked
+    against the grown map's running sums and reservoir; its ES sums as stored."""
+    ranks, slices, presence, positions = args[:4]
+    n = len(slices)
+    reservoir = reservoir_of(np.arange(n), ranks, positions, slices, SAMPLES)
+    fresh = FreshEstimates(lambda rows: slices[rows], positions, presence, grown.moments, reservoir, RADIUS)
+    state = sampled_state(fresh.ps(np.arange(n)), grown.state.neg_count)
+    stored_es = UtilityState(state.ps_sum, state.neg_count, grown.state.es_sum)
+    return SampledState(stored_es, grown.moments, np.full(n, n, np.int64))
+
+
 def agreement(n: int, grown_refresh: list[int]) -> dict:
     slices = slices_of(SyntheticVlad(), 0, n).astype(np.float64)
     presence = np.ones((n, K), bool)
@@ -196,6 +225,10 @@ def agreement(n: int, grown_refresh: list[int]) -> dict:
         ("grown, before refresh (R=0, ES from PS values)", lambda: replay_sampled(*args, 0, n)),
     ]
     runs += [(f"grown, R={r}", lambda r=r: replay_sampled(*args, r)) for r in grown_refresh]
+    runs += [
+        (f"grown, R={r}, read as a query reads it", lambda r=r: read_fresh(replay_sampled(*args, r), args))
+        for r in grown_refresh
+    ]
     rows = {}
     for name, run in runs:
         t0 = time.perf_counter()

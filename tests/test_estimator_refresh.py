@@ -9,12 +9,14 @@ import pytest
 from test_migrations import sql
 from test_store import make_record
 
+from vprdb import utility
 from vprdb.config import MapSettings
 from vprdb.pipeline import MapUtilityState, SampledMapState, switch_estimator
 from vprdb.reports import utility_report
 from vprdb.store import MapStore, downgrade_map, migrate, upgrade_map
 from vprdb.store.blobs import to_blob
-from vprdb.utility.estimator import staleness_bound
+from vprdb.utility import ps_values
+from vprdb.utility.estimator import batch_sampled, staleness_bound
 
 pytest_plugins = ["pgserver"]
 K = 16
@@ -69,6 +71,31 @@ def test_two_writers_of_one_map_follow_one_schedule(target):
         for state, size in ((first, 4), (second, 3), (second, 2), (first, 6), (second, 5)):
             grow(store, state, rng, [size])
     checked(target)
+
+
+def test_readers_of_a_grown_map_see_each_place_estimated_against_todays_map(target):
+    """A stored estimate dates from the map size it was made at; the view a query reads estimates the
+    places it asks for against today's map, as moving the whole map to the estimator at once would."""
+    rng = np.random.default_rng(3)
+    with MapStore.create(target, sampled(refresh=0)) as store:
+        grow(store, SampledMapState.load(store), rng, [4, 8, 8, 8, 8])
+        rows, index = store.utility_rows(), store.place_index()
+        stored, view = store.utility_view(fresh=False), store.utility_view()
+    s = store.settings
+    slices = utility.distance_slices(rows.vlad, rows.residuals, s.utility_distance)
+    args = (rows.presence, rows.positions, s.positive_radius, s.utility_samples)
+    whole = batch_sampled(index.place_ids, index.ranks, slices, *args)
+    expected = np.nan_to_num(ps_values(whole.state))
+    every = np.arange(len(view))
+    assert len(every) == 36
+    assert np.abs(np.nan_to_num(stored.ps_of(every)) - expected).max() > 1e-3  # stale as stored
+    some = np.array([30, 2, 30, 17])  # asked twice, in no order: each estimated once
+    np.testing.assert_allclose(np.nan_to_num(view.ps_of(some)), expected[some], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(np.nan_to_num(view.ps_of(every)), expected, rtol=1e-6, atol=1e-9)
+    fresh = utility.UtilityView.build(
+        view.place_ids, view.traverse_ids, view.seq_index, view.positions, view.presence, whole.state
+    )
+    assert all((view.ranking(i) == fresh.ranking(i)).all() for i in every)  # what the selection cuts by
 
 
 def test_a_sampled_map_from_before_refresh_upgrades_keeps_its_es_and_passes_the_check(target):

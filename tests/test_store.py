@@ -277,6 +277,28 @@ def test_reads_inside_hold_share_one_connection_and_still_see_new_writes(target)
     store.close()
 
 
+WRITE_ONCE = """
+import sys
+from vprdb.store import MapStore
+with MapStore.open(sys.argv[1]) as store, store.writer() as w:
+    w.ensure_traverse("other")
+"""
+
+
+def test_a_hold_that_has_read_nothing_leaves_the_file_to_other_writers(tmp_path):
+    """A query holds its map for each frame's reads: a frame served from memory reads nothing, and must
+    not keep another process's ingest waiting (DuckDB: one writer, and no writer beside a reader)."""
+    target = str(tmp_path / "city.vprdb")
+    build_map(target, n=2)[0].close()
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    with MapStore.open(target, readonly=True) as ro, ro.hold():
+        done = subprocess.run(
+            [sys.executable, "-c", WRITE_ONCE, target], env=env, capture_output=True, text=True, timeout=120
+        )
+        assert done.returncode == 0, done.stderr
+        assert [t.name for t in ro.traverses()] == ["day", "other"]  # the first read sees the write
+
+
 def test_a_failing_writer_leaves_nothing_half_written(target):
     store, ids, records = build_map(target, n=3)
     before = store.utility_rows()

@@ -61,9 +61,9 @@ class MapSettings:
     seed: int = 0
     # The exact engine (every sum exact, O(N) per new place), or the sampled estimator (O(samples) per
     # place; vprdb/utility/estimator.py). A map moves to the estimator only when asked: at
-    # `utility_switch_at` places if set, or on `vprdb utility --estimator sampled`. Grown place by place
-    # (with 2 refreshes an insert), its kept cluster sets agreed with the exact engine for 0.73 of a 10k
-    # synthetic map's places (README "How big can a map get"), so None (never) is the default.
+    # `utility_switch_at` places if set, or on `vprdb utility --estimator sampled`, so None (never) is
+    # the default. Grown place by place, the kept cluster sets its readers estimate agreed with the
+    # exact engine for 0.984 of a 10k synthetic map's places (README "How big can a map get").
     utility_estimator: UtilityEstimator = "exact"
     utility_switch_at: int | None = None
     utility_samples: int = 1024  # reservoir of the sampled estimator

@@ -13,7 +13,7 @@ from .utility.estimator import batch_sampled, replay_sampled, staleness_bound
 
 def map_info(target: str) -> dict:
     with MapStore.open(target, readonly=True) as store:
-        view = store.utility_view()
+        view = store.utility_view(fresh=False)  # ES and presence only: no PS value is read
         n = len(view)
         return {
             "map": target,
@@ -49,8 +49,9 @@ def global_index_info(store: MapStore) -> dict:
 
 
 def utility_report(target: str, recompute: bool = False) -> dict:
-    with MapStore.open(target, readonly=True) as store:
+    with MapStore.open(target, readonly=True) as store, store.hold():
         view = store.utility_view()
+        rankings = view.rankings(np.arange(len(view)))  # a sampled map's estimated now, in blocks
         names = {t.id: t.name for t in store.traverses()}
         settings = store.settings
         engine = store.utility_engine()
@@ -60,6 +61,7 @@ def utility_report(target: str, recompute: bool = False) -> dict:
             es_sum, _ = store.es_state()
             index = store.place_index() if engine == "sampled" else None
             moments = store.moments()
+            stored = store.utility_view(fresh=False)
     data = {
         "map": target,
         "places": len(view),
@@ -79,15 +81,15 @@ def utility_report(target: str, recompute: bool = False) -> dict:
                 "place_id": int(pid),
                 "traverse": names.get(int(tid), "?"),
                 "seq_index": int(seq),
-                "ranking": [int(k) for k in view.ranking(i)],
+                "ranking": [int(k) for k in ranking],
             }
-            for i, (pid, tid, seq) in enumerate(
-                zip(view.place_ids, view.traverse_ids, view.seq_index, strict=True)
+            for pid, tid, seq, ranking in zip(
+                view.place_ids, view.traverse_ids, view.seq_index, rankings, strict=True
             )
         ],
     }
     if recompute and engine == "sampled":
-        data.update(_sampled_check(settings, view, rows, es_sum, index, moments, history))
+        data.update(_sampled_check(settings, stored, rows, es_sum, index, moments, history))
     elif recompute:
         slices = utility.distance_slices(rows.vlad, rows.residuals, settings.utility_distance)
         batch = utility.batch_utility(slices, rows.presence, rows.positions, settings.positive_radius)
@@ -105,9 +107,9 @@ def _sampled_check(settings, view, rows, es_sum, index, moments, history) -> dic
     `max_relative_difference`.
 
     Each place's PS was estimated at some map size (`estimated_at`), at least the refresh bound;
-    `drift` says how far the stored estimates lie from estimating every place afresh against today's
-    map, in the terms a query sees (kept ES+PS cluster sets, ES bins). It is reported, not checked:
-    `--estimator sampled` again re-estimates every place.
+    `drift` says how far the stored estimates (`view`: the map's stored view) lie from estimating every
+    place afresh against today's map, in kept ES+PS cluster sets and ES bins. It is reported, not
+    checked: readers of the map estimate the places they use afresh (`MapStore.utility_view`).
     """
     s = settings
     slices = utility.distance_slices(rows.vlad, rows.residuals, s.utility_distance)

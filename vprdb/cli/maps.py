@@ -83,14 +83,14 @@ def init(
 
     The estimator is opt-in, and no map moves to it by itself: --utility-estimator sampled, or
     --utility-switch-at N (an exact map moves at N places), or `vprdb utility MAP --estimator sampled`
-    later; the change is recorded in the map (`vprdb utility MAP` shows it). As the map grows, each
-    insert also re-estimates the R stalest places against today's map (--utility-refresh), so no
-    estimate dates from a map smaller than R/(R+1) of today's. Measured on a 10k-place synthetic map
-    (M=1024), the fraction of places whose ES+PS kept cluster set equals the exact engine's: 0.984 with
-    the whole map estimated at once, and grown place by place as ingest does (exact to 2k places, then
-    each place estimated when it came) 0.728 with R=2 (0.538 with R=0), ES bins identical in both.
-    Re-estimate a grown map with `vprdb utility MAP --estimator sampled`. README "How big can a map
-    get" has the figures.
+    later; the change is recorded in the map (`vprdb utility MAP` shows it). Readers (queries, the
+    viewer, compaction) estimate each place they read against the map as it is then: on a 10k-place
+    synthetic map (M=1024) grown place by place as ingest grows it (exact to 2k places, then each place
+    estimated when it came), the ES+PS kept cluster sets a query reads equal the exact engine's for
+    0.984 of the places, as with the whole map estimated at once, ES bins identical. The stored
+    estimates date from when each place came; each insert also re-estimates the R stalest against
+    today's map (--utility-refresh), so none dates from a map smaller than R/(R+1) of today's (they
+    agree for 0.728 with R=2). README "How big can a map get" has the figures.
     """
     from ..store import MapStore
 

@@ -59,7 +59,7 @@ class EvalConfig:
 
 def default_consistent_clusters(view: UtilityView, top_x: int = DEFAULT_TOP_X) -> tuple[int, ...]:
     """The Cluster Consistency baseline's one cluster set for all places: top X by map-mean PS utility."""
-    present = np.where(view.presence, view.ps, np.nan)
+    present = np.where(view.presence, view.ps_of(np.arange(len(view))), np.nan)
     counted = np.isfinite(present).sum(axis=0)
     total = np.nansum(present, axis=0)
     # a cluster no place has a PS value for ranks last (and numpy warns nothing on stderr for it)

@@ -1,7 +1,8 @@
 """Query: frame -> decode -> encode_global -> retrieve top C -> load kept keypoints -> match -> rerank.
 
 The map is opened read-only; its utility is read once into a `UtilityView`, so the hot path reads only
-the kept keypoints of candidates not already in memory.
+the kept keypoints of candidates not already in memory (and on a map under the sampled estimator the
+slices of new candidates and their neighbours, whose PS values are estimated when first retrieved).
 """
 
 from __future__ import annotations
@@ -313,7 +314,9 @@ class Localizer:
             keep = plausible(ids)
             ids, dists = ids[keep], dists[keep]
         t2 = time.perf_counter()
-        entries = self.cache.entries([int(i) for i in ids])
+        with self.store.hold():  # the frame's reads share one connection (opening one: ~40 ms on DuckDB)
+            self.view.ps_of(self.view.row.rows(ids))  # a sampled map's new candidates, in one batch
+            entries = self.cache.entries([int(i) for i in ids])
         refs = {p: feats for p, (feats, _) in entries.items()}
         weights = self.reference_weights(entries)
         t3 = time.perf_counter()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+import threading
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -22,6 +23,7 @@ from ..config import MapSettings
 from ..errors import MapDamagedError, VprdbError
 from ..types import LocalFeatures
 from ..utility import UtilityState, UtilityView
+from ..utility.estimator import FreshEstimates, Moments, reservoir_of
 from . import engine as eng
 from . import migrate
 from .blobs import from_blob, stack_blobs, to_blob
@@ -74,6 +76,7 @@ class MapStore:
         self._readonly = readonly
         self._engine = eng.make_engine(url, readonly)
         self._held: Connection | None = None
+        self._holder: int | None = None  # the thread whose reads share `_held`
         self._path = eng.duckdb_path(url)
         self._file = _identity(self._path)
 
@@ -149,22 +152,27 @@ class MapStore:
 
     @contextmanager
     def hold(self) -> Iterator[MapStore]:
-        """Reads inside this block share one open connection: no re-open per read (~15-30 ms on DuckDB),
-        at the price of holding the DuckDB file (other processes wait) until the block ends."""
-        if self._held is not None:
+        """Reads inside this block, in the thread that opened it, share one connection, opened by the
+        first of them: no re-open per read (~15-40 ms on DuckDB), at the price of holding the DuckDB
+        file (other processes wait) until the block ends. A block that reads nothing opens nothing;
+        other threads' reads open their own."""
+        if self._holder is not None:
             yield self
             return
-        with eng.database_errors(self._name), self._connect(self._readonly) as conn:
-            self._held = conn
-            try:
-                yield self
-            finally:
-                self._held = None
+        self._holder = threading.get_ident()
+        try:
+            yield self
+        finally:
+            conn, self._held, self._holder = self._held, None, None
+            if conn is not None:
+                conn.close()
 
     @contextmanager
     def _read(self) -> Iterator[Connection]:
         with eng.database_errors(self._name):
-            if self._held is not None:
+            if self._holder == threading.get_ident():
+                if self._held is None:
+                    self._held = self._connect(self._readonly)
                 with self._held.begin():
                     yield self._held
                 return
@@ -293,14 +301,57 @@ class MapStore:
             return utility_rows(conn, self._settings.num_clusters, after_id, slices, slice_kind=slice_kind)
 
     @_reads_stored_arrays
-    def utility_view(self) -> UtilityView:
-        """The map's current utility as readers use it (ES bins, PS rankings), without VLADs or residuals."""
-        rows = self.utility_rows(slices=False)
-        es_sum, _ = self.es_state()  # both engines store the sum over negative pairs
-        state = UtilityState(rows.ps_sum, rows.neg_count, es_sum)
+    def utility_view(self, fresh: bool = True) -> UtilityView:
+        """The map's current utility as readers use it (ES bins, PS rankings), without VLADs or residuals.
+
+        On a map under the sampled estimator the PS values of the places a reader asks for are estimated
+        then, against the map as it is now (`FreshEstimates`); `fresh=False` gives the stored estimates.
+        """
+        s = self._settings
+        meta = map_meta.c
+        with self._read() as conn:  # one transaction: the sums and the reservoir are the rows' map's
+            rows = utility_rows(conn, s.num_clusters, 0, False)
+            stmt = sa.select(meta.es_sum, meta.utility_engine, meta.utility_moments, meta.negative_pairs)
+            es_blob, engine, moments, pairs = conn.execute(stmt.where(meta.id == 1)).one()
+            source = None
+            if fresh and engine == "sampled" and moments is not None and len(rows.place_ids):
+                values = Moments.from_array(
+                    from_blob(moments, "f8"), s.num_clusters, len(rows.place_ids), int(pairs or 0)
+                )
+                source = self._fresh_estimates(conn, rows, values)
+        # both engines store the ES sum over negative pairs
+        state = UtilityState(rows.ps_sum, rows.neg_count, from_blob(es_blob, "f8"))
         return UtilityView.build(
-            rows.place_ids, rows.traverse_ids, rows.seq_index, rows.positions, rows.presence, state
+            rows.place_ids, rows.traverse_ids, rows.seq_index, rows.positions, rows.presence, state, source
         )
+
+    def _fresh_estimates(self, conn: Connection, rows: UtilityRows, moments: Moments) -> FreshEstimates:
+        """The estimator of a sampled map's PS values against the map as `rows` and `moments` hold it;
+        it reads the slices of the places it estimates when asked."""
+        s = self._settings
+        order = place_ranks.c.rank, place_ranks.c.place_id
+        stmt = sa.select(place_ranks.c.place_id, place_ranks.c.rank).order_by(*order).limit(s.utility_samples)
+        ranked = conn.execute(stmt).all()
+        ids, slices = slices_of(conn, s.num_clusters, [r[0] for r in ranked], s.utility_distance)
+        rank_of = {int(i): int(r) for i, r in ranked}
+        at = np.searchsorted(rows.place_ids, ids)
+        reservoir = reservoir_of(
+            ids,
+            np.array([rank_of[int(i)] for i in ids], np.int64),
+            rows.positions[at],
+            slices,
+            s.utility_samples,
+        )
+        place_ids = rows.place_ids
+
+        def read(wanted: np.ndarray) -> np.ndarray:
+            with self._read() as c:
+                got, cut = slices_of(c, s.num_clusters, place_ids[wanted].tolist(), s.utility_distance)
+            if len(got) != len(wanted):
+                raise MapDamagedError(self._name, "a place of the utility view has no VLAD or residuals")
+            return cut
+
+        return FreshEstimates(read, rows.positions, rows.presence, moments, reservoir, s.positive_radius)
 
     @_reads_stored_arrays
     def global_index(

@@ -43,6 +43,7 @@ moving a map to the estimator starts it from the sum over places of m(a) PS(a, K
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -119,7 +120,8 @@ def estimate_ps(
     out = np.sqrt(u_bar)  # Jensen's bound: what a place with no sampled negative gets
     counts = in_sample.sum(1)
     if sample.shape[0] and counts.any():
-        dots = np.einsum("bkd,skd->bsk", x, sample)
+        # one matrix product a cluster: (K, B, D) @ (K, D, S), 4-12x the einsum at B = 8-128
+        dots = np.matmul(x.transpose(1, 0, 2), sample.transpose(1, 2, 0)).transpose(1, 2, 0)
         if sample_sq is None:
             sample_sq = (sample**2).sum(-1)
         u = np.maximum(x_sq[:, None, :] + sample_sq[None] - 2.0 * dots, 0.0)  # (B, S, K)
@@ -243,6 +245,62 @@ def batch_sampled(
         )
     total.negative_pairs = int(neg_count.sum())
     return SampledState(sampled_state(ps_mean, neg_count), total, np.full(n, n, np.int64))
+
+
+class FreshEstimates:
+    """PS values of the places of a sampled map, estimated when asked against the map as it is now.
+
+    A stored estimate dates from the map size it was made at (at least the refresh bound), and a
+    reader that cut clusters by it would cut by a stale value: grown place by place, the stored
+    estimates of a 10k-place map kept the exact engine's ES+PS cluster sets for 0.73 of its places.
+    Estimated when asked, as `batch_sampled` estimates a whole map (today's reservoir and running
+    sums, less the places within 2P), a place's values no longer depend on when it came.
+    O(size K D) a place, plus one read of its own slices and its near places'.
+    """
+
+    def __init__(
+        self,
+        read_slices: Callable[[np.ndarray], np.ndarray],
+        positions: np.ndarray,
+        presence: np.ndarray,
+        moments: Moments,
+        reservoir: Reservoir,
+        radius: float,
+    ) -> None:
+        self._read = read_slices  # ascending rows -> (len, K, D) float64 distance slices
+        self._positions = np.asarray(positions, np.float64).reshape(-1, 2)
+        self._presence = np.asarray(presence, bool)
+        self._near = NearIndex(radius, self._positions)
+        self.moments = moments
+        self.reservoir = reservoir
+        self.radius = float(radius)
+
+    def ps(self, rows: np.ndarray) -> np.ndarray:
+        """(B, K) PS values of the places at `rows`: nan without negatives, 0 for absent clusters."""
+        rows = np.asarray(rows, np.int64).reshape(-1)
+        out = np.zeros((len(rows), self._presence.shape[1]))
+        for b0 in range(0, len(rows), _BLOCK):
+            out[b0 : b0 + _BLOCK] = self._block(rows[b0 : b0 + _BLOCK])
+        return out
+
+    def _block(self, rows: np.ndarray) -> np.ndarray:
+        near = [self._near.near(self._positions[r]) for r in rows]  # each holds its own row
+        need = np.unique(np.concatenate([rows, *near]))
+        slices = self._read(need)
+        sq = (slices**2).sum(-1)
+        picks = [np.searchsorted(need, rs) for rs in near]
+        k, d = slices.shape[1:]
+        mo = self.moments
+        return estimate_ps(
+            slices[np.searchsorted(need, rows)],
+            self._presence[rows],
+            mo.s1[None] - np.stack([slices[j].sum(0) for j in picks]),
+            mo.r1[None] - np.stack([sq[j].sum(0) for j in picks]),
+            len(self._positions) - np.array([len(rs) for rs in near]),
+            self.reservoir.sample(k, d),
+            self.reservoir.sample_mask(self._positions[rows], self.radius),
+            self.reservoir.sample_sq(k),
+        )
 
 
 def sampled_state(ps_mean: np.ndarray, neg_count: np.ndarray) -> UtilityState:

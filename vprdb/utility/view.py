@@ -2,13 +2,16 @@
 
 Compact for large maps: PS values in float32 (64 bytes a place at K=16), rankings and kept-cluster
 masks computed when asked (for one place, or vectorised for many), a row lookup by binary search
-instead of a dict of a million Python ints.
+instead of a dict of a million Python ints. A map under the sampled estimator gives its view a
+`PsSource`: the PS values of the places a reader asks for are then estimated afresh against today's
+map (once each), in place of the stored estimates, which date from a smaller map.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -53,12 +56,21 @@ class RowIndex(Mapping[int, int]):
         return np.array([self[int(p)] for p in place_ids], np.int64)
 
 
+class PsSource(Protocol):
+    """PS values of places estimated when asked (`estimator.FreshEstimates`)."""
+
+    def ps(self, rows: np.ndarray) -> np.ndarray:
+        """(B, K) PS values of the places at `rows`: nan without negatives, 0 for absent clusters."""
+        ...
+
+
 @dataclass
 class UtilityView:
     """One snapshot of a map's utility, row i describing place `place_ids[i]`.
 
     place_ids, traverse_ids, seq_index: (N,) int64; positions: (N, 2) float64; presence: (N, K) bool;
     ps: (N, K) float32 PS values (nan without negatives); es: (K,) float64; es_high: (K,) bool.
+    With a `source`, the rows of `ps` are the stored estimates until a reader asks for them (`ps_of`).
     """
 
     place_ids: np.ndarray
@@ -70,6 +82,8 @@ class UtilityView:
     es: np.ndarray
     es_high: np.ndarray
     row: RowIndex
+    source: PsSource | None = None
+    _fresh: np.ndarray | None = field(default=None, repr=False)
 
     @classmethod
     def build(
@@ -80,6 +94,7 @@ class UtilityView:
         positions: np.ndarray,
         presence: np.ndarray,
         state: UtilityState,
+        source: PsSource | None = None,
     ) -> UtilityView:
         """Values and bins from the persisted sums; an empty map has every cluster in the high bin."""
         es = es_values(state)
@@ -94,20 +109,38 @@ class UtilityView:
             es,
             high,
             RowIndex(place_ids),
+            source,
         )
 
     def __len__(self) -> int:
         return len(self.place_ids)
 
+    def ps_of(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), K) float32 PS values of the places at `rows`, from the source where there is one."""
+        rows = np.asarray(rows, np.int64).reshape(-1)
+        if self.source is not None:
+            if self._fresh is None:
+                self._fresh = np.zeros(len(self), bool)
+            due = np.unique(rows[~self._fresh[rows]])
+            if len(due):
+                self.ps[due] = self.source.ps(due)
+                self._fresh[due] = True
+        return self.ps[rows]
+
+    def rankings(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), K) the clusters of the places at `rows` by decreasing PS utility."""
+        rows = np.asarray(rows, np.int64).reshape(-1)
+        return ps_ranking(self.ps_of(rows), self.presence[rows])
+
     def ranking(self, i: int) -> np.ndarray:
-        return ps_ranking(self.ps[i], self.presence[i])
+        return self.rankings(np.array([i]))[0]
 
     def kept(
         self, rows: np.ndarray, mode: str, top_x: int | None = None, clusters: tuple[int, ...] = ()
     ) -> np.ndarray:
         """(len(rows), K) bool: the clusters whose keypoints the places at `rows` keep under a mode."""
         rows = np.asarray(rows, np.int64).reshape(-1)
-        ranks = ps_ranking(self.ps[rows], self.presence[rows])
+        ranks = self.rankings(rows)
         return select_clusters_rows(mode, ranks, self.presence[rows], self.es_high, top_x, clusters)
 
     def kept_masks(self, mode: str, top_x: int | None = None, clusters: tuple[int, ...] = ()) -> np.ndarray:
@@ -122,4 +155,4 @@ class UtilityView:
         """(len(rows), K) the cluster weights of a soft mode's inliers at `rows`; None for a hard mode."""
         if mode not in SOFT_CUTS:
             return None
-        return cluster_weights(self.ps[np.asarray(rows, np.int64).reshape(-1)], power)
+        return cluster_weights(self.ps_of(rows), power)
