@@ -430,7 +430,8 @@ def utility_cmd(
                 f"{drift['refresh_bound']} of {data['places']}) vs estimating every place today: "
                 f"{drift['kept_identical']:.3f} of places keep the same ES+PS clusters, ES bins "
                 f"{'identical' if drift['es_bins_identical'] else 'different'}, max relative PS change "
-                f"{drift['max_relative_ps']:.2e} (`--estimator sampled` again re-estimates all)"
+                f"{drift['max_relative_ps']:.2e} (queries estimate each place they read today; "
+                "`--estimator sampled` again stores every place's estimate of today)"
             )
         if check and diff > 1e-6:
             raise typer.Exit(1)
