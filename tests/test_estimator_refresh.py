@@ -4,6 +4,8 @@ writers, and a map from before refresh existed upgrades, keeps its ES and passes
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from test_migrations import sql
@@ -73,11 +75,13 @@ def test_two_writers_of_one_map_follow_one_schedule(target):
     checked(target)
 
 
-def test_readers_of_a_grown_map_see_each_place_estimated_against_todays_map(target):
+@pytest.mark.parametrize("distance", ["official", "raw"])
+def test_readers_of_a_grown_map_see_each_place_estimated_against_todays_map(target, distance):
     """A stored estimate dates from the map size it was made at; the view a query reads estimates the
     places it asks for against today's map, as moving the whole map to the estimator at once would."""
     rng = np.random.default_rng(3)
-    with MapStore.create(target, sampled(refresh=0)) as store:
+    settings = dataclasses.replace(sampled(refresh=0), utility_distance=distance)
+    with MapStore.create(target, settings) as store:
         grow(store, SampledMapState.load(store), rng, [4, 8, 8, 8, 8])
         rows, index = store.utility_rows(), store.place_index()
         stored, view = store.utility_view(fresh=False), store.utility_view()
