@@ -607,11 +607,21 @@ def test_a_decoder_that_fails_writes_nothing_of_its_own_on_stderr(capfd):
 
 def test_the_cluster_consistency_set_of_a_map_without_ps_values_warns_nothing():
     import warnings
-    from types import SimpleNamespace
 
     from vprdb.evaluate.collect import default_consistent_clusters
+    from vprdb.utility import UtilityState, UtilityView
 
-    view = SimpleNamespace(presence=np.zeros((3, 8), bool), ps=np.full((3, 8), np.nan))
+    n, k = 3, 8  # no cluster present, no place with a negative: every PS value nan
+    state = UtilityState(np.zeros((n, k)), np.zeros(n, np.int64), np.zeros(k))
+    view = UtilityView.build(
+        np.arange(1, n + 1),
+        np.ones(n, np.int64),
+        np.arange(n),
+        np.zeros((n, 2)),
+        np.zeros((n, k), bool),
+        state,
+    )
+    assert np.isnan(view.ps).all()
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # numpy's "Mean of empty slice" reached stderr
         assert len(default_consistent_clusters(view, 3)) == 3
