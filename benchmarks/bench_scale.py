@@ -2,7 +2,8 @@
 
     python -m benchmarks.bench_scale [--out FILE.json] [--sizes 10000,100000] [--sampled-sizes 1000000]
                                      [--refresh 0,2] [--grown-refresh 0,1,2,4]
-                                     [--agreement 10000] [--store 10000] [--cli 10000,100000]
+                                     [--agreement 10000] [--agreement-samples 1024]
+                                     [--store 10000] [--cli 10000,100000]
                                      [--pg 100000 --pg-url URL [--pg-writers 1,2,4]]
                                      [--cache-dir DIR] [--quick]
 
@@ -16,7 +17,9 @@
     ES+PS kept cluster set is identical, whether the ES bins are, and the PS error; for the estimator
     run over the whole map at once (what `vprdb utility --estimator sampled` stores) and grown as an
     ingest grows it (exact up to N/5 places, then each place estimated when it comes), with each R of
-    `--grown-refresh`, and as before refresh existed (R=0, ES from the sum of PS values).
+    `--grown-refresh`, and as before refresh existed (R=0, ES from the sum of PS values); then each
+    grown map as a query reads it (every place estimated when read, `FreshEstimates`). M: 1024 or
+    `--agreement-samples`.
 (c) store: a DuckDB map of N filler places (bench_pipeline's real shapes, 128 keypoints a place) under
     each engine (the estimator with each R of `--refresh`; the map is filled without refreshes, to
     save time): the start-up of an ingest (its utility state), of a query (utility view, global
@@ -199,14 +202,14 @@ def read_fresh(grown: SampledState, args: tuple) -> SampledState:
     against the grown map's running sums and reservoir; its ES sums as stored."""
     ranks, slices, presence, positions = args[:4]
     n = len(slices)
-    reservoir = reservoir_of(np.arange(n), ranks, positions, slices, SAMPLES)
+    reservoir = reservoir_of(np.arange(n), ranks, positions, slices, args[5])
     fresh = FreshEstimates(lambda rows: slices[rows], positions, presence, grown.moments, reservoir, RADIUS)
     state = sampled_state(fresh.ps(np.arange(n)), grown.state.neg_count)
     stored_es = UtilityState(state.ps_sum, state.neg_count, grown.state.es_sum)
     return SampledState(stored_es, grown.moments, np.full(n, n, np.int64))
 
 
-def agreement(n: int, grown_refresh: list[int]) -> dict:
+def agreement(n: int, grown_refresh: list[int], samples: int = SAMPLES) -> dict:
     slices = slices_of(SyntheticVlad(), 0, n).astype(np.float64)
     presence = np.ones((n, K), bool)
     positions, ranks = positions_of(0, n), ranks_of(0, n)
@@ -216,11 +219,11 @@ def agreement(n: int, grown_refresh: list[int]) -> dict:
     ps_exact = ps_values(exact)
     high = es_bins(es_values(exact))
     kept_exact = kept(ps_exact, presence, high)
-    args = (ranks, slices, presence, positions, RADIUS, SAMPLES, n // 5)
+    args = (ranks, slices, presence, positions, RADIUS, samples, n // 5)
     runs = [
         (
             "whole map at once",
-            lambda: batch_sampled(np.arange(n), ranks, slices, presence, positions, RADIUS, SAMPLES),
+            lambda: batch_sampled(np.arange(n), ranks, slices, presence, positions, RADIUS, samples),
         ),
         ("grown, before refresh (R=0, ES from PS values)", lambda: replay_sampled(*args, 0, n)),
     ]
@@ -248,7 +251,7 @@ def agreement(n: int, grown_refresh: list[int]) -> dict:
             "oldest_estimate_fraction": float(est.estimated_at.min() / n),
         }
         print(f"  agreement {name}: {rows[name]}", flush=True)
-    return {"n": n, "samples": SAMPLES, "exact_batch_s": exact_s, "estimator": rows}
+    return {"n": n, "samples": samples, "exact_batch_s": exact_s, "estimator": rows}
 
 
 # ------------------------------------------------------------------------------------------ (c) store
@@ -670,11 +673,12 @@ def main(
     pg_sizes=(),
     pg=None,
     pg_writers=(),
+    agreement_samples=SAMPLES,
 ) -> dict:
     result = {"benchmark": "scale", "machine": machine()}
     result["insert"] = inserts(sizes, sampled_sizes, refresh)
     if agreement_n:
-        result["agreement"] = agreement(agreement_n, grown_refresh)
+        result["agreement"] = agreement(agreement_n, grown_refresh, agreement_samples)
     if store_n:
         CACHE.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=CACHE) as tmp:
@@ -765,6 +769,7 @@ if __name__ == "__main__":
     p.add_argument("--refresh", default="0,2", help="R of the estimator's inserts in (a)")
     p.add_argument("--agreement", type=int, default=10_000, help="N of (b); 0 leaves it out")
     p.add_argument("--grown-refresh", default="0,1,2,4", help="R of the grown maps in (b)")
+    p.add_argument("--agreement-samples", type=int, default=SAMPLES, help="reservoir size M of (b)")
     p.add_argument("--store", type=int, default=10_000, help="N of (c); 0 leaves it out")
     p.add_argument("--cli", default="", help="N of (d): `vprdb ingest` and `vprdb query` on maps of N places")
     p.add_argument("--pg", default="", help="N of (d) again on PostgreSQL (a copy of the filled DuckDB map)")
@@ -799,6 +804,7 @@ if __name__ == "__main__":
             ints(args.pg),
             args.pg_url,
             tuple(ints(args.pg_writers)),
+            args.agreement_samples,
         )
     print_table(res)
     write_json(res, args.out)

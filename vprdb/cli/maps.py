@@ -87,7 +87,8 @@ def init(
     viewer, compaction) estimate each place they read against the map as it is then: on a 10k-place
     synthetic map (M=1024) grown place by place as ingest grows it (exact to 2k places, then each place
     estimated when it came), the ES+PS kept cluster sets a query reads equal the exact engine's for
-    0.984 of the places, as with the whole map estimated at once, ES bins identical. The stored
+    0.984 of the places, as with the whole map estimated at once, ES bins identical (at 30k places
+    0.972, and 0.989 with --utility-samples 4096: a larger map needs a larger reservoir). The stored
     estimates date from when each place came; each insert also re-estimates the R stalest against
     today's map (--utility-refresh), so none dates from a map smaller than R/(R+1) of today's (they
     agree for 0.728 with R=2). README "How big can a map get" has the figures.
