@@ -12,6 +12,7 @@ from test_migrations import sql
 from test_store import make_record
 
 from vprdb import utility
+from vprdb.compaction import compact_map
 from vprdb.config import MapSettings
 from vprdb.pipeline import MapUtilityState, SampledMapState, switch_estimator
 from vprdb.reports import utility_report
@@ -100,6 +101,25 @@ def test_readers_of_a_grown_map_see_each_place_estimated_against_todays_map(targ
         view.place_ids, view.traverse_ids, view.seq_index, view.positions, view.presence, whole.state
     )
     assert all((view.ranking(i) == fresh.ranking(i)).all() for i in every)  # what the selection cuts by
+
+
+def test_compacting_a_grown_map_keeps_the_clusters_its_queries_read(target):
+    """Compaction deletes the keypoints a query would not read: those of the clusters cut by each
+    place's estimate against today's map, not by the stored estimate made when the place came."""
+    rng = np.random.default_rng(4)
+    with MapStore.create(target, sampled(refresh=0)) as store:
+        grow(store, SampledMapState.load(store), rng, [4, 8, 8, 8])
+        view = store.utility_view()
+        every = np.arange(len(view))
+        kept = view.kept(every, "es+ps")
+        assert (kept != store.utility_view(fresh=False).kept(every, "es+ps")).any()
+    compact_map(target, "es+ps")
+    with MapStore.open(target, readonly=True) as store:
+        after = store.keypoints([int(p) for p in view.place_ids])
+        counts = dict(zip(*store.keypoint_counts(), strict=True))
+    for row, pid in enumerate(view.place_ids):
+        assert set(np.unique(after[int(pid)][1]).tolist()) <= set(np.flatnonzero(kept[row]).tolist())
+        assert (counts[int(pid)][~kept[row]] == 0).all()
 
 
 def test_a_sampled_map_from_before_refresh_upgrades_keeps_its_es_and_passes_the_check(target):

@@ -114,8 +114,9 @@ def compact(
     if mode == "vanilla":
         kept = np.ones(counts.shape, bool)
     elif report.places:
-        view = store.utility_view()
-        kept = view.kept_masks(mode, top_x)[[view.row[int(p)] for p in place_ids]]
+        with store.hold():  # a sampled map's places are estimated here, in blocks: one connection
+            view = store.utility_view()
+            kept = view.kept_masks(mode, top_x)[[view.row[int(p)] for p in place_ids]]
     else:
         kept = np.zeros(counts.shape, bool)
     dropped = dropped_clusters(counts, kept)
