@@ -21,12 +21,14 @@ from vprdb.sources import open_source
 from vprdb.store import MapStore
 from vprdb.utility import batch_utility, es_bins, es_values, ps_values
 from vprdb.utility.estimator import (
+    FreshEstimates,
     Moments,
     Reservoir,
     SampledUtility,
     batch_sampled,
     content_rank,
     replay_sampled,
+    reservoir_of,
     staleness_bound,
 )
 from vprdb.utility.selection import ps_ranking, select_clusters_rows
@@ -142,6 +144,31 @@ def test_a_grown_map_replays_the_same_and_keeps_within_the_bound():
     # refresh 0 is the estimator without it: each place's estimate as it came
     still = replay_sampled(*args, 0)
     assert list(still.estimated_at) == [50] * 50 + list(range(51, 261))
+
+
+def test_estimating_when_read_gives_the_whole_map_estimate_and_reads_only_what_it_needs():
+    """`FreshEstimates` over a grown map's sums gives each place the whole-map estimate; it reads a
+    place's own slices and its near places', so a place without a position (every place near it, no
+    negative: nan) costs no read of the map."""
+    rng = np.random.default_rng(11)
+    n, radius, size = 120, 1.0, 16
+    slices, presence, positions = route_map(rng, n, radius=radius)
+    positions[7] = np.nan
+    ranks = ranks_of(n)
+    grown = replay_sampled(ranks, slices, presence, positions, radius, size, 30, 2)
+    whole = ps_values(batch_sampled(np.arange(n), ranks, slices, presence, positions, radius, size).state)
+    asked = []
+
+    def read(rows):
+        asked.append(len(rows))
+        return slices[rows]
+
+    reservoir = reservoir_of(np.arange(n), ranks, positions, slices, size)
+    fresh = FreshEstimates(read, positions, presence, grown.moments, reservoir, radius)
+    got = fresh.ps(np.arange(n))
+    np.testing.assert_allclose(got, whole, rtol=1e-9, atol=1e-12, equal_nan=True)
+    assert np.isnan(got[7][presence[7]]).all()
+    assert fresh.ps(np.array([7])).shape == (1, presence.shape[1]) and asked[-1] == 1
 
 
 def _kept(ps, presence, high):

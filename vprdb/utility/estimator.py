@@ -276,7 +276,8 @@ class FreshEstimates:
         self.radius = float(radius)
 
     def ps(self, rows: np.ndarray) -> np.ndarray:
-        """(B, K) PS values of the places at `rows`: nan without negatives, 0 for absent clusters."""
+        """(B, K) PS values of the places at `rows` as `ps_values` gives them: 0 for absent clusters, nan
+        for every cluster of a place without negatives."""
         rows = np.asarray(rows, np.int64).reshape(-1)
         out = np.zeros((len(rows), self._presence.shape[1]))
         for b0 in range(0, len(rows), _BLOCK):
@@ -285,22 +286,26 @@ class FreshEstimates:
 
     def _block(self, rows: np.ndarray) -> np.ndarray:
         near = [self._near.near(self._positions[r]) for r in rows]  # each holds its own row
+        m = len(self._positions) - np.array([len(rs) for rs in near])
+        # a place with no negative (no position: every place is near it) is nan whatever its sums
+        near = [rs if count else rows[j : j + 1] for j, (rs, count) in enumerate(zip(near, m, strict=True))]
         need = np.unique(np.concatenate([rows, *near]))
         slices = self._read(need)
         sq = (slices**2).sum(-1)
         picks = [np.searchsorted(need, rs) for rs in near]
         k, d = slices.shape[1:]
         mo = self.moments
-        return estimate_ps(
+        ps = estimate_ps(
             slices[np.searchsorted(need, rows)],
             self._presence[rows],
             mo.s1[None] - np.stack([slices[j].sum(0) for j in picks]),
             mo.r1[None] - np.stack([sq[j].sum(0) for j in picks]),
-            len(self._positions) - np.array([len(rs) for rs in near]),
+            m,
             self.reservoir.sample(k, d),
             self.reservoir.sample_mask(self._positions[rows], self.radius),
             self.reservoir.sample_sq(k),
         )
+        return np.where(m[:, None] > 0, ps, np.nan)
 
 
 def sampled_state(ps_mean: np.ndarray, neg_count: np.ndarray) -> UtilityState:

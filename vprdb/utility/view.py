@@ -60,7 +60,8 @@ class PsSource(Protocol):
     """PS values of places estimated when asked (`estimator.FreshEstimates`)."""
 
     def ps(self, rows: np.ndarray) -> np.ndarray:
-        """(B, K) PS values of the places at `rows`: nan without negatives, 0 for absent clusters."""
+        """(B, K) PS values of the places at `rows`, as `sums.ps_values` gives them: 0 for absent
+        clusters, nan for every cluster of a place without negatives."""
         ...
 
 
