@@ -36,9 +36,9 @@ class SampledMapState:
     def __init__(self, store: MapStore) -> None:
         self.settings = s = store.settings
         index = store.place_index()
-        ids, slices = store.reservoir(s.utility_samples)
+        ids, ranks, slices = store.reservoir(s.utility_samples)
         where = np.searchsorted(index.place_ids, ids)
-        reservoir = reservoir_of(ids, index.ranks[where], index.positions[where], slices, s.utility_samples)
+        reservoir = reservoir_of(ids, ranks, index.positions[where], slices, s.utility_samples)
         self._ids = np.zeros(max(16, 2 * len(index.place_ids)), np.int64)
         self._ids[: len(index.place_ids)] = index.place_ids
         self.engine = SampledUtility(

@@ -30,7 +30,16 @@ from .blobs import from_blob, stack_blobs, to_blob
 from .compressed_index import CompressedIndex, IndexModel
 from .compressed_index import default_conf as compressed_default_conf
 from .index import GlobalIndex
-from .reads import codes_in, columns, keypoints_of, place_index, slices_of, stored_index_model, utility_rows
+from .reads import (
+    codes_in,
+    columns,
+    keypoints_of,
+    place_index,
+    reservoir_members,
+    slices_of,
+    stored_index_model,
+    utility_rows,
+)
 from .records import PlaceIndex, PlaceInfo, TraverseInfo, UtilityRows
 from .schema import (
     MAP_TABLES,
@@ -40,7 +49,6 @@ from .schema import (
     map_meta,
     place_clusters,
     place_codes,
-    place_ranks,
     places,
     traverses,
     utc_now,
@@ -255,13 +263,11 @@ class MapStore:
             return place_index(conn)
 
     @_reads_stored_arrays
-    def reservoir(self, size: int) -> tuple[np.ndarray, np.ndarray]:
-        """(ids, (n, K, D) distance slices) of the `size` places first in reservoir order."""
-        stmt = sa.select(place_ranks.c.place_id).order_by(place_ranks.c.rank, place_ranks.c.place_id)
-        stmt = stmt.limit(int(size))
+    def reservoir(self, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ids, ranks, (n, K, D) distance slices) of the `size` places first in reservoir order."""
+        s = self._settings
         with self._read() as conn:
-            ids = [int(i) for i in conn.execute(stmt).scalars()]
-            return slices_of(conn, self._settings.num_clusters, ids, self._settings.utility_distance)
+            return reservoir_members(conn, s.num_clusters, size, s.utility_distance)
 
     def traverses(self) -> list[TraverseInfo]:
         counts = (
@@ -329,19 +335,9 @@ class MapStore:
         """The estimator of a sampled map's PS values against the map as `rows` and `moments` hold it;
         it reads the slices of the places it estimates when asked."""
         s = self._settings
-        order = place_ranks.c.rank, place_ranks.c.place_id
-        stmt = sa.select(place_ranks.c.place_id, place_ranks.c.rank).order_by(*order).limit(s.utility_samples)
-        ranked = conn.execute(stmt).all()
-        ids, slices = slices_of(conn, s.num_clusters, [r[0] for r in ranked], s.utility_distance)
-        rank_of = {int(i): int(r) for i, r in ranked}
+        ids, ranks, slices = reservoir_members(conn, s.num_clusters, s.utility_samples, s.utility_distance)
         at = np.searchsorted(rows.place_ids, ids)
-        reservoir = reservoir_of(
-            ids,
-            np.array([rank_of[int(i)] for i in ids], np.int64),
-            rows.positions[at],
-            slices,
-            s.utility_samples,
-        )
+        reservoir = reservoir_of(ids, ranks, rows.positions[at], slices, s.utility_samples)
         place_ids = rows.place_ids
 
         def read(wanted: np.ndarray) -> np.ndarray:

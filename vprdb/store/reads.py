@@ -97,6 +97,18 @@ def slices_of(
     return rows.place_ids, rows.residuals.astype(np.float64)
 
 
+def reservoir_members(
+    conn: Connection, num_clusters: int, size: int, kind: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ids in id order, their reservoir ranks, (n, K, D) distance slices) of the `size` places first in
+    reservoir order (rank, then id)."""
+    order = place_ranks.c.rank, place_ranks.c.place_id
+    stmt = sa.select(place_ranks.c.place_id, place_ranks.c.rank).order_by(*order).limit(int(size))
+    rank_of = {int(i): int(r) for i, r in conn.execute(stmt)}
+    ids, slices = slices_of(conn, num_clusters, list(rank_of), kind)
+    return ids, np.array([rank_of[int(i)] for i in ids], np.int64), slices
+
+
 def unranked_places(conn: Connection) -> tuple[np.ndarray, list[str]]:
     """(ids, sha256) of the places without a reservoir rank."""
     stmt = (
