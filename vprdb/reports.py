@@ -61,7 +61,6 @@ def utility_report(target: str, recompute: bool = False) -> dict:
             es_sum, _ = store.es_state()
             index = store.place_index() if engine == "sampled" else None
             moments = store.moments()
-            stored = store.utility_view(fresh=False)
     data = {
         "map": target,
         "places": len(view),
@@ -89,7 +88,7 @@ def utility_report(target: str, recompute: bool = False) -> dict:
         ],
     }
     if recompute and engine == "sampled":
-        data.update(_sampled_check(settings, stored, rows, es_sum, index, moments, history))
+        data.update(_sampled_check(settings, view, rows, es_sum, index, moments, history))
     elif recompute:
         slices = utility.distance_slices(rows.vlad, rows.residuals, settings.utility_distance)
         batch = utility.batch_utility(slices, rows.presence, rows.positions, settings.positive_radius)
@@ -107,9 +106,10 @@ def _sampled_check(settings, view, rows, es_sum, index, moments, history) -> dic
     `max_relative_difference`.
 
     Each place's PS was estimated at some map size (`estimated_at`), at least the refresh bound;
-    `drift` says how far the stored estimates (`view`: the map's stored view) lie from estimating every
-    place afresh against today's map, in kept ES+PS cluster sets and ES bins. It is reported, not
-    checked: readers of the map estimate the places they use afresh (`MapStore.utility_view`).
+    `drift` says how far the stored estimates (in `rows`; `view` gives the places' fields) lie from
+    estimating every place afresh against today's map, in kept ES+PS cluster sets and ES bins. It is
+    reported, not checked: readers of the map estimate the places they use afresh
+    (`MapStore.utility_view`).
     """
     s = settings
     slices = utility.distance_slices(rows.vlad, rows.residuals, s.utility_distance)
@@ -127,18 +127,18 @@ def _sampled_check(settings, view, rows, es_sum, index, moments, history) -> dic
         _relative_difference(replay.estimated_at.astype(float), index.estimated_at.astype(float)),
     )
     fresh = batch_sampled(index.place_ids, index.ranks, slices, *args)
-    fresh_view = utility.UtilityView.build(
-        view.place_ids, view.traverse_ids, view.seq_index, view.positions, view.presence, fresh.state
-    )
+    fields = view.place_ids, view.traverse_ids, view.seq_index, view.positions, view.presence
+    fresh_view = utility.UtilityView.build(*fields, fresh.state)
+    stored = utility.UtilityView.build(*fields, utility.UtilityState(rows.ps_sum, rows.neg_count, es_sum))
     every = np.arange(len(view))
-    same = (view.kept(every, "es+ps") == fresh_view.kept(every, "es+ps")).all(1)
-    stored_ps = np.nan_to_num(view.ps.astype(np.float64))
+    same = (stored.kept(every, "es+ps") == fresh_view.kept(every, "es+ps")).all(1)
+    stored_ps = np.nan_to_num(stored.ps.astype(np.float64))
     n = len(view)
     return {
         "max_relative_difference": difference,
         "drift": {
             "kept_identical": float(same.mean()) if len(same) else 1.0,
-            "es_bins_identical": bool((view.es_high == fresh_view.es_high).all()),
+            "es_bins_identical": bool((stored.es_high == fresh_view.es_high).all()),
             "max_relative_ps": _relative_difference(np.nan_to_num(utility.ps_values(fresh.state)), stored_ps),
             "oldest_estimate": int(index.estimated_at.min()) if n else 0,
             "refresh_bound": staleness_bound(n, s.utility_refresh),

@@ -84,7 +84,7 @@ class UtilityView:
     es_high: np.ndarray
     row: RowIndex
     source: PsSource | None = None
-    _fresh: np.ndarray | None = field(default=None, repr=False)
+    _fresh: np.ndarray | None = field(default=None, init=False, repr=False)  # rows read from `source`
 
     @classmethod
     def build(
