@@ -174,3 +174,81 @@ def test_moving_to_the_estimator_dates_every_estimate_and_moving_back_forgets_th
     with MapStore.open(target) as store:
         switch_estimator(store, "exact", "test")
         assert (store.place_index().estimated_at == 0).all()
+
+
+def committing_after(
+    monkeypatch, name: str, other: MapStore, state: SampledMapState | MapUtilityState, rng
+) -> list[int]:
+    """Make the store's read `name` (a function of `vprdb.store.mapstore`) let another writer commit
+    one place right after it returns, once: what a writer in another process may do between two reads."""
+    import vprdb.store.mapstore as mapstore
+
+    original, done = getattr(mapstore, name), []
+
+    def read_then_commit(*args, **kwargs):
+        out = original(*args, **kwargs)
+        if not done:
+            done.append(other.place_count())
+            grow(other, state, rng, [1])
+        return out
+
+    monkeypatch.setattr(mapstore, name, read_then_commit)
+    return done
+
+
+def test_an_ingest_that_starts_while_another_writer_commits_reads_one_state_of_the_map(target, monkeypatch):
+    """The ingest's start reads the places, then the reservoir; a place committed in between (a map of at
+    most M places holds every place in its reservoir) is caught up at its first commit, not lost."""
+    rng = np.random.default_rng(5)
+    with MapStore.create(target, sampled()) as store:
+        grow(store, SampledMapState.load(store), rng, [4])
+        other = MapStore.open(target)
+        done = committing_after(monkeypatch, "place_index", other, SampledMapState.load(other), rng)
+        state = SampledMapState.load(store)
+        assert done == [4] and state.n == 4  # the places as they were when its start began
+        grow(store, state, rng, [3])
+        assert store.place_count() == 8
+    checked(target)
+
+
+def test_a_view_read_while_another_writer_commits_is_the_view_of_one_map(target, monkeypatch):
+    rng = np.random.default_rng(6)
+    with MapStore.create(target, sampled()) as store:
+        grow(store, SampledMapState.load(store), rng, [5])
+        before = store.utility_view()
+        expected = before.ps_of(np.arange(len(before)))
+        other = MapStore.open(target)
+        done = committing_after(monkeypatch, "utility_rows", other, SampledMapState.load(other), rng)
+        view = store.utility_view()
+        assert done == [5] and len(view) == 5
+        np.testing.assert_allclose(view.ps_of(np.arange(5)), expected, rtol=1e-12)
+        assert len(store.utility_view()) == 6
+
+
+def test_the_utility_check_run_while_another_writer_commits_checks_one_map(pg_database, monkeypatch):
+    """PostgreSQL lets a writer commit while `vprdb utility --check` reads; its reads are of one map."""
+    rng = np.random.default_rng(7)
+    with MapStore.create(pg_database, sampled()) as store:
+        grow(store, SampledMapState.load(store), rng, [4, 3])
+    other = MapStore.open(pg_database)
+    done = committing_after(monkeypatch, "utility_rows", other, SampledMapState.load(other), rng)
+    report = checked(pg_database)
+    assert done == [7] and report["places"] == 7
+    monkeypatch.undo()
+    assert checked(pg_database)["places"] == 8
+
+
+def test_an_exact_ingest_that_starts_while_another_writer_commits_counts_that_place_once(target, monkeypatch):
+    """The exact ingest's start reads every place, then the ES sums; a place committed in between would
+    be in the sums already and added again when caught up."""
+    rng = np.random.default_rng(8)
+    settings = MapSettings(num_clusters=K)
+    with MapStore.create(target, settings) as store:
+        grow(store, MapUtilityState.load(store), rng, [4])
+        other = MapStore.open(target)
+        done = committing_after(monkeypatch, "utility_rows", other, MapUtilityState.load(other), rng)
+        state = MapUtilityState.load(store)
+        assert done == [4] and state.n == 4
+        grow(store, state, rng, [3])
+        assert store.place_count() == 8
+    checked(target)

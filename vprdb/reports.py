@@ -12,7 +12,7 @@ from .utility.estimator import batch_sampled, replay_sampled, staleness_bound
 
 
 def map_info(target: str) -> dict:
-    with MapStore.open(target, readonly=True) as store:
+    with MapStore.open(target, readonly=True) as store, store.snapshot():  # counts that add up
         view = store.utility_view(fresh=False)  # ES and presence only: no PS value is read
         n = len(view)
         return {
@@ -49,7 +49,8 @@ def global_index_info(store: MapStore) -> dict:
 
 
 def utility_report(target: str, recompute: bool = False) -> dict:
-    with MapStore.open(target, readonly=True) as store, store.hold():
+    # one snapshot: a place another writer commits meanwhile must not be in some of these reads only
+    with MapStore.open(target, readonly=True) as store, store.snapshot():
         view = store.utility_view()
         rankings = view.rankings(np.arange(len(view)))  # a sampled map's estimated now, in blocks
         names = {t.id: t.name for t in store.traverses()}

@@ -35,8 +35,9 @@ class SampledMapState:
 
     def __init__(self, store: MapStore) -> None:
         self.settings = s = store.settings
-        index = store.place_index()
-        ids, ranks, slices = store.reservoir(s.utility_samples)
+        with store.snapshot():  # a place another writer commits between the two reads is caught up later
+            index = store.place_index()
+            ids, ranks, slices = store.reservoir(s.utility_samples)
         where = np.searchsorted(index.place_ids, ids)
         reservoir = reservoir_of(ids, ranks, index.positions[where], slices, s.utility_samples)
         self._ids = np.zeros(max(16, 2 * len(index.place_ids)), np.int64)

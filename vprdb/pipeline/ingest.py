@@ -279,7 +279,9 @@ class MapUtilityState:
     @classmethod
     def load(cls, store: MapStore) -> MapUtilityState:
         s = store.settings
-        return cls(s, store.utility_rows(slice_kind=s.utility_distance), store.es_state()[0])
+        with store.snapshot():  # the sums of the places read: one committed meanwhile is caught up later
+            rows, (es_sum, _) = store.utility_rows(slice_kind=s.utility_distance), store.es_state()
+        return cls(s, rows, es_sum)
 
     @property
     def n(self) -> int:

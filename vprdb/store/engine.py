@@ -178,6 +178,13 @@ def connect(engine: Engine, name: str, readonly: bool, wait_s: float = BUSY_WAIT
     return conn
 
 
+def read_one_snapshot(conn: Connection) -> None:
+    """Make the transaction just begun on `conn` read one snapshot of the database in all its statements
+    (PostgreSQL's default, READ COMMITTED, sees each statement's own; DuckDB's transactions always do)."""
+    if conn.dialect.name == "postgresql":
+        conn.execute(sa.text("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ"))
+
+
 def _damaged(reason: str) -> bool:
     if any(sign in reason for sign in _IO_SIGNS):
         return False

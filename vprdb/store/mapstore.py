@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import sqlalchemy as sa
-from sqlalchemy.engine import Connection
+from sqlalchemy.engine import Connection, Transaction
 
 from .. import __version__
 from ..config import MapSettings
@@ -85,6 +85,8 @@ class MapStore:
         self._engine = eng.make_engine(url, readonly)
         self._held: Connection | None = None
         self._holder: int | None = None  # the thread whose reads share `_held`
+        self._snapshot: Transaction | None = None  # the one transaction of a `snapshot` block, once begun
+        self._in_snapshot = False
         self._path = eng.duckdb_path(url)
         self._file = _identity(self._path)
 
@@ -176,11 +178,36 @@ class MapStore:
                 conn.close()
 
     @contextmanager
+    def snapshot(self) -> Iterator[MapStore]:
+        """Reads inside this block, in the thread that opened it, see the map as one moment left it: one
+        connection and one read transaction (REPEATABLE READ on PostgreSQL, whose default reads each
+        statement anew; a DuckDB transaction reads one snapshot anyway). Places another writer commits
+        meanwhile are not seen, so what several reads return fits together. Like `hold`, it holds a
+        DuckDB file until the block ends: keep it to reads that belong together."""
+        with self.hold():
+            if self._holder != threading.get_ident() or self._in_snapshot:
+                yield self  # another thread's hold (this thread's reads are its own), or nested
+                return
+            self._in_snapshot = True
+            try:
+                yield self
+            finally:
+                tx, self._snapshot, self._in_snapshot = self._snapshot, None, False
+                if tx is not None and tx.is_active:
+                    tx.rollback()  # it only read
+
+    @contextmanager
     def _read(self) -> Iterator[Connection]:
         with eng.database_errors(self._name):
             if self._holder == threading.get_ident():
                 if self._held is None:
                     self._held = self._connect(self._readonly)
+                if self._in_snapshot:
+                    if self._snapshot is None:
+                        self._snapshot = self._held.begin()
+                        eng.read_one_snapshot(self._held)
+                    yield self._held
+                    return
                 with self._held.begin():
                     yield self._held
                 return
@@ -315,7 +342,7 @@ class MapStore:
         """
         s = self._settings
         meta = map_meta.c
-        with self._read() as conn:  # one transaction: the sums and the reservoir are the rows' map's
+        with self.snapshot(), self._read() as conn:  # the sums and the reservoir are the rows' map's
             rows = utility_rows(conn, s.num_clusters, 0, False)
             stmt = sa.select(meta.es_sum, meta.utility_engine, meta.utility_moments, meta.negative_pairs)
             es_blob, engine, moments, pairs = conn.execute(stmt.where(meta.id == 1)).one()
