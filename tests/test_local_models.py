@@ -496,3 +496,30 @@ def test_every_estimator_gives_degenerate_matches_no_model_and_no_error(points: 
     # one point repeated, a line, coordinates beyond any image: no model fits, so no candidate verifies
     for name in ESTIMATORS:
         assert ransac_inliers(points, points.copy(), estimator=name).sum() == 0, name
+
+
+# Nine mutual-NN matches (query x, y, reference x, y) of a GardensPoint day/night pair, kept by a ratio
+# test: OpenCV's MAGSAC++ fundamental-matrix estimator raised an assertion on them instead of finding
+# no model, which stopped the query that verified them.
+NINE_MATCHES = np.array(
+    [
+        [350, 135, 360, 152],
+        [356, 81, 367, 104],
+        [207, 174, 228, 190],
+        [432, 132, 457, 149],
+        [417, 151, 434, 175],
+        [344, 153, 353, 171],
+        [154, 110, 193, 135],
+        [597, 373, 623, 339],
+        [355, 155, 372, 173],
+    ],
+    np.float32,
+)
+
+
+def test_matches_on_which_opencv_asserts_give_no_model_and_no_error() -> None:
+    from vprdb.models.matchers import ESTIMATORS, ransac_inliers
+
+    for name in ESTIMATORS:
+        assert ransac_inliers(NINE_MATCHES[:, :2], NINE_MATCHES[:, 2:], estimator=name).shape == (9,), name
+    assert not ransac_inliers(NINE_MATCHES[:, :2], NINE_MATCHES[:, 2:], estimator="fundamental").any()

@@ -116,14 +116,17 @@ def model_inliers(pts0: np.ndarray, pts1: np.ndarray, spec: GeometricVerifier) -
     if len(pts0) < MIN_MODEL_MATCHES[spec.model]:
         return mask
     p0, p1 = np.ascontiguousarray(pts0, np.float32), np.ascontiguousarray(pts1, np.float32)
-    if spec.model == "fundamental":
-        _, found = cv2.findFundamentalMat(
-            p0, p1, spec.method, spec.threshold, spec.confidence, spec.max_iters
-        )
-    else:
-        _, found = cv2.findHomography(
-            p0, p1, spec.method, spec.threshold, maxIters=spec.max_iters, confidence=spec.confidence
-        )
+    try:
+        if spec.model == "fundamental":
+            _, found = cv2.findFundamentalMat(
+                p0, p1, spec.method, spec.threshold, spec.confidence, spec.max_iters
+            )
+        else:
+            _, found = cv2.findHomography(
+                p0, p1, spec.method, spec.threshold, maxIters=spec.max_iters, confidence=spec.confidence
+            )
+    except cv2.error:  # USAC asserts on some small point sets ("!model.empty()") where it found none
+        return mask
     if found is not None and len(found) == len(pts0):
         mask = found.ravel().astype(bool)
     return mask
