@@ -134,7 +134,7 @@ def test_a_vpr_methods_dataset_ingests_and_evaluates_with_no_hand_written_file(t
     assert np.allclose(positions, [(UTM_EAST + STEP_M * i, UTM_NORTH) for i in range(6)])
     files = {k: tmp_path / f"{k}" for k in ("pr.png", "recall.png", "per_query.csv")}
     out = run_cli(
-        "eval", str(path), str(data.query), "--json", "--modes", "vanilla", "--top-c", "3",
+        "eval", str(path), str(data.query), "--json", "--modes", "vanilla", "--top-c", "3", "--sequence",
         "--pr-png", str(files["pr.png"]), "--recall-png", str(files["recall.png"]),
         "--per-query-csv", str(files["per_query.csv"]),
     )  # fmt: skip
@@ -147,7 +147,12 @@ def test_a_vpr_methods_dataset_ingests_and_evaluates_with_no_hand_written_file(t
     for name in ("pr.png", "recall.png"):
         assert files[name].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     lines = list(csv.DictReader(files["per_query.csv"].open()))
-    assert len(lines) == 12 and {r["mode"] for r in lines} == {"global", "vanilla"}
+    assert len(lines) == 18 and {r["mode"] for r in lines} == {"global", "vanilla", "vanilla +seq"}
+    filtered = [r for r in lines if r["mode"] == "vanilla +seq"]
+    assert [r["query"] for r in filtered] == [r["query"] for r in lines if r["mode"] == "vanilla"]
+    sequence_row = next(r for r in report["rows"] if r["sequence"])
+    assert sum(r["correct"] == "1" for r in filtered) == round(6 * sequence_row["recall@1"])
+    assert all(r["score"] == "" and 0 <= float(r["confidence"]) <= 1 for r in filtered)
     for r in lines:
         east = float(r["query"].split("@")[1])  # the query's place in the synthetic street
         if r["correct"] == "1":

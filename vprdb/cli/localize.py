@@ -303,7 +303,10 @@ def eval_cmd(
     recall_png: Annotated[Path | None, typer.Option(help="Plot Recall@N for N = 1..C as PNG.")] = None,
     per_query_csv: Annotated[
         Path | None,
-        typer.Option(help="Write a line per query and row: answer, correct, score, confidence, first hit."),
+        typer.Option(
+            help="Write a line per query and row (with --sequence also the filtered 'MODE +seq' rows): "
+            "answer, correct, score, confidence, first hit."
+        ),
     ] = None,
     report_dir: Annotated[
         Path | None,
@@ -422,7 +425,9 @@ def eval_cmd(
         if recall_png:
             plot_recall(report.rows, report.correct, recall_png)
         if per_query_csv:
-            write_per_query(report.rows, report.traces, report.correct, report.places, per_query_csv)
+            write_per_query(
+                report.rows, report.traces, report.correct, report.places, per_query_csv, report.filtered
+            )
         if report_dir is not None:
             err.print(f"report: {len(report.strips)} strips of wrong answers in {report_dir} (index.html)")
     if as_json:

@@ -25,7 +25,17 @@ from .failures import FailureReport, worst_queries, write_failure_report
 from .ground_truth import Correctness, GroundTruth, default_tolerance, load_ground_truth
 from .outputs import plot_pr, plot_recall, plot_sweep, write_csv, write_per_query
 from .precision import PrecisionRecall, first_correct_rank, precision_recall, recall_curve
-from .table import RECALL_AT, EvalRow, SequenceRows, filter_traces, recall_at, storage_of, table_rows
+from .table import (
+    RECALL_AT,
+    SEQUENCE_MODES,
+    EvalRow,
+    FilteredAnswers,
+    SequenceRows,
+    filter_traces,
+    recall_at,
+    storage_of,
+    table_rows,
+)
 
 
 @dataclass
@@ -40,6 +50,8 @@ class EvalReport:
     correct: dict[tuple[str, str, int | None], list[np.ndarray]] = field(default_factory=dict)
     places: dict[int, tuple[str, int]] = field(default_factory=dict)  # answered place -> (traverse, index)
     strips: list[Path] = field(default_factory=list)  # what --report wrote
+    # per (matcher, mode, top X) of a +seq row: the filter's answers, frame by frame
+    filtered: dict[tuple[str, str, int | None], FilteredAnswers] = field(default_factory=dict)
 
 
 def evaluate(
@@ -99,14 +111,22 @@ def evaluate(
     if collected.queries == 0:
         raise VprdbError("no query frame matched the ground truth (check the file names in query_image)")
     place_ids, counts = store.keypoint_counts()
+    filtering = (
+        SequenceRows(view, judge, sequence, localizer.calibration, store.settings.aligned_traverses)
+        if sequence is not None
+        else None
+    )
+    filtered = {
+        (c.matcher, c.mode, c.top_x): filtering.answers(c.traces)
+        for c in configs
+        if filtering is not None and c.mode in SEQUENCE_MODES
+    }
     rows, sweep_rows = table_rows(
         configs,
         collected.global_correct,
         collected.queries,
         [storage_of(c.kept, view, place_ids, counts) for c in configs],
-        SequenceRows(view, judge, sequence, localizer.calibration, store.settings.aligned_traverses)
-        if sequence is not None
-        else None,
+        filtered,
         collected.global_traces,
     )
     traces = {(c.matcher, c.mode, c.top_x): c.traces for c in configs}
@@ -121,16 +141,19 @@ def evaluate(
         collected.skipped,
         time.perf_counter() - start,
         correct,
-        _answer_places(store, traces),
+        _answer_places(store, traces, filtered),
+        filtered=filtered,
     )
 
 
-def _answer_places(store: MapStore, traces) -> dict[int, tuple[str, int]]:
-    """(traverse, sequence index) of every place some query's top-1 names, for the per-query CSV."""
+def _answer_places(store: MapStore, traces, filtered) -> dict[int, tuple[str, int]]:
+    """(traverse, sequence index) of every place some query's top-1 names (single frame or filtered),
+    for the per-query CSV."""
     rows = store.utility_rows(slices=False)
     names = {t.id: t.name for t in store.traverses()}
     row = {int(p): i for i, p in enumerate(rows.place_ids)}
     answered = {int(t.place_ids[0]) for ts in traces.values() for t in ts if len(t.place_ids)}
+    answered |= {int(ids[0]) for f in filtered.values() for ids in f.place_ids if len(ids)}
     return {p: (names[int(rows.traverse_ids[row[p]])], int(rows.seq_index[row[p]])) for p in answered}
 
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from .collect import QueryTrace
 from .precision import first_correct_rank, recall_curve
-from .table import EvalRow
+from .table import EvalRow, FilteredAnswers
 
 Key = tuple[str, str, int | None]
 
@@ -70,10 +70,13 @@ def write_per_query(
     correct: Mapping[Key, Sequence[np.ndarray]],
     places: Mapping[int, tuple[str, int]],
     path: str | Path,
+    filtered: Mapping[Key, FilteredAnswers] | None = None,
 ) -> None:
     """One line per query and table row: its answer, whether it is right, its score, its confidence
     (empty for the global row) and the rank of the first correct candidate (empty when none of the
-    shortlist is)."""
+    shortlist is). A +seq row (mode "MODE +seq", from `filtered`) gives the filter's answer and
+    confidence, and no score: the filter ranks by belief, not by a score of the frame."""
+    filtered = filtered or {}
     with Path(path).open("w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(
@@ -81,17 +84,26 @@ def write_per_query(
              "score", "confidence", "first_correct_rank")
         )  # fmt: skip
         for row in rows:
-            if row.sequence or _key(row) not in traces:
+            if _key(row) not in traces or (row.sequence and _key(row) not in filtered):
                 continue
-            for trace, flags in zip(traces[_key(row)], correct[_key(row)], strict=True):
-                answer = int(trace.place_ids[0]) if len(trace.place_ids) else None
+            lines = traces[_key(row)]
+            if row.sequence:
+                f = filtered[_key(row)]
+                items = list(zip(f.place_ids, f.flags, [None] * len(lines), f.confidence, strict=True))
+            else:
+                items = [
+                    (t.place_ids, flags, t.top_score, t.confidence)
+                    for t, flags in zip(lines, correct[_key(row)], strict=True)
+                ]
+            mode = f"{row.mode} +seq" if row.sequence else row.mode
+            for trace, (ranked, flags, score, confidence) in zip(lines, items, strict=True):
+                answer = int(ranked[0]) if len(ranked) else None
                 traverse, index = places.get(answer, ("", "")) if answer is not None else ("", "")
                 rank = first_correct_rank(flags)
-                confidence = "" if np.isnan(trace.confidence) else f"{trace.confidence:.4f}"
                 writer.writerow(
-                    (row.mode, row.matcher, trace.name, "" if answer is None else answer, traverse, index,
-                     int(bool(flags[:1].any())), f"{trace.top_score:.6g}", confidence,
-                     "" if rank is None else rank)
+                    (mode, row.matcher, trace.name, "" if answer is None else answer, traverse, index,
+                     int(bool(flags[:1].any())), "" if score is None else f"{score:.6g}",
+                     "" if np.isnan(confidence) else f"{confidence:.4f}", "" if rank is None else rank)
                 )  # fmt: skip
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -131,10 +131,12 @@ def table_rows(
     global_correct: list[np.ndarray],
     queries: int,
     storage: Sequence[float],
-    sequence: SequenceRows | None = None,
+    filtered: Mapping[tuple[str, str, int | None], FilteredAnswers] | None = None,
     global_traces: Sequence[QueryTrace] = (),
 ) -> tuple[list[EvalRow], list[EvalRow]]:
-    """(table rows, sweep rows): the global row, then each config's row and, if asked, its +seq row."""
+    """(table rows, sweep rows): the global row, then each config's row and, where `filtered` holds the
+    sequence filter's answers for it, its +seq row."""
+    filtered = filtered or {}
     global_pr = top1_pr(global_traces, global_correct) if global_traces else None
     rows = [EvalRow("global", "-", recall_at(global_correct), 1.0, 0.0, 0.0, pr=global_pr)]
     sweep: list[EvalRow] = []
@@ -153,8 +155,8 @@ def table_rows(
         )
         out = sweep if cfg.top_x is not None else rows
         out.append(row)
-        if sequence is not None and cfg.mode in SEQUENCE_MODES:
-            recall, pr = sequence.score(cfg.traces)
+        if (cfg.matcher, cfg.mode, cfg.top_x) in filtered:
+            recall, pr = filtered[(cfg.matcher, cfg.mode, cfg.top_x)].score()
             out.append(dataclasses.replace(row, recall=recall, sequence=True, pr=pr))
     return rows, sweep
 
@@ -169,10 +171,28 @@ class SequenceRows:
     calibration: scoring.Calibration = scoring.NEUTRAL
     aligned: bool = False  # the map's traverses are (`MapSettings.aligned_traverses`)
 
-    def score(self, traces: Sequence[QueryTrace]) -> tuple[dict[int, float], PrecisionRecall]:
-        """Recall@N of the filtered answers, and precision-recall over their confidences."""
+    def answers(self, traces: Sequence[QueryTrace]) -> FilteredAnswers:
+        """Each frame's filtered answer (ranked place ids), which of them are right, and its confidence."""
         answers, confidences = filter_traces(self.view, traces, self.settings, self.calibration, self.aligned)
         flags = [
             self.judge.flags(self.judge.target(t.name), ids) for t, ids in zip(traces, answers, strict=True)
         ]
-        return recall_at(flags), precision_recall(confidences, np.array([bool(f[:1].any()) for f in flags]))
+        return FilteredAnswers(answers, flags, confidences)
+
+    def score(self, traces: Sequence[QueryTrace]) -> tuple[dict[int, float], PrecisionRecall]:
+        """Recall@N of the filtered answers, and precision-recall over their confidences."""
+        return self.answers(traces).score()
+
+
+@dataclass(frozen=True)
+class FilteredAnswers:
+    """The sequence filter's answers over a query stream, one entry a frame in stream order."""
+
+    place_ids: list[np.ndarray]  # ranked, the filter's answer first
+    flags: list[np.ndarray]  # which of them are right
+    confidence: np.ndarray  # (Q,) what `vprdb query --sequence` writes
+
+    def score(self) -> tuple[dict[int, float], PrecisionRecall]:
+        """Recall@N of the answers, and precision-recall over their confidences."""
+        right = np.array([bool(f[:1].any()) for f in self.flags])
+        return recall_at(self.flags), precision_recall(self.confidence, right)

@@ -79,6 +79,9 @@ class Localizer:
         self.encoder = build_encoder(self.settings, store.vocabulary())
         self.extractor = build_extractor(self.settings)
         self.matcher = build_matcher(query.matcher or self.settings.matcher, self.settings, query.estimator)
+        # the index before the view: a place another writer commits between the two reads is then in the
+        # view only, never retrieved without a utility row (reading both in one snapshot would hold a
+        # DuckDB file, and keep other writers out, for the whole start-up)
         self.index = store.global_index()
         # Each traverse is a condition the map has seen. One budget of C for the whole map split it
         # between copies of the same route: a map of day_left + day_right answered GardensPoint's night
