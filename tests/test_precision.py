@@ -52,3 +52,21 @@ def test_recall_at_n_rises_with_the_first_correct_rank():
     assert recall_curve(correct, 2).tolist() == pytest.approx([1 / 3, 1 / 3])
     assert [first_correct_rank(c) for c in correct] == [1, 3, None]
     assert recall_curve([]).tolist() == []
+
+
+def test_storage_counts_the_places_of_the_view_only():
+    """Keypoint counts read after the view may hold places another writer committed meanwhile: no query
+    of the evaluation could retrieve them, so they are not in its storage share."""
+    from vprdb.evaluate.table import storage_of
+    from vprdb.utility import UtilityState, UtilityView
+
+    k, n = 4, 3
+    state = UtilityState(np.ones((n, k)), np.full(n, 2), np.ones(k))
+    view = UtilityView.build(
+        np.array([10, 11, 12]), np.zeros(n, int), np.arange(n), np.zeros((n, 2)), np.ones((n, k), bool), state
+    )
+    kept = np.array([[1, 1, 0, 0]] * n, bool)  # half the clusters of every place
+    counts = np.full((n, k), 5)
+    assert storage_of(kept, view, np.array([10, 11, 12]), counts) == 0.5
+    later = np.vstack([counts, [[100, 0, 0, 0]]])  # place 13, committed after the view was read
+    assert storage_of(kept, view, np.array([10, 11, 12, 13]), later) == 0.5

@@ -72,9 +72,10 @@ class MapViewer:
         self._upload_lock = threading.Lock()  # one uploaded query at a time
         self._quiet = False
         self._localizer: Localizer | None = None
-        self.renderer = PlaceRenderer(store)
+        with store.snapshot():  # the view and the counts of one map, whoever commits meanwhile
+            self.renderer = PlaceRenderer(store)
+            counts_ids, self.counts = store.keypoint_counts()
         self.view = self.renderer.view
-        counts_ids, self.counts = store.keypoint_counts()
         if not np.array_equal(counts_ids, self.view.place_ids):
             raise VprdbError(f"{store.target}: keypoint counts and utility rows disagree on the places")
         self.traverse_names = {t.id: t.name for t in store.traverses()}

@@ -118,7 +118,11 @@ def filter_traces(
 
 
 def storage_of(kept: np.ndarray, view: UtilityView, place_ids: np.ndarray, counts: np.ndarray) -> float:
-    """Kept keypoints over all keypoints of the map, for (N, K) kept clusters and per-cluster counts."""
+    """Kept keypoints over all keypoints of the view's places, for (N, K) kept clusters of the view's
+    rows and the per-cluster `counts` (P, K) of `place_ids` (P,): read after the view, these may hold
+    places another writer committed since, which no query of the evaluation could retrieve."""
+    known = np.array([p in view.row for p in place_ids], bool)
+    place_ids, counts = np.asarray(place_ids)[known], np.asarray(counts)[known]
     total = counts.sum()
     if not total:
         return 1.0
