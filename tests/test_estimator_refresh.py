@@ -252,3 +252,26 @@ def test_an_exact_ingest_that_starts_while_another_writer_commits_counts_that_pl
         grow(store, state, rng, [3])
         assert store.place_count() == 8
     checked(target)
+
+
+def test_a_copy_made_while_another_writer_commits_is_the_copy_of_one_map(pg_database, tmp_path):
+    """`vprdb copy` reads table after table; a place committed meanwhile is in none of them."""
+    from vprdb.store.transfer import copy_map
+
+    rng = np.random.default_rng(9)
+    with MapStore.create(pg_database, sampled()) as store:
+        grow(store, SampledMapState.load(store), rng, [4, 3])
+    other = MapStore.open(pg_database)
+    state, done = SampledMapState.load(other), []
+
+    def commit_once(table: str, copied: int, total: int) -> None:
+        if not done:
+            done.append(table)
+            grow(other, state, rng, [1])
+
+    target = str(tmp_path / "copy.vprdb")
+    copy_map(pg_database, target, commit_once)
+    assert done and other.place_count() == 8
+    with MapStore.open(target, readonly=True) as copy:
+        assert copy.place_count() == 7
+    checked(target)

@@ -98,6 +98,7 @@ def _copy_whole(src: str | Path, dst: str | Path, progress: Progress | None) -> 
             eng.connect(src_engine, src_name, readonly=True) as src_conn,
             src_conn.begin(),
         ):
+            eng.read_one_snapshot(src_conn)  # every table as one moment left it, whoever writes meanwhile
             misfits = _misfits(src_conn, k)
             if misfits:
                 raise MapDamagedError(src_name, misfits)
