@@ -39,3 +39,28 @@ def test_every_option_help_is_shown_verbatim():
             if written and flat(written) not in shown:
                 mangled.append((" ".join(path), param.name, written))
     assert not mangled, mangled
+
+
+def test_a_bar_on_a_stderr_that_is_no_terminal_writes_a_line_of_its_state_now_and_then(monkeypatch):
+    """A log file (CI, nohup) gets no live bar, only its last state: a long run writes lines as it goes."""
+    import importlib
+    import io
+
+    cli = importlib.import_module("vprdb.cli.app")
+    log = io.StringIO()
+    monkeypatch.setattr(cli, "err", cli.Terminal(file=log, width=100))
+    monkeypatch.setattr(cli, "LOGGED_EVERY_S", 0.0)
+    with cli.progress_bar() as bar:
+        task = bar.add_task("eval", total=None, rate="")
+        for n in (1, 2, 3):
+            bar.update(task, completed=n, total=3, rate=f"{n}.0 frames/s")
+    lines = log.getvalue().splitlines()
+    assert lines[:3] == [f"eval {n}/3 {n}.0 frames/s 0:00" for n in (1, 2, 3)]
+    assert "3/3" in lines[-1]  # and the bar as it ended
+    monkeypatch.setattr(cli, "LOGGED_EVERY_S", 3600.0)
+    quiet = io.StringIO()
+    monkeypatch.setattr(cli, "err", cli.Terminal(file=quiet, width=100))
+    with cli.progress_bar() as bar:
+        task = bar.add_task("eval", total=3, rate="")
+        bar.update(task, completed=1)
+    assert len(quiet.getvalue().splitlines()) == 1  # a short run: the last state alone

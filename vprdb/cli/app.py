@@ -10,6 +10,7 @@ import re
 import signal
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
@@ -307,9 +308,15 @@ def _check_writable_folder(folder: Path, option: str, named: Path, create: bool)
         raise VprdbError(f"{option} {named}: cannot write in {existing}")
 
 
+LOGGED_EVERY_S = 30.0  # how often a bar whose stderr is no terminal (a log file, CI) writes a line
+
+
 class _ShownWithItsFirstTask(Progress):
     """A progress display that starts with its first task: a command that fails before any (a bad
-    argument, a map that cannot be read) prints its one-line error and no blank line of an empty bar."""
+    argument, a map that cannot be read) prints its one-line error and no blank line of an empty bar.
+
+    On a stderr that is no terminal the bar is drawn once, at the end; so that a log shows a long run
+    moving, each task also writes a plain line of its state every `LOGGED_EVERY_S`."""
 
     def __enter__(self) -> _ShownWithItsFirstTask:
         return self
@@ -321,7 +328,25 @@ class _ShownWithItsFirstTask(Progress):
     def add_task(self, *args: Any, **kwargs: Any) -> TaskID:
         if not self.live.is_started:
             self.start()
-        return super().add_task(*args, **kwargs)
+        task = super().add_task(*args, **kwargs)
+        self._logged_at = {**getattr(self, "_logged_at", {}), task: time.monotonic()}
+        return task
+
+    def update(self, task_id: TaskID, **kwargs: Any) -> None:
+        super().update(task_id, **kwargs)
+        if self.console.is_terminal:
+            return
+        now = time.monotonic()
+        if now - self._logged_at.get(task_id, now) >= LOGGED_EVERY_S:
+            self._logged_at[task_id] = now
+            task = self._tasks[task_id]
+            total = "?" if task.total is None else f"{task.total:.0f}"
+            elapsed = int(task.elapsed or 0)
+            rate = task.fields.get("rate", "")
+            line = (
+                f"{task.description} {task.completed:.0f}/{total} {rate} {elapsed // 60}:{elapsed % 60:02d}"
+            )
+            self.console.print(" ".join(line.split()), highlight=False)
 
 
 def progress_bar() -> Progress:
