@@ -224,7 +224,8 @@ def ingest_scaling(sizes: list[int], probe: list, vocabulary: np.ndarray, folder
     jpeg = encode_jpeg((rng.random((60, 80, 3)) * 255).astype(np.uint8), 90)
     path = folder / "scaling.vprdb"
     rows = []
-    with MapStore.create(path, MapSettings()) as store:
+    # the exact engine at every size, past the default switch too (bench_scale measures the estimator)
+    with MapStore.create(path, MapSettings(utility_switch_at=None)) as store:
         with store.writer() as w:
             w.set_vocabulary(vocabulary)
             filler = w.ensure_traverse("filler")

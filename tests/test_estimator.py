@@ -238,6 +238,31 @@ def test_a_map_that_moves_to_the_estimator_keeps_every_place_and_passes_the_chec
     assert "replayed vs stored state" in result.stderr
 
 
+def test_an_ingest_whose_map_another_writer_moves_meanwhile_goes_on_under_the_estimator(street, tmp_path):
+    """Writers of one map reach its switch size together: the first moves it, and a batch of another
+    that finds the map moved since it read its state goes again under the estimator."""
+    path = tmp_path / "fleet.vprdb"
+    settings = map_settings(
+        position_kind="frames", max_keypoints=64, width=160, height=120, utility_samples=6
+    )
+    moved = []
+    with MapStore.create(path, settings) as store:
+        other = MapStore.open(path)
+
+        def another_writer_moves_it(kind: str, payload: dict) -> None:
+            if kind == "batch" and not moved:
+                moved.append(switch_estimator(other, "sampled", "another writer reached the size"))
+
+        report = Ingestor(store, batch_size=4, events=another_writer_moves_it).run(
+            open_source(str(street.reference), every=2), "reference"
+        )
+        assert moved[0]["changed"] and report.ingested == store.place_count() == 12
+        assert store.utility_engine() == "sampled"
+        assert [h["engine"] for h in store.utility_history()] == ["exact", "sampled"]
+    result = cli("utility", str(path), "--check")
+    assert result.exit_code == 0, result.stderr
+
+
 def test_the_check_refuses_a_sampled_map_whose_sums_were_changed(switched_map, tmp_path):
     path = tmp_path / "edited.vprdb"
     shutil.copy(switched_map[0], path)
@@ -265,16 +290,22 @@ def test_moving_back_to_exact_gives_the_batch_recompute_and_an_ingest_follows_th
     assert "moved exact -> sampled" in result.stderr
 
 
-def test_init_explains_the_estimator_is_opt_in_and_stores_it(tmp_path):
+def test_init_explains_when_a_map_moves_to_the_estimator_and_stores_it(tmp_path):
     help_text = " ".join(cli("init", "--help").stdout.split())
-    assert "The estimator is opt-in, and no map moves to it by itself" in help_text
+    assert (
+        "A map moves to the estimator when it reaches --utility-switch-at places (default 10000" in help_text
+    )
     assert "0.984" in help_text and "0.728 with R=2" in help_text
     assert "--utility-refresh" in help_text
     plain = tmp_path / "plain.vprdb"
     assert cli("init", str(plain)).exit_code == 0
-    with MapStore.open(plain, readonly=True) as store:  # never moves unless asked
-        assert store.settings.utility_switch_at is None
+    with MapStore.open(plain, readonly=True) as store:  # starts exact, moves at 10k places
+        assert store.settings.utility_switch_at == 10_000
         assert store.utility_engine() == "exact"
+    never = tmp_path / "never.vprdb"
+    assert cli("init", str(never), "--utility-switch-at", "0").exit_code == 0
+    with MapStore.open(never, readonly=True) as store:
+        assert store.settings.utility_switch_at is None
     path = tmp_path / "big.vprdb"
     result = cli(
         "init",

@@ -60,12 +60,13 @@ class MapSettings:
     vocabulary_frames: int = 200  # first-traverse frames the k-means vocabulary is fitted on
     seed: int = 0
     # The exact engine (every sum exact, O(N) per new place), or the sampled estimator (O(samples) per
-    # place; vprdb/utility/estimator.py). A map moves to the estimator only when asked: at
-    # `utility_switch_at` places if set, or on `vprdb utility --estimator sampled`, so None (never) is
-    # the default. Grown place by place, the kept cluster sets its readers estimate agreed with the
-    # exact engine for 0.984 of a 10k synthetic map's places (README "How big can a map get").
+    # place; vprdb/utility/estimator.py). A map starts exact and moves to the estimator when it reaches
+    # `utility_switch_at` places (None or 0: never; or on `vprdb utility --estimator sampled`). At 10k
+    # places the kept cluster sets its readers estimate agree with the exact engine's for 0.984 of a
+    # synthetic map's places, while an exact insert there costs ~100 ms and grows with N (README "How
+    # big can a map get").
     utility_estimator: UtilityEstimator = "exact"
-    utility_switch_at: int | None = None
+    utility_switch_at: int | None = 10_000
     utility_samples: int = 1024  # reservoir of the sampled estimator
     utility_refresh: int = 2  # stalest places the estimator re-estimates after each new place
 
@@ -98,7 +99,9 @@ class MapSettings:
                 f"(got {self.utility_estimator!r})"
             )
         if self.utility_switch_at is not None:
-            _check_int("utility_switch_at", self.utility_switch_at, 1, 10**12)
+            _check_int("utility_switch_at", self.utility_switch_at, 0, 10**12)
+            if self.utility_switch_at == 0:  # never, stored as None as in maps from before the estimator
+                object.__setattr__(self, "utility_switch_at", None)
 
     @property
     def aligned_traverses(self) -> bool:

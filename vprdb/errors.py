@@ -13,6 +13,11 @@ class BadFrameError(VprdbError):
     """One input frame cannot be used; the run may skip it and go on."""
 
 
+class EngineMovedError(VprdbError):
+    """Another writer moved the map to another utility engine since this writer read its state; the
+    batch was rolled back and goes again under the engine the map follows now."""
+
+
 class MapDamagedError(VprdbError):
     """A map whose file or records no longer read as a map (truncated, overwritten, edited by hand)."""
 

@@ -57,8 +57,8 @@ def init(
     utility_switch_at: Annotated[
         int | None,
         typer.Option(
-            help="Opt in: an exact map moves to the sampled estimator when it reaches this many places "
-            "(default: never)."
+            help="An exact map moves to the sampled estimator when it reaches this many places "
+            "(default 10000; 0: never)."
         ),
     ] = None,
     utility_samples: Annotated[
@@ -74,16 +74,18 @@ def init(
 ) -> None:
     """Create an empty map with its settings fixed (they are stored in the map).
 
-    Utility engines. `exact` (the default) keeps every ES/PS sum exact (equal to a batch recompute); each
-    new place costs O(N K D) and updates a row of every place it is a negative of, and an ingest re-reads
-    all sums at start: fine to ~20k places. `sampled` measures each new place's PS against a fixed
+    Utility engines. `exact` (where a map starts) keeps every ES/PS sum exact (equal to a batch
+    recompute); each new place costs O(N K D) and updates a row of every place it is a negative of, and
+    an ingest re-reads all sums at start. `sampled` measures each new place's PS against a fixed
     reservoir of M places (the M smallest seeded hashes of image content, so the same map gives the same
     reservoir whatever the order), corrected by the exact mean squared distance to all negatives (from
     running sums); an insert costs O(M K D) and writes only its own rows.
 
-    The estimator is opt-in, and no map moves to it by itself: --utility-estimator sampled, or
-    --utility-switch-at N (an exact map moves at N places), or `vprdb utility MAP --estimator sampled`
-    later; the change is recorded in the map (`vprdb utility MAP` shows it). Readers (queries, the
+    A map moves to the estimator when it reaches --utility-switch-at places (default 10000, once, in
+    the ingest that gets there: about 13 s at 10k places on 2 cores; 0 keeps it exact for good), from
+    the start with --utility-estimator sampled, or on `vprdb utility MAP --estimator sampled`; the change
+    is recorded in the map (`vprdb utility MAP` shows it). At 10k places an exact ingest ran at 5.1-6.4
+    images/s past its start-up, one under the estimator at 7.7. Readers (queries, the
     viewer, compaction) estimate each place they read against the map as it is then: on a 10k-place
     synthetic map (M=1024) grown place by place as ingest grows it (exact to 2k places, then each place
     estimated when it came), the ES+PS kept cluster sets a query reads equal the exact engine's for

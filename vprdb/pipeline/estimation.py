@@ -14,7 +14,7 @@ import numpy as np
 
 from .. import utility
 from ..config import MapSettings
-from ..errors import VprdbError
+from ..errors import EngineMovedError, VprdbError
 from ..store import MapStore, MapWriter, PlaceRecord
 from ..types import GlobalDescription
 from ..utility.estimator import ESTIMATORS, Moments, SampledUtility, batch_sampled, content_rank, reservoir_of
@@ -104,9 +104,7 @@ class SampledMapState:
         with store.writer() as w:
             prepare_batch(w, store, records, traverse, origin)
             if w.utility_engine() != "sampled":
-                raise VprdbError(
-                    f"{store.target}: another writer moved the map to the exact engine; run again"
-                )
+                raise EngineMovedError(f"{store.target}: another writer moved the map to the exact engine")
             self._catch_up(w)
             values, pairs = w.moments()
             es_sum, _ = w.es_state()

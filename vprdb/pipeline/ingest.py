@@ -14,7 +14,7 @@ import numpy as np
 
 from .. import geo, utility
 from ..config import MapSettings
-from ..errors import BadFrameError, VprdbError
+from ..errors import BadFrameError, EngineMovedError, VprdbError
 from ..images import encode_jpeg
 from ..sources import Frame
 from ..store import MapStore, PlaceRecord
@@ -192,7 +192,11 @@ class Ingestor:
             descriptions = self._describe(batch, feats)
             locals_ = [self.extractor.extract(p.image) for p in batch]
             records = [self._record(p, d, f) for p, d, f in zip(batch, descriptions, locals_, strict=True)]
-            state.commit(self.store, records, (traverse, conditions), self.pending_origin)
+            try:
+                state.commit(self.store, records, (traverse, conditions), self.pending_origin)
+            except EngineMovedError:  # rolled back: the batch goes again under the map's engine now
+                state = load_state(self.store)
+                state.commit(self.store, records, (traverse, conditions), self.pending_origin)
             self.pending_origin = None
             report.ingested += len(records)
             self.events("batch", {"ingested": report.ingested, "places": state.n})
@@ -205,8 +209,9 @@ class Ingestor:
         at = self.settings.utility_switch_at
         if not isinstance(state, MapUtilityState) or at is None or state.n < at:
             return state
-        switch_estimator(self.store, "sampled", f"reached {state.n} places (utility_switch_at={at})")
-        self.events("estimator", {"engine": "sampled", "places": state.n})
+        if self.store.utility_engine() != "sampled":  # another writer of the map may have moved it first
+            switch_estimator(self.store, "sampled", f"reached {state.n} places (utility_switch_at={at})")
+            self.events("estimator", {"engine": "sampled", "places": state.n})
         return SampledMapState.load(self.store)
 
     def _record(self, p: PreparedFrame, d: GlobalDescription, f: LocalFeatures) -> PlaceRecord:
@@ -315,8 +320,8 @@ class MapUtilityState:
         with store.writer() as w:
             prepare_batch(w, store, records, traverse, origin)
             if w.utility_engine() != "exact":
-                raise VprdbError(
-                    f"{store.target}: another writer moved the map to the sampled estimator; run again"
+                raise EngineMovedError(
+                    f"{store.target}: another writer moved the map to the sampled estimator"
                 )
             foreign = w.rows_after(self.place_ids[-1] if self.place_ids else 0, slice_kind=kind)
             if len(foreign.place_ids):
