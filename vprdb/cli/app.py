@@ -318,6 +318,10 @@ class _ShownWithItsFirstTask(Progress):
     On a stderr that is no terminal the bar is drawn once, at the end; so that a log shows a long run
     moving, each task also writes a plain line of its state every `LOGGED_EVERY_S`."""
 
+    def __init__(self, *columns: Any, **kwargs: Any) -> None:
+        super().__init__(*columns, **kwargs)
+        self._logged_at: dict[TaskID, float] = {}
+
     def __enter__(self) -> _ShownWithItsFirstTask:
         return self
 
@@ -329,7 +333,7 @@ class _ShownWithItsFirstTask(Progress):
         if not self.live.is_started:
             self.start()
         task = super().add_task(*args, **kwargs)
-        self._logged_at = {**getattr(self, "_logged_at", {}), task: time.monotonic()}
+        self._logged_at[task] = time.monotonic()
         return task
 
     def update(self, task_id: TaskID, **kwargs: Any) -> None:

@@ -82,7 +82,7 @@ def init(
     running sums); an insert costs O(M K D) and writes only its own rows.
 
     A map moves to the estimator when it reaches --utility-switch-at places (default 10000, once, in
-    the ingest that gets there: about 13 s at 10k places on 2 cores; 0 keeps it exact for good), from
+    the ingest that gets there: about 7 s at 10k places on 2 cores; 0 keeps it exact for good), from
     the start with --utility-estimator sampled, or on `vprdb utility MAP --estimator sampled`; the change
     is recorded in the map (`vprdb utility MAP` shows it). At 10k places an exact ingest ran at 5.1-6.4
     images/s past its start-up, one under the estimator at 7.7. Readers (queries, the
