@@ -196,15 +196,24 @@ def committing_after(
     return done
 
 
-def test_an_ingest_that_starts_while_another_writer_commits_reads_one_state_of_the_map(target, monkeypatch):
-    """The ingest's start reads the places, then the reservoir; a place committed in between (a map of at
-    most M places holds every place in its reservoir) is caught up at its first commit, not lost."""
+@pytest.mark.parametrize("engine", ["sampled", "exact"])
+def test_an_ingest_that_starts_while_another_writer_commits_counts_that_place_once(
+    target, monkeypatch, engine
+):
+    """The ingest's start reads the places, then the reservoir (sampled: a map of at most M places holds
+    every place in it) or the ES sums (exact); a place committed in between is caught up at the first
+    commit, neither lost nor counted twice."""
     rng = np.random.default_rng(5)
-    with MapStore.create(target, sampled()) as store:
-        grow(store, SampledMapState.load(store), rng, [4])
+    settings, loaded, read = (
+        (sampled(), SampledMapState, "place_index")
+        if engine == "sampled"
+        else (MapSettings(num_clusters=K), MapUtilityState, "utility_rows")
+    )
+    with MapStore.create(target, settings) as store:
+        grow(store, loaded.load(store), rng, [4])
         other = MapStore.open(target)
-        done = committing_after(monkeypatch, "place_index", other, SampledMapState.load(other), rng)
-        state = SampledMapState.load(store)
+        done = committing_after(monkeypatch, read, other, loaded.load(other), rng)
+        state = loaded.load(store)
         assert done == [4] and state.n == 4  # the places as they were when its start began
         grow(store, state, rng, [3])
         assert store.place_count() == 8
@@ -236,22 +245,6 @@ def test_the_utility_check_run_while_another_writer_commits_checks_one_map(pg_da
     assert done == [7] and report["places"] == 7
     monkeypatch.undo()
     assert checked(pg_database)["places"] == 8
-
-
-def test_an_exact_ingest_that_starts_while_another_writer_commits_counts_that_place_once(target, monkeypatch):
-    """The exact ingest's start reads every place, then the ES sums; a place committed in between would
-    be in the sums already and added again when caught up."""
-    rng = np.random.default_rng(8)
-    settings = MapSettings(num_clusters=K)
-    with MapStore.create(target, settings) as store:
-        grow(store, MapUtilityState.load(store), rng, [4])
-        other = MapStore.open(target)
-        done = committing_after(monkeypatch, "utility_rows", other, MapUtilityState.load(other), rng)
-        state = MapUtilityState.load(store)
-        assert done == [4] and state.n == 4
-        grow(store, state, rng, [3])
-        assert store.place_count() == 8
-    checked(target)
 
 
 def test_a_copy_made_while_another_writer_commits_is_the_copy_of_one_map(pg_database, tmp_path):
