@@ -104,7 +104,9 @@ class SampledMapState:
         with store.writer() as w:
             prepare_batch(w, store, records, traverse, origin)
             if w.utility_engine() != "sampled":
-                raise EngineMovedError(f"{store.target}: another writer moved the map to the exact engine")
+                raise EngineMovedError(
+                    f"{store.target}: another writer moved the map to the exact engine; run again"
+                )
             self._catch_up(w)
             values, pairs = w.moments()
             es_sum, _ = w.es_state()

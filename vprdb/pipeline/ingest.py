@@ -321,7 +321,7 @@ class MapUtilityState:
             prepare_batch(w, store, records, traverse, origin)
             if w.utility_engine() != "exact":
                 raise EngineMovedError(
-                    f"{store.target}: another writer moved the map to the sampled estimator"
+                    f"{store.target}: another writer moved the map to the sampled estimator; run again"
                 )
             foreign = w.rows_after(self.place_ids[-1] if self.place_ids else 0, slice_kind=kind)
             if len(foreign.place_ids):
