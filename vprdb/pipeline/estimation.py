@@ -17,7 +17,7 @@ from ..config import MapSettings
 from ..errors import EngineMovedError, VprdbError
 from ..store import MapStore, MapWriter, PlaceRecord
 from ..types import GlobalDescription
-from ..utility.estimator import ESTIMATORS, Moments, SampledUtility, batch_sampled, content_rank, reservoir_of
+from ..utility.estimator import ESTIMATORS, Moments, SampledUtility, batch_sampled, content_rank
 from .batches import prepare_batch
 
 
@@ -37,9 +37,7 @@ class SampledMapState:
         self.settings = s = store.settings
         with store.snapshot():  # a place another writer commits between the two reads is caught up later
             index = store.place_index()
-            ids, ranks, slices = store.reservoir(s.utility_samples)
-        where = np.searchsorted(index.place_ids, ids)
-        reservoir = reservoir_of(ids, ranks, index.positions[where], slices, s.utility_samples)
+            reservoir = store.reservoir(index.place_ids, index.positions)
         self._ids = np.zeros(max(16, 2 * len(index.place_ids)), np.int64)
         self._ids[: len(index.place_ids)] = index.place_ids
         self.engine = SampledUtility(

@@ -23,7 +23,7 @@ from ..config import MapSettings
 from ..errors import MapDamagedError, VprdbError
 from ..types import LocalFeatures
 from ..utility import UtilityState, UtilityView
-from ..utility.estimator import FreshEstimates, Moments, reservoir_of
+from ..utility.estimator import FreshEstimates, Moments, Reservoir, reservoir_of
 from . import engine as eng
 from . import migrate
 from .blobs import from_blob, stack_blobs, to_blob
@@ -290,11 +290,17 @@ class MapStore:
             return place_index(conn)
 
     @_reads_stored_arrays
-    def reservoir(self, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(ids, ranks, (n, K, D) distance slices) of the `size` places first in reservoir order."""
-        s = self._settings
+    def reservoir(self, place_ids: np.ndarray, positions: np.ndarray) -> Reservoir:
+        """The sampled estimator's reservoir of the map whose places are `place_ids` (N,), ascending, at
+        `positions` (N, 2): read in the same snapshot, they hold every member."""
         with self._read() as conn:
-            return reservoir_members(conn, s.num_clusters, size, s.utility_distance)
+            return self._reservoir(conn, place_ids, positions)
+
+    def _reservoir(self, conn: Connection, place_ids: np.ndarray, positions: np.ndarray) -> Reservoir:
+        s = self._settings
+        ids, ranks, slices = reservoir_members(conn, s.num_clusters, s.utility_samples, s.utility_distance)
+        at = np.searchsorted(place_ids, ids)
+        return reservoir_of(ids, ranks, np.asarray(positions)[at], slices, s.utility_samples)
 
     def traverses(self) -> list[TraverseInfo]:
         counts = (
@@ -362,9 +368,7 @@ class MapStore:
         """The estimator of a sampled map's PS values against the map as `rows` and `moments` hold it;
         it reads the slices of the places it estimates when asked."""
         s = self._settings
-        ids, ranks, slices = reservoir_members(conn, s.num_clusters, s.utility_samples, s.utility_distance)
-        at = np.searchsorted(rows.place_ids, ids)
-        reservoir = reservoir_of(ids, ranks, rows.positions[at], slices, s.utility_samples)
+        reservoir = self._reservoir(conn, rows.place_ids, rows.positions)
         place_ids = rows.place_ids
 
         def read(wanted: np.ndarray) -> np.ndarray:
