@@ -98,6 +98,41 @@ def test_a_compressed_index_filled_in_chunks_equals_one_built_at_once():
     np.testing.assert_array_equal(a, b)
 
 
+def _unit(x: np.ndarray) -> np.ndarray:
+    return (x / np.linalg.norm(x, axis=-1, keepdims=True)).astype(np.float32)
+
+
+def test_a_query_unlike_the_fitted_subspace_still_finds_the_places_near_it():
+    # most of the map points anywhere; 300 places share a direction m, and queries of them taken in
+    # another condition carry less of m. By the subspace part alone a query lies nearer any random
+    # place than its own; each side's energy outside the subspace restores the true order
+    rng = np.random.default_rng(8)
+    noise = _unit(rng.standard_normal((6000, 448)))
+    m, own = _unit(rng.standard_normal(448)), _unit(rng.standard_normal((300, 448)))
+    vectors = np.concatenate([noise, _unit(0.8 * m + 0.6 * own)])
+    queries = _unit(0.3 * m + 0.5 * own[:20] + 0.8 * _unit(rng.standard_normal((20, 448))))
+    targets = len(noise) + np.arange(20)
+    exact, _ = GlobalIndex(np.arange(len(vectors)), vectors).search(queries, 10)
+    assert np.all(exact >= len(noise)) and np.all(exact[:, 0] == targets)
+    conf = {"dim": 32, "coarse_dim": 16, "probe": 8}
+    found, dists = CompressedIndex(np.arange(len(vectors)), vectors, conf).search(queries, 10)
+    assert np.all(found >= len(noise))
+    assert np.mean((found == targets[:, None]).any(1)) >= 0.9
+    true = np.linalg.norm(vectors[found] - queries[:, None], axis=-1)
+    np.testing.assert_allclose(dists, true, atol=0.3)  # near the true distances, not far below them
+    blind = CompressedIndex(np.arange(len(vectors)), vectors, {**conf, "energy_outside": False})
+    assert np.mean(blind.search(queries, 10)[0] >= len(noise)) < 0.1
+
+
+def test_vectors_that_are_not_unit_length_are_ranked_by_the_subspace_alone():
+    x = routes(500, dim=64, seed=9) * np.linspace(0.5, 2.0, 500, dtype=np.float32)[:, None]
+    index = CompressedIndex(np.arange(500), x, {"dim": 8})
+    assert index.model.conf["energy_outside"] is False
+    assert CompressedIndex(np.arange(500), routes(500, dim=64, seed=9), {"dim": 8}).model.conf[
+        "energy_outside"
+    ]
+
+
 @pytest.mark.parametrize(
     "make",
     [

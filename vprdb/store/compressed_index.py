@@ -7,7 +7,15 @@ principal components and stored float16 (1M x 256 = 512 MB), grouped by its coar
 (fitted on the first `coarse_dim` components, the ones with the most variance). A query scans only the
 `probe` lists nearest to it (~3-5% of the map at 1M), exactly in float32 on the reduced vectors, and
 re-ranks the best `rerank` with the full vectors when they are kept (small maps only).
-Distances are L2 in the PCA subspace unless full vectors are kept: a lower bound of the true distance.
+
+Distances: the squared distance is the part inside the subspace plus the part outside it,
+||P(q - x)||^2 + ||r_q - r_x||^2. The second is not stored, but for unit vectors (every VLAD) each
+place's own ||r_x||^2 = 1 - ||x_hat||^2 follows from its code, and the query's from the query itself;
+the cross term of two unrelated residuals vanishes in high dimension, so the index ranks by
+||P(q - x)||^2 + ||r_q||^2 + ||r_x||^2. The subspace part alone (`energy_outside: False`) ranks places that
+the subspace represents badly as near whatever the query is: on a map whose sample was mostly unlike
+the query (100k random-direction VLADs beside 200 real places), it left the real places out of a
+night query's 40 nearest, which this estimate finds (docs/map-size.md).
 
 Build it in one go (`CompressedIndex(place_ids, vectors)`) or stream a map that does not fit in memory:
 `CompressedIndex.fit(sample)`, then `add(ids, vectors)` chunk by chunk.
@@ -34,8 +42,11 @@ default_conf = {
     "keep_full": False,  # keep the full vectors for the re-rank (memory: N x D float32)
     "train_size": 50_000,  # vectors the coarse k-means is trained on
     "iterations": 12,  # coarse k-means rounds at most (fewer when no vector changes list)
+    "energy_outside": True,  # add the energy outside the subspace (off unless the fitted vectors are unit)
     "seed": 0,
 }
+# Energies outside the subspace below this are float32 rounding of the codes, taken as none.
+_ENERGY_RESOLUTION = 1e-5
 
 
 def fit_pca(sample: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
@@ -98,6 +109,8 @@ class CompressedIndex:
         conf = {**default_conf, **(conf or {})}
         if len(sample) < 2:
             raise VprdbError("a compressed index needs at least 2 vectors to fit on")
+        norms = np.linalg.norm(sample, axis=1)
+        conf["energy_outside"] = bool(conf["energy_outside"]) and bool(np.all(np.abs(norms - 1.0) < 1e-3))
         mean, components = fit_pca(sample[: conf["pca_samples"]], int(conf["dim"]))
         reduced = (sample[: conf["train_size"]] - mean) @ components.T
         lists = conf["lists"] or int(round(np.sqrt(max(size_hint, 1))))
@@ -119,6 +132,10 @@ class CompressedIndex:
         self.centroids = np.asarray(centroids, np.float32)
         self._input_dim = int(self.mean.shape[0])
         self._coarse_dim = int(self.centroids.shape[1])
+        self._adds_outside = bool(self.conf["energy_outside"])
+        mean64 = self.mean.astype(np.float64)
+        self._mean_coords = self.components.astype(np.float64) @ mean64  # (d,) the mean's code part
+        self._mean_sq = float(mean64 @ mean64)
         empty = np.zeros(0, np.int64)
         full = np.zeros((0, self._input_dim), np.float32) if self.conf["keep_full"] else None
         self._chunks: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = [
@@ -132,6 +149,27 @@ class CompressedIndex:
 
     def _project(self, x: np.ndarray) -> np.ndarray:
         return (np.asarray(x, np.float32) - self.mean) @ self.components.T
+
+    def _place_energy_outside(
+        self, reduced: np.ndarray, sq_norms: np.ndarray, chunk: int = 65536
+    ) -> np.ndarray:
+        """(N,) float32 ||r_x||^2 of unit vectors from their codes: 1 - ||mean + z C||^2; zeros when
+        the index does not add it."""
+        out = np.zeros(len(reduced), np.float32)
+        if not self._adds_outside:
+            return out
+        for s in range(0, len(reduced), chunk):
+            z = reduced[s : s + chunk].astype(np.float64)
+            inside = self._mean_sq + 2.0 * (z @ self._mean_coords) + sq_norms[s : s + chunk]
+            out[s : s + chunk] = _resolved(1.0 - inside)
+        return out
+
+    def _query_energy_outside(self, q: np.ndarray, reduced: np.ndarray) -> np.ndarray:
+        """(B,) ||r_q||^2 of the queries, from the full vectors; zeros when the index does not add it."""
+        if not self._adds_outside:
+            return np.zeros(len(q))
+        outside = ((q - self.mean) - reduced @ self.components).astype(np.float64)
+        return _resolved(np.einsum("ij,ij->i", outside, outside))
 
     def encode(self, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lists (N,) int64, reduced (N, d) float32) of vectors: what `add_encoded` files."""
@@ -174,8 +212,14 @@ class CompressedIndex:
         self.reduced = _placed(reduced, rank)
         self.full = _placed(full, rank) if self.conf["keep_full"] else None
         self._chunks = [(self.place_ids, self.reduced, lists, self.full)]
-        self._sq_norms = _row_sq_norms(self.reduced)
+        sq_norms = _row_sq_norms(self.reduced)
+        self._outside = self._place_energy_outside(self.reduced, sq_norms)
+        self._scan_sq = sq_norms + self._outside  # what a scan adds to -2 x.q, folded in once
         self._offsets = np.searchsorted(lists, np.arange(len(self.centroids) + 1))
+        # lists are chosen by the same estimate (their members' mean energy outside); empty ones last
+        sizes = np.diff(self._offsets)
+        mean_outside = np.bincount(lists, self._outside, len(sizes)) / np.maximum(sizes, 1)
+        self._list_outside = np.where(sizes > 0, mean_outside, np.inf)
         self._built = True
 
     def __len__(self) -> int:
@@ -200,7 +244,8 @@ class CompressedIndex:
             self._build()
         parts = (
             self.reduced,
-            self._sq_norms,
+            self._scan_sq,
+            self._outside,
             self.place_ids,
             self.mean,
             self.components,
@@ -223,10 +268,12 @@ class CompressedIndex:
         if c <= 0:
             return ids, dists
         reduced = self._project(q)
+        q_outside = self._query_energy_outside(q, reduced)
         probe = min(int(self.conf["probe"]), len(self.centroids))
-        coarse = nearest_lists(reduced[:, : self._coarse_dim], self.centroids, probe)
+        coarse = nearest_lists(reduced[:, : self._coarse_dim], self.centroids, probe, self._list_outside)
         for b in range(len(q)):
             rows, sq = self._scan(coarse[b], reduced[b], c)
+            sq += q_outside[b]
             if self.full is not None:
                 short = _smallest(sq, min(int(self.conf["rerank"]), len(rows)))
                 rows = rows[short]
@@ -235,7 +282,7 @@ class CompressedIndex:
             best = _smallest(sq, c)
             if self.full is None:  # the scan's expanded form loses ~1e-5 to cancellation (index.py)
                 diff = self.reduced[rows[best]].astype(np.float32) - reduced[b]
-                best_sq = np.einsum("ij,ij->i", diff, diff)
+                best_sq = np.einsum("ij,ij->i", diff, diff) + self._outside[rows[best]] + q_outside[b]
             else:
                 best_sq = sq[best]
             order = np.argsort(best_sq, kind="stable")
@@ -254,7 +301,7 @@ class CompressedIndex:
         sq = (
             np.concatenate(
                 [
-                    self._sq_norms[lo:hi] - 2.0 * (self.reduced[lo:hi].astype(np.float32, copy=False) @ q)
+                    self._scan_sq[lo:hi] - 2.0 * (self.reduced[lo:hi].astype(np.float32, copy=False) @ q)
                     for lo, hi in spans
                 ]
             )
@@ -263,9 +310,14 @@ class CompressedIndex:
         return rows, sq
 
 
-def nearest_lists(x: np.ndarray, centroids: np.ndarray, probe: int) -> np.ndarray:
-    """(B, probe) nearest coarse lists of each row, nearest first."""
+def nearest_lists(
+    x: np.ndarray, centroids: np.ndarray, probe: int, offsets: np.ndarray | None = None
+) -> np.ndarray:
+    """(B, probe) nearest coarse lists of each row, nearest first; `offsets` (lists,) is added to each
+    list's squared distance."""
     d = np.einsum("ij,ij->i", centroids, centroids)[None, :] - 2.0 * (x @ centroids.T)
+    if offsets is not None:
+        d = d + offsets[None, :]
     part = _smallest_rows(d, probe)
     order = np.argsort(np.take_along_axis(d, part, 1), axis=1, kind="stable")
     return np.take_along_axis(part, order, 1)
@@ -301,6 +353,10 @@ def _matrix(vectors: np.ndarray, n: int) -> np.ndarray:
     if x.ndim != 2 or x.shape[0] != n:
         raise VprdbError(f"vectors must be (N, dim) for N={n}, got {x.shape}")
     return x
+
+
+def _resolved(energy: np.ndarray) -> np.ndarray:
+    return np.where(energy < _ENERGY_RESOLUTION, 0.0, energy)
 
 
 def _row_sq_norms(x: np.ndarray, chunk: int = 65536) -> np.ndarray:
