@@ -163,12 +163,24 @@ def matching(map_path: Path, data: dict, queries: int | None, estimator: str | N
 
 
 def filler_records(
-    traverse_id: int, start: int, count: int, settings: MapSettings, jpeg: bytes, rng: np.random.Generator
+    traverse_id: int,
+    start: int,
+    count: int,
+    settings: MapSettings,
+    jpeg: bytes,
+    rng: np.random.Generator,
+    blocks: np.ndarray | None = None,
 ) -> list[PlaceRecord]:
+    """Synthetic places of real shapes. `blocks` (M, K, D): real places' per-cluster VLAD blocks; each
+    filler place's block k is then a random one of theirs plus noise as strong, so that the filler
+    spans the directions of real descriptors (a global index fitted on it represents real places)
+    without repeating any one place. None: every block a random direction."""
     k, d = settings.num_clusters, 112
     out = []
     for i in range(start, start + count):
         residuals = rng.standard_normal((k, d)).astype(np.float32)
+        if blocks is not None:
+            residuals = blocks[rng.integers(0, len(blocks), k), np.arange(k)] + residuals / np.sqrt(d)
         vlad = residuals / np.linalg.norm(residuals, axis=1, keepdims=True)
         vlad = (vlad / np.sqrt(k)).reshape(-1)
         n = FILLER_KEYPOINTS

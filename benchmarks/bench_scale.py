@@ -346,26 +346,32 @@ def seed_map(cache: Path) -> Path:
 
 def filled_map(n: int, cache: Path) -> tuple[Path, dict]:
     """A map of n places: the seed's real ones, then filler places (bench_pipeline's real shapes, 128
-    keypoints each) committed through the estimator's ingest path without refreshes, 500 a batch.
-    Cached in `cache` with how long its filling took; grown from the largest smaller cached map."""
+    keypoints each, VLAD blocks drawn from the seed's real places with noise) committed through the
+    estimator's ingest path without refreshes, 500 a batch. Random-direction VLADs made a filler that
+    no real descriptor resembles, and a compressed index fitted on it lost the real places
+    (docs/map-size.md). Cached in `cache` with how long its filling took; grown from the largest
+    smaller cached map."""
     from vprdb.images import encode_jpeg
     from vprdb.pipeline import SampledMapState
     from vprdb.store import MapStore
 
     from .bench_pipeline import filler_records
 
-    path, meta = cache / f"filled_{n}.vprdb", cache / f"filled_{n}.json"
+    path, meta = cache / f"mixed_{n}.vprdb", cache / f"mixed_{n}.json"
     if path.exists() and meta.exists():
         return path, json.loads(meta.read_text())
+    with MapStore.open(seed_map(cache), readonly=True) as seed:
+        real = seed.global_index().vectors.reshape(-1, seed.settings.num_clusters, 112)
+    blocks = real / np.maximum(np.linalg.norm(real, axis=2, keepdims=True), 1e-12)  # absent: zero
     smaller = sorted(
-        (int(p.stem.split("_")[1]), p) for p in cache.glob("filled_*.json") if int(p.stem.split("_")[1]) < n
+        (int(p.stem.split("_")[1]), p) for p in cache.glob("mixed_*.json") if int(p.stem.split("_")[1]) < n
     )
     if smaller:
         info = json.loads(smaller[-1][1].read_text())
-        start = cache / f"filled_{smaller[-1][0]}.vprdb"
+        start = cache / f"mixed_{smaller[-1][0]}.vprdb"
     else:
         info, start = {"fill_s": 0.0, "filled": 0}, seed_map(cache)
-    part = cache / f"filled_{n}.part.vprdb"
+    part = cache / f"mixed_{n}.part.vprdb"
     shutil.copyfile(start, part)
     rng = np.random.default_rng(n)
     jpeg = encode_jpeg((rng.random((60, 80, 3)) * 255).astype(np.uint8), 90)
@@ -378,7 +384,7 @@ def filled_map(n: int, cache: Path) -> tuple[Path, dict]:
         before = state.n
         while state.n < n:
             count = min(500, n - state.n)
-            state.commit(store, filler_records(filler, state.n, count, store.settings, jpeg, rng))
+            state.commit(store, filler_records(filler, state.n, count, store.settings, jpeg, rng, blocks))
             print(f"  filling {state.n}/{n} places, {time.perf_counter() - t0:.0f} s", flush=True)
         info = {
             "fill_s": info["fill_s"] + time.perf_counter() - t0,
