@@ -273,7 +273,6 @@ class CompressedIndex:
         coarse = nearest_lists(reduced[:, : self._coarse_dim], self.centroids, probe, self._list_outside)
         for b in range(len(q)):
             rows, sq = self._scan(coarse[b], reduced[b], c)
-            sq += q_outside[b]
             if self.full is not None:
                 short = _smallest(sq, min(int(self.conf["rerank"]), len(rows)))
                 rows = rows[short]
@@ -291,8 +290,9 @@ class CompressedIndex:
         return ids, dists
 
     def _scan(self, lists: np.ndarray, q: np.ndarray, c: int) -> tuple[np.ndarray, np.ndarray]:
-        """Rows of the probed lists and their squared reduced distances to q; every row when the lists
-        hold fewer than c. Each list is a contiguous block, scanned in place (no gather)."""
+        """Rows of the probed lists and their squared distances to q by the index's estimate, less the
+        query's own energy outside the subspace (the same for every row, so it orders them alike); every
+        row when the lists hold fewer than c. Each list is a contiguous block, scanned in place."""
         spans = [(int(self._offsets[j]), int(self._offsets[j + 1])) for j in lists]
         if sum(hi - lo for lo, hi in spans) < c:
             spans = [(0, len(self.place_ids))]
