@@ -2,7 +2,9 @@
 
 DuckDB lets one process hold a file read-write and shuts every other process out, even readers, so
 DuckDB engines use `NullPool`: the file is held only while a connection is open (one read, or one
-writer transaction), and other processes get in between. PostgreSQL keeps an ordinary pool.
+writer transaction), and other processes get in between. Read-only connections attach the file to one
+in-memory instance per process (`attached`): a few ms a connection instead of a new instance's 30-40.
+PostgreSQL keeps an ordinary pool.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from sqlalchemy.engine import URL, Connection, Engine
 from sqlalchemy.pool import NullPool
 
 from ..errors import MapBusyError, MapDamagedError, VprdbError
+from .attached import connect_read_only
 from .blobs import BlobError
 
 BUSY_WAIT_S = 2.0  # how long an opener waits for another process's transaction before giving up
@@ -141,6 +144,9 @@ def _alive(pid: int) -> bool:
 
 def make_engine(url: URL, readonly: bool) -> Engine:
     if is_duckdb(url):
+        if readonly and url.database not in (None, ":memory:"):
+            path = str(url.database)
+            return sa.create_engine(url, poolclass=NullPool, creator=lambda: connect_read_only(path))
         return sa.create_engine(url, poolclass=NullPool, connect_args={"read_only": readonly})
     return sa.create_engine(url, pool_pre_ping=True)
 
