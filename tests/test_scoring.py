@@ -254,10 +254,21 @@ def test_a_single_frame_query_stops_where_evaluation_says_it_does(street_map, st
     with MapStore.open(street_map, readonly=True) as store:
         stopping = Localizer(store, settings)
         full = Localizer(store, dataclasses.replace(settings, decisive_z=None))
+        read: list[int] = []
+        reads_keypoints = store.keypoints
+
+        def keypoints(place_ids, kept=None):
+            read.extend(int(p) for p in place_ids)
+            return reads_keypoints(place_ids, kept)
+
+        store.keypoints = keypoints
         try:
             stopped_counts = []
             for image in images:
+                read.clear()
                 result = stopping.localize(image)
+                # a stop reads the keypoints of the candidates it verifies, never those it leaves out
+                assert set(read) <= {c.place_id for c in result.candidates}
                 every = full.localize(image)
                 assert len(every.candidates) == full.top_c  # without the stop, all are verified
                 ranked, verified = ranked_as_queried(

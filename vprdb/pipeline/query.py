@@ -221,43 +221,58 @@ class Localizer:
             self.query.threads,
         )
 
+    def references(self, ids: np.ndarray) -> tuple[dict[int, LocalFeatures], dict[int, np.ndarray] | None]:
+        """The kept keypoints of these candidates (the cache's, the rest read in one go) and, under a
+        soft mode, their per-keypoint inlier weights."""
+        with self.store.hold():  # the reads share one connection
+            self.view.ps_of(self.view.row.rows(ids))  # a sampled map's new candidates, in one batch
+            entries = self.cache.entries([int(i) for i in ids])
+        return {p: feats for p, (feats, _) in entries.items()}, self.reference_weights(entries)
+
     def verify_until_decisive(
-        self,
-        features: LocalFeatures,
-        ids: np.ndarray,
-        dists: np.ndarray,
-        refs: dict[int, LocalFeatures],
-        weights: dict[int, np.ndarray] | None = None,
-    ) -> tuple[list[Candidate], list[MatchResult], list[Candidate]]:
+        self, features: LocalFeatures, ids: np.ndarray, dists: np.ndarray
+    ) -> tuple[list[Candidate], list[MatchResult], list[Candidate], float]:
         """`verify` in retrieval order: the first `min_verified`, then `threads` at a time until one
-        candidate is decisive (`scoring.is_decisive`). Returns the verified candidates, their matches,
-        and the candidates left unverified (see `unverified_stand_ins`)."""
+        candidate is decisive (`scoring.is_decisive`). Each step reads only its own candidates, so the
+        candidates never verified are never read: on a large map most are new to the cache, and each
+        costs a read of its keypoints (and, under the sampled estimator, of its slices). Returns the
+        verified candidates, their matches, the candidates left unverified (see `unverified_stand_ins`),
+        and the milliseconds spent reading."""
         order = np.argsort(dists, kind="stable")
         ids, dists = ids[order], dists[order]
         q = self.query
-        n_ref = np.array([len(refs[int(i)]) for i in ids])
+        refs: dict[int, LocalFeatures] = {}
+        weights: dict[int, np.ndarray] | None = None
         results: list[MatchResult] = []
+        read_s = 0.0
         count = 0
         for count in scoring.verification_steps(len(ids), q.min_verified, q.threads):
-            results += self.match(features, ids[len(results) : count], refs)
+            step = ids[len(results) : count]
+            t0 = time.perf_counter()
+            got, got_weights = self.references(step)
+            read_s += time.perf_counter() - t0
+            refs.update(got)
+            if got_weights is not None:
+                weights = {**(weights or {}), **got_weights}
+            results += self.match(features, step, refs)
             inliers = np.array([r.num_inliers for r in results])
-            if scoring.is_decisive(inliers, self.calibration, n_ref[:count], float(q.decisive_z)):
+            n_ref = np.array([len(refs[int(i)]) for i in ids[:count]])
+            if scoring.is_decisive(inliers, self.calibration, n_ref, float(q.decisive_z)):
                 break
         verified = self.candidates(features, ids[:count], dists[:count], refs, results, weights)
-        rest = [
-            Candidate(int(i), float(d), kept_keypoints=int(k))
-            for i, d, k in zip(ids[count:], dists[count:], n_ref[count:], strict=True)
-        ]
-        return verified, results, self.unverified_stand_ins(verified, rest)
+        rest = [Candidate(int(i), float(d)) for i, d in zip(ids[count:], dists[count:], strict=True)]
+        return verified, results, self.unverified_stand_ins(verified, rest), read_s * 1e3
 
     def unverified_stand_ins(self, verified: list[Candidate], rest: list[Candidate]) -> list[Candidate]:
         """Copies of the candidates a stop left unverified, each with the chance inliers of the verified
-        ones' keypoints: they stay in the shortlist's statistics (its median and spread describe wrong
+        ones' keypoints and their median kept keypoints (the query never reads the keypoints of those it
+        does not verify): they stay in the shortlist's statistics (its median and spread describe wrong
         places, and most unverified candidates are wrong) but never in the answer."""
-        chance = scoring.chance_inliers(self.calibration, np.array([c.kept_keypoints for c in verified]))
+        kept = np.array([c.kept_keypoints for c in verified])
+        chance = scoring.chance_inliers(self.calibration, kept)
+        typical = round(float(np.median(kept))) if len(kept) else 0
         return [
-            Candidate(c.place_id, c.global_distance, kept_keypoints=c.kept_keypoints, evidence=chance)
-            for c in rest
+            Candidate(c.place_id, c.global_distance, kept_keypoints=typical, evidence=chance) for c in rest
         ]
 
     def rank(self, candidates: list[Candidate], unverified: Sequence[Candidate] = ()) -> list[Candidate]:
@@ -317,17 +332,13 @@ class Localizer:
             keep = plausible(ids)
             ids, dists = ids[keep], dists[keep]
         t2 = time.perf_counter()
-        with self.store.hold():  # the frame's reads share one connection (opening one: ~40 ms on DuckDB)
-            self.view.ps_of(self.view.row.rows(ids))  # a sampled map's new candidates, in one batch
-            entries = self.cache.entries([int(i) for i in ids])
-        refs = {p: feats for p, (feats, _) in entries.items()}
-        weights = self.reference_weights(entries)
-        t3 = time.perf_counter()
         unverified: list[Candidate] = []
         if self.stops_early(plausible):
-            candidates, results, unverified = self.verify_until_decisive(features, ids, dists, refs, weights)
+            candidates, results, unverified, load_ms = self.verify_until_decisive(features, ids, dists)
             ids = np.array([c.place_id for c in candidates], np.int64)
         else:
+            refs, weights = self.references(ids)
+            load_ms = (time.perf_counter() - t2) * 1e3
             candidates, results = self.verify(features, ids, dists, refs, weights=weights)
         t4 = time.perf_counter()
         ranked = self.rank(candidates, unverified)
@@ -336,8 +347,8 @@ class Localizer:
             "decode": decode_ms,
             **t,
             "retrieve": (t2 - t1) * 1e3,
-            "load": (t3 - t2) * 1e3,
-            "match": (t4 - t3) * 1e3,
+            "load": load_ms,
+            "match": (t4 - t2) * 1e3 - load_ms,
             "score": (t5 - t4) * 1e3,
             "total": decode_ms + (t5 - t0) * 1e3,
         }
