@@ -299,11 +299,15 @@ def test_a_hold_that_has_read_nothing_leaves_the_file_to_other_writers(tmp_path)
         assert [t.name for t in ro.traverses()] == ["day", "other"]  # the first read sees the write
 
 
-def test_a_duckdb_file_stays_held_until_the_last_reader_of_the_process_lets_it_go(tmp_path):
-    """Readers of one process share one attachment of a file: another reader's connection closing
-    while the first still reads must not release the file to a writer of another process."""
-    target = str(tmp_path / "city.vprdb")
+@pytest.mark.parametrize("name", ["city.vprdb", "it's a map.vprdb"])
+def test_a_duckdb_file_stays_held_until_the_last_reader_of_the_process_lets_it_go(tmp_path, name):
+    """Readers of one process share one attachment of a file, however they name it: another reader's
+    connection closing while the first still reads must not release the file to a writer of another
+    process."""
+    target = str(tmp_path / name)
     build_map(target, n=2)[0].close()
+    link = tmp_path / "link.vprdb"
+    link.symlink_to(target)
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
 
     def write_once() -> subprocess.CompletedProcess:
@@ -311,7 +315,8 @@ def test_a_duckdb_file_stays_held_until_the_last_reader_of_the_process_lets_it_g
             [sys.executable, "-c", WRITE_ONCE, target], env=env, capture_output=True, text=True, timeout=120
         )
 
-    with MapStore.open(target, readonly=True) as first, MapStore.open(target, readonly=True) as second:
+    by_link = f"duckdb:///{link}"  # a URL keeps the link's name (a path is resolved when opened)
+    with MapStore.open(target, readonly=True) as first, MapStore.open(by_link, readonly=True) as second:
         with first.hold():
             assert first.place_count() == 2  # this hold's connection is open from here on
             assert [t.name for t in second.traverses()] == ["day"]  # a connection opened and closed

@@ -7,8 +7,8 @@ that already exists costs a few. Here the instance lives for the process; a map 
 while at least one connection uses it and detached when the last one closes, which releases the file
 to other processes as closing an instance did.
 
-One attachment per file: POSIX file locks belong to the process, so detaching a second attachment of
-a file would drop the lock under the first one's reads.
+One attachment per file (by its real path): POSIX file locks belong to the process, so detaching a
+second attachment of a file would drop the lock under the first one's reads.
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ def connect_read_only(path: str) -> AttachedConnection:
     """A read-only connection to the DuckDB file at `path` (raises DuckDB's own errors, as
     `duckdb.connect` would: a missing file, another process's lock, a damaged file)."""
     global _instance
+    path = os.path.realpath(path)  # a file reached through a link is still one attachment
     with _lock:
         if _instance is None:
             _instance = duckdb.connect(":memory:")
