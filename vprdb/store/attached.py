@@ -80,15 +80,5 @@ def _release(path: str) -> None:
             _instance.execute(f"DETACH {alias}")
 
 
-def _forget_in_child() -> None:
-    """A forked child must not use its parent's instance (its threads did not come along)."""
-    global _instance, _lock
-    _instance, _lock = None, threading.Lock()
-    _attached.clear()
-
-
-os.register_at_fork(after_in_child=_forget_in_child)
-
-
 def _literal(text: str) -> str:
     return "'" + text.replace("'", "''") + "'"
