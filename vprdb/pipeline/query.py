@@ -253,7 +253,7 @@ class Localizer:
             read_s += time.perf_counter() - t0
             refs.update(got)
             if got_weights is not None:
-                weights = {**(weights or {}), **got_weights}
+                weights = (weights or {}) | got_weights
             results += self.match(features, step, refs)
             inliers = np.array([r.num_inliers for r in results])
             n_ref = np.array([len(refs[int(i)]) for i in ids[:count]])

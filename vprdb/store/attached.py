@@ -51,8 +51,8 @@ def connect_read_only(path: str) -> AttachedConnection:
     with _lock:
         if _instance is None:
             _instance = duckdb.connect(":memory:")
-            # The allocator otherwise keeps what a big read freed (a 100k-place map's utility view: the
-            # query's peak RSS 976-1025 MB against 771 with an instance per connection, 741-746 so).
+            # The allocator otherwise keeps what a big read freed (a 100k-place map's utility view): the
+            # query then peaked at 976-1025 MB, against 771 with an instance per connection, 732-746 so.
             _instance.execute("SET allocator_bulk_deallocation_flush_threshold = '0MB'")
         alias, users = _attached.get(path, ("", 0))
         if not users:
