@@ -95,10 +95,15 @@ def test_the_page_shows_the_panels_and_a_query_pushed_to_the_server(small_map, t
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
         shot = ARTIFACTS / "viewer.png"
         shot.unlink(missing_ok=True)
-        text = open_in_chromium(viewer.url, tmp_path / "profile", shot)
+        # On a loaded two-core machine the DOM was once dumped connected but before the panels' messages
+        # had rendered, within the virtual-time budget: a page that lacks them is loaded again (twice).
+        for attempt in range(3):
+            text = open_in_chromium(viewer.url, tmp_path / f"profile{attempt}", shot)
+            missing = [label for label in PANEL_LABELS if label not in text]
+            if not missing:
+                break
     finally:
         viewer.stop()
-    missing = [label for label in PANEL_LABELS if label not in text]
     assert not missing, f"panel labels missing from the page: {missing}\n{text[:1500]}"
     assert "No query yet" not in text
     for shown in (
