@@ -299,15 +299,18 @@ def test_a_hold_that_has_read_nothing_leaves_the_file_to_other_writers(tmp_path)
         assert [t.name for t in ro.traverses()] == ["day", "other"]  # the first read sees the write
 
 
-@pytest.mark.parametrize("name", ["city.vprdb", "it's a map.vprdb"])
-def test_a_duckdb_file_stays_held_until_the_last_reader_of_the_process_lets_it_go(tmp_path, name):
+@pytest.mark.parametrize(("name", "link"), [("city.vprdb", "symbolic"), ("it's a map.vprdb", "hard")])
+def test_a_duckdb_file_stays_held_until_the_last_reader_of_the_process_lets_it_go(tmp_path, name, link):
     """Readers of one process share one attachment of a file, however they name it: another reader's
     connection closing while the first still reads must not release the file to a writer of another
     process."""
     target = str(tmp_path / name)
     build_map(target, n=2)[0].close()
-    link = tmp_path / "link.vprdb"
-    link.symlink_to(target)
+    other = tmp_path / "link.vprdb"
+    if link == "symbolic":
+        other.symlink_to(target)
+    else:
+        os.link(target, other)
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
 
     def write_once() -> subprocess.CompletedProcess:
@@ -315,7 +318,7 @@ def test_a_duckdb_file_stays_held_until_the_last_reader_of_the_process_lets_it_g
             [sys.executable, "-c", WRITE_ONCE, target], env=env, capture_output=True, text=True, timeout=120
         )
 
-    by_link = f"duckdb:///{link}"  # a URL keeps the link's name (a path is resolved when opened)
+    by_link = f"duckdb:///{other}"  # a URL keeps the link's name (a path is resolved when opened)
     with MapStore.open(target, readonly=True) as first, MapStore.open(by_link, readonly=True) as second:
         with first.hold():
             assert first.place_count() == 2  # this hold's connection is open from here on

@@ -7,8 +7,8 @@ that already exists costs a few. Here the instance lives for the process; a map 
 while at least one connection uses it and detached when the last one closes, which releases the file
 to other processes as closing an instance did.
 
-One attachment per file (by its real path): POSIX file locks belong to the process, so detaching a
-second attachment of a file would drop the lock under the first one's reads.
+One attachment per file, however it is named (links, URLs): POSIX file locks belong to the process, so
+detaching a second attachment of a file would drop the lock under the first one's reads.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from duckdb_engine import ConnectionWrapper
 
 _lock = threading.Lock()
 _instance: duckdb.DuckDBPyConnection | None = None
-_attached: dict[str, tuple[str, int]] = {}  # file path -> (catalog alias, open connections)
+_attached: dict[str, tuple[str, int]] = {}  # file key -> (catalog alias, open connections)
 _aliases = itertools.count()
 
 
@@ -30,9 +30,9 @@ class AttachedConnection(ConnectionWrapper):
     """A cursor of the shared instance whose default catalog is the attached map; closing it lets the
     map go once no other connection uses it."""
 
-    def __init__(self, cursor: duckdb.DuckDBPyConnection, path: str) -> None:
+    def __init__(self, cursor: duckdb.DuckDBPyConnection, key: str) -> None:
         super().__init__(cursor)
-        self._path = path
+        self._key = key
 
     def close(self) -> None:
         if self.closed:
@@ -40,42 +40,53 @@ class AttachedConnection(ConnectionWrapper):
         try:
             super().close()
         finally:
-            _release(self._path)
+            _release(self._key)
 
 
 def connect_read_only(path: str) -> AttachedConnection:
     """A read-only connection to the DuckDB file at `path` (raises DuckDB's own errors, as
     `duckdb.connect` would: a missing file, another process's lock, a damaged file)."""
     global _instance
-    path = os.path.realpath(path)  # a file reached through a link is still one attachment
+    path = os.path.realpath(path)
+    key = _file_key(path)
     with _lock:
         if _instance is None:
             _instance = duckdb.connect(":memory:")
             # The allocator otherwise keeps what a big read freed (a 100k-place map's utility view): the
             # query then peaked at 976-1025 MB, against 771 with an instance per connection, 732-746 so.
             _instance.execute("SET allocator_bulk_deallocation_flush_threshold = '0MB'")
-        alias, users = _attached.get(path, ("", 0))
+        alias, users = _attached.get(key, ("", 0))
         if not users:
             alias = f"map_{next(_aliases)}"
             _instance.execute(f"ATTACH {_literal(path)} AS {alias} (READ_ONLY)")
-        _attached[path] = (alias, users + 1)
+        _attached[key] = (alias, users + 1)
         cursor = _instance.cursor()
     try:
         cursor.execute(f"USE {alias}")
     except BaseException:
         cursor.close()
-        _release(path)
+        _release(key)
         raise
-    return AttachedConnection(cursor, path)
+    return AttachedConnection(cursor, key)
 
 
-def _release(path: str) -> None:
+def _file_key(path: str) -> str:
+    """The file itself (device and inode: hard links too); its path where it cannot be read, which the
+    attach then refuses with DuckDB's own error."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return path
+    return f"{st.st_dev}:{st.st_ino}"
+
+
+def _release(key: str) -> None:
     with _lock:
-        alias, users = _attached[path]
+        alias, users = _attached[key]
         if users > 1:
-            _attached[path] = (alias, users - 1)
+            _attached[key] = (alias, users - 1)
             return
-        del _attached[path]
+        del _attached[key]
         if _instance is not None:
             _instance.execute(f"DETACH {alias}")
 
