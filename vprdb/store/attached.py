@@ -22,7 +22,8 @@ from duckdb_engine import ConnectionWrapper
 
 _lock = threading.Lock()
 _instance: duckdb.DuckDBPyConnection | None = None
-_attached: dict[str, tuple[str, int]] = {}  # file key -> (catalog alias, open connections)
+# the file (device, inode), or its path where it cannot be read -> (catalog alias, open connections)
+_attached: dict[object, tuple[str, int]] = {}
 _aliases = itertools.count()
 
 
@@ -30,7 +31,7 @@ class AttachedConnection(ConnectionWrapper):
     """A cursor of the shared instance whose default catalog is the attached map; closing it lets the
     map go once no other connection uses it."""
 
-    def __init__(self, cursor: duckdb.DuckDBPyConnection, key: str) -> None:
+    def __init__(self, cursor: duckdb.DuckDBPyConnection, key: object) -> None:
         super().__init__(cursor)
         self._key = key
 
@@ -47,8 +48,7 @@ def connect_read_only(path: str) -> AttachedConnection:
     """A read-only connection to the DuckDB file at `path` (raises DuckDB's own errors, as
     `duckdb.connect` would: a missing file, another process's lock, a damaged file)."""
     global _instance
-    path = os.path.realpath(path)
-    key = _file_key(path)
+    key = file_identity(path) or path  # unreadable: the attach refuses it with DuckDB's own error
     with _lock:
         if _instance is None:
             _instance = duckdb.connect(":memory:")
@@ -70,17 +70,16 @@ def connect_read_only(path: str) -> AttachedConnection:
     return AttachedConnection(cursor, key)
 
 
-def _file_key(path: str) -> str:
-    """The file itself (device and inode: hard links too); its path where it cannot be read, which the
-    attach then refuses with DuckDB's own error."""
+def file_identity(path: str | os.PathLike) -> tuple[int, int] | None:
+    """(device, inode) of a file, the same through every link to it; None where it cannot be read."""
     try:
         st = os.stat(path)
     except OSError:
-        return path
-    return f"{st.st_dev}:{st.st_ino}"
+        return None
+    return st.st_dev, st.st_ino
 
 
-def _release(key: str) -> None:
+def _release(key: object) -> None:
     with _lock:
         alias, users = _attached[key]
         if users > 1:

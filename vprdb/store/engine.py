@@ -144,9 +144,9 @@ def _alive(pid: int) -> bool:
 
 def make_engine(url: URL, readonly: bool) -> Engine:
     if is_duckdb(url):
-        if readonly and url.database not in (None, ":memory:"):
-            path = str(url.database)
-            return sa.create_engine(url, poolclass=NullPool, creator=lambda: connect_read_only(path))
+        path = duckdb_path(url)
+        if readonly and path is not None:
+            return sa.create_engine(url, poolclass=NullPool, creator=lambda: connect_read_only(str(path)))
         return sa.create_engine(url, poolclass=NullPool, connect_args={"read_only": readonly})
     return sa.create_engine(url, pool_pre_ping=True)
 

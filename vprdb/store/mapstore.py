@@ -26,6 +26,7 @@ from ..utility import UtilityState, UtilityView
 from ..utility.estimator import FreshEstimates, Moments, Reservoir, reservoir_of
 from . import engine as eng
 from . import migrate
+from .attached import file_identity
 from .blobs import from_blob, stack_blobs, to_blob
 from .compressed_index import CompressedIndex, IndexModel
 from .compressed_index import default_conf as compressed_default_conf
@@ -586,14 +587,9 @@ class MapStore:
 
 
 def _identity(path: Path | None) -> tuple[int, int] | None:
-    """(device, inode) of a DuckDB map's file; None for a server database or a file that is gone."""
-    if path is None:
-        return None
-    try:
-        st = path.stat()
-    except OSError:
-        return (-1, -1)
-    return st.st_dev, st.st_ino
+    """(device, inode) of a DuckDB map's file; None for a server database, (-1, -1) for a file that is
+    gone."""
+    return None if path is None else (file_identity(path) or (-1, -1))
 
 
 def _build(name: str, url: sa.URL, settings: MapSettings) -> None:
