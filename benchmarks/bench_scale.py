@@ -361,7 +361,8 @@ def filled_map(n: int, cache: Path) -> tuple[Path, dict]:
     if path.exists() and meta.exists():
         return path, json.loads(meta.read_text())
     with MapStore.open(seed_map(cache), readonly=True) as seed:
-        real = seed.global_index().vectors.reshape(-1, seed.settings.num_clusters, 112)
+        vectors = seed.global_index().vectors
+        real = vectors.reshape(len(vectors), seed.settings.num_clusters, -1)
     blocks = real / np.maximum(np.linalg.norm(real, axis=2, keepdims=True), 1e-12)  # absent: zero
     smaller = sorted(
         (int(p.stem.split("_")[1]), p) for p in cache.glob("mixed_*.json") if int(p.stem.split("_")[1]) < n
