@@ -10,12 +10,14 @@ import pytest
 from conftest import run_cli
 
 from vprdb import scoring
-from vprdb.config import QuerySettings
+from vprdb.config import QuerySettings, map_settings
 from vprdb.errors import VprdbError
 from vprdb.images import decode_image, to_working
-from vprdb.pipeline import Localizer, measure_calibration
+from vprdb.pipeline import Ingestor, Localizer, measure_calibration, refresh_calibration
 from vprdb.pipeline.components import build_matcher
+from vprdb.sources import open_source
 from vprdb.store import MapStore
+from vprdb.synthetic import StreetConfig, write_demo
 
 C = 20
 
@@ -131,8 +133,41 @@ def test_ingest_stores_a_reproducible_calibration_of_far_wrong_pairs(street_map)
         stored = store.calibration()
         again = measure_calibration(store, build_matcher(store.settings.matcher, store.settings))
     assert stored is not None and stored["pairs"] > 0
-    # seeded sample, deterministic matcher; the record names what verified it
-    assert {**again.as_dict(), "verifier": "mnn-ransac:fundamental"} == stored
+    # seeded sample, deterministic matcher; the record names what verified it, and at what size
+    assert {**again.as_dict(), "verifier": "mnn-ransac:fundamental", "places": 24} == stored
+
+
+def test_the_calibration_is_measured_again_once_the_map_has_grown_by_more_than_a_tenth(tmp_path):
+    paths = write_demo(tmp_path, StreetConfig(seed=5, num_frames=52))
+    frames = list(open_source(str(paths.reference)))
+    path = tmp_path / "grown.vprdb"
+    with MapStore.create(path, map_settings(position_kind="frames", max_keypoints=512)) as store:
+        Ingestor(store).run(frames[:44], "reference")
+        assert refresh_calibration(store).pairs == 120  # 40 anchors, 3 far places each: the full sample
+        measured = store.calibration()
+        assert measured["places"] == 44
+        Ingestor(store).run(frames[44:48], "reference")  # 48 places: grown by 9%
+        assert refresh_calibration(store) is None and store.calibration() == measured
+        with store.writer() as w:  # a record stored before the map's size was
+            w.set_calibration({k: v for k, v in measured.items() if k != "places"})
+        assert refresh_calibration(store) is not None and store.calibration()["places"] == 48
+        Ingestor(store).run(frames[48:50], "reference")
+    more = tmp_path / "more"
+    more.mkdir()
+    for image in sorted(paths.query.iterdir())[:2]:
+        (more / image.name).write_bytes(image.read_bytes())
+    # 52 places: grown by 8% since 48
+    proc = run_cli("ingest", str(path), str(more), "--traverse", "dusk", "--frame-positions")
+    assert "scoring calibration: kept the one measured at 48 places" in proc.stderr
+    with MapStore.open(path) as store:
+        assert store.calibration()["places"] == 48
+        Ingestor(store).run(open_source(str(paths.query)), "night")  # grown by far more than a tenth
+        fresh = refresh_calibration(store)
+        assert fresh is not None and store.calibration() == {
+            **fresh.as_dict(),
+            "verifier": "mnn-ransac:fundamental",
+            "places": 104,
+        }
 
 
 def test_a_query_ranks_by_a_calibration_its_own_verifier_measured(street_map, tmp_path):

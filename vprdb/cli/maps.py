@@ -153,7 +153,7 @@ def ingest(
     Re-running the same ingest is idempotent (frames are identified by sha256) and resumes a killed run.
     A VPR-methods `database/` folder (`@east@north@...@.jpg` names) gives metric positions by itself.
     """
-    from ..pipeline import Ingestor, calibrate_map
+    from ..pipeline import Ingestor, refresh_calibration
     from ..sources import VPR_METHODS_TOLERANCE, detect_format, open_source
 
     with user_errors():
@@ -208,8 +208,11 @@ def ingest(
             )
             if store.index_due():
                 bar.console.print(index_line(*_store_index(store, bar, refit=False)))
-            if report.ingested or (store.place_count() and store.calibration() is None):
-                bar.console.print(calibration_line(calibrate_map(store)))
+            if store.place_count() and (report.ingested or store.calibration() is None):
+                calibration = refresh_calibration(store)
+                bar.console.print(
+                    calibration_line(calibration) if calibration else kept_calibration_line(store)
+                )
     err.print(
         f"ingested {report.ingested}, skipped {report.bad}, duplicates {report.duplicates} "
         f"in {report.seconds:.1f} s ({report.rate:.2f} img/s)"
@@ -271,9 +274,20 @@ def calibration_line(calibration) -> str:
     )
 
 
+def kept_calibration_line(store) -> str:
+    from ..pipeline.calibration import RECALIBRATE_GROWTH
+
+    measured_at = (store.calibration() or {}).get("places")
+    return (
+        f"scoring calibration: kept the one measured at {measured_at} places "
+        f"(the map grew by {RECALIBRATE_GROWTH:.0%} or less since; `vprdb calibrate` measures it now)"
+    )
+
+
 @app.command()
 def calibrate(map: MapArg) -> None:
-    """Measure how the map's own wrong place pairs verify, for the fused score (`ingest` does this too).
+    """Measure how the map's own wrong place pairs verify, for the fused score (`ingest` does this too,
+    once the map has grown by more than a tenth since the last measurement).
 
     The fused score weighs a candidate's inliers against this noise: on a map whose wrong places verify
     well (repetitive texture), verification must be decisive to override the global order. Label-free:

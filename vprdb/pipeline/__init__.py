@@ -8,7 +8,7 @@ estimation (`estimation.py`): the sampled utility estimator's ingest state; movi
 stream (`stream.py`): a query stream's answers as JSON-ready lines (`vprdb query`)
 """
 
-from .calibration import calibrate_map, measure_calibration
+from .calibration import calibrate_map, measure_calibration, refresh_calibration
 from .components import build_encoder, build_extractor, build_matcher
 from .estimation import SampledMapState, switch_estimator
 from .frames import prepare_frame
@@ -38,6 +38,7 @@ __all__ = [
     "localize_frames",
     "measure_calibration",
     "prepare_frame",
+    "refresh_calibration",
     "result_json",
     "switch_estimator",
 ]

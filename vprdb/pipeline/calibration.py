@@ -27,6 +27,7 @@ from .components import build_matcher
 FAR_RADII = 10.0
 ANCHORS = 40
 PAIRS_PER_ANCHOR = 3
+RECALIBRATE_GROWTH = 0.1
 
 
 def wrong_pairs(
@@ -102,13 +103,38 @@ def sample_inliers(matcher: Matcher) -> int:
     return int(getattr(matcher, "sample_inliers", 0))
 
 
-def calibrate_map(store: MapStore) -> scoring.Calibration:
-    """Measure the map's calibration with its own matcher and store it (after the map changed)."""
-    matcher = build_matcher(store.settings.matcher, store.settings)
+def calibrate_map(store: MapStore, matcher: Matcher | None = None) -> scoring.Calibration:
+    """Measure the map's calibration with its own matcher and store it, with the map's size then."""
+    matcher = matcher or build_matcher(store.settings.matcher, store.settings)
     calibration = measure_calibration(store, matcher)
+    record = {**calibration.as_dict(), "verifier": verifier_name(matcher), "places": store.place_count()}
     with store.writer() as w:
-        w.set_calibration({**calibration.as_dict(), "verifier": verifier_name(matcher)})
+        w.set_calibration(record)
     return calibration
+
+
+def refresh_calibration(store: MapStore, growth: float = RECALIBRATE_GROWTH) -> scoring.Calibration | None:
+    """Measure and store the map's calibration again if it is due after the map grew; None if the stored
+    one stands.
+
+    The wrong pairs are a fixed-size sample of a statistic of the whole map, so a few new places among
+    many do not move it, while measuring costs the same verifications and scattered keypoint reads at
+    any size (1.5 s at a million places). Due when none is stored, another verifier measured it, its map
+    was too small for the full sample, its size was not recorded, or the map has grown by more than
+    `growth` of that size since.
+    """
+    matcher = build_matcher(store.settings.matcher, store.settings)
+    stored = store.calibration() or {}
+    pairs, measured_at = (stored.get(key) for key in ("pairs", "places"))
+    stands = (
+        bool(stored)
+        and stored_verifier(stored, store.settings.matcher) == verifier_name(matcher)
+        and isinstance(pairs, int)
+        and pairs >= ANCHORS * PAIRS_PER_ANCHOR
+        and isinstance(measured_at, int)
+        and 0 < store.place_count() <= measured_at * (1.0 + growth)
+    )
+    return None if stands else calibrate_map(store, matcher)
 
 
 def query_calibration(store: MapStore, matcher: Matcher, view: UtilityView) -> scoring.Calibration:
