@@ -85,8 +85,8 @@ class Localizer:
         self.index = store.global_index()
         # Each traverse is a condition the map has seen. One budget of C for the whole map split it
         # between copies of the same route: a map of day_left + day_right answered GardensPoint's night
-        # frames worse than day_right alone (91.5 against 93.5 Recall@1); C per traverse lets each copy
-        # bring as many candidates as its own map would.
+        # frames worse than day_right alone (91.5 against 93.5 Recall@1); a budget of T x C, the nearest
+        # of the whole map, leaves room for each copy to bring as many candidates as its own map would.
         traverses = sum(1 for t in store.traverses() if t.place_count)
         self.top_c = query.top_c * max(1, traverses)
         self.view = store.utility_view()
