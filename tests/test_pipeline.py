@@ -1,17 +1,22 @@
-"""The pipeline's pieces on a small real map: the kept-keypoint cache and the trajectory tracker."""
+"""The pipeline's pieces on a small real map: the kept-keypoint cache, the trajectory tracker, the
+shortlist's size."""
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 
 import numpy as np
 import pytest
 
-from vprdb.config import QuerySettings
+from vprdb.config import QuerySettings, map_settings
 from vprdb.images import decode_image, to_working
-from vprdb.pipeline import KeptKeypointCache, Localizer, TrajectoryTracker
+from vprdb.pipeline import Ingestor, KeptKeypointCache, Localizer, TrajectoryTracker
 from vprdb.sequence import AlignedFilter
+from vprdb.sources import open_source
 from vprdb.store import MapStore
+from vprdb.synthetic import StreetConfig, write_demo
+from vprdb.utility import TraverseCover
 
 
 @pytest.fixture(scope="module")
@@ -97,3 +102,48 @@ def test_each_traverse_brings_its_own_c_candidates_and_the_tracker_follows_one_r
     assert {localizer.place_meta(c.place_id)["traverse"] for c in result.candidates} == {"reference", "dusk"}
     assert isinstance(tracker.filter, AlignedFilter)  # frame positions: the traverses are aligned
     assert step["answer"]["traverse"] in ("reference", "dusk")
+
+
+def test_a_shortlist_holds_c_for_each_traverse_that_sees_its_places_not_for_every_traverse(tmp_path):
+    # a traverse of the same route in another condition brings C candidates of its own; short drives
+    # down other streets see none of the route's places and must not widen its shortlists
+    route = write_demo(tmp_path / "route", StreetConfig(seed=4, num_frames=12))
+    other = write_demo(tmp_path / "other", StreetConfig(seed=9, num_frames=8))
+    elsewhere = [f for folder in (other.reference, other.query) for f in open_source(str(folder))]
+    drives = {}  # four frames each, 100 frames apart from each other and from the route
+    for k in range(4):
+        frames = elsewhere[4 * k : 4 * k + 4]
+        drives[f"drive{k}"] = [dataclasses.replace(f, index=100 * k + 100 + i) for i, f in enumerate(frames)]
+    day, dusk = (list(open_source(str(folder))) for folder in (route.reference, route.query))
+    image = to_working(decode_image(dusk[5].data, dusk[5].name))
+    settings = map_settings(position_kind="frames", max_keypoints=256)
+
+    def shortlist_sizes(path, stages: list[dict]) -> list[int]:
+        """The size of the shortlist of one route frame after each stage of traverses is ingested."""
+        sizes = []
+        with MapStore.create(path, settings) as store:
+            ingestor = Ingestor(store)
+            for stage in stages:
+                for name, frames in stage.items():
+                    ingestor.run(frames, name)
+                localizer = Localizer(store, QuerySettings(top_c=5))
+                description, _, _ = localizer.observe(image)
+                sizes.append(len(localizer.shortlist(description)[0]))
+                assert len(localizer.shortlist(description, top_c=3)[0]) == 3  # asked: as asked
+                localizer.close()
+        return sizes
+
+    assert shortlist_sizes(tmp_path / "route.vprdb", [{"day": day}, {"dusk": dusk}, drives]) == [5, 10, 10]
+    assert shortlist_sizes(tmp_path / "drives.vprdb", [{"day": day, **drives}]) == [5]
+
+
+def test_the_traverse_cover_counts_the_traverses_within_p_of_a_place():
+    along = np.column_stack([np.arange(100.0), np.zeros(100)])
+    positions = np.vstack([along, along, along[:30] + [0.0, 1.5], along[:10] + [5000.0, 0.0]])
+    traverses = np.repeat([1, 2, 3, 4], [100, 100, 30, 10])
+    cover = TraverseCover(positions, traverses, radius=2.0)
+    # (29, 1.5) lies 1.8 from (30, 0) and 2.5 from (31, 0)
+    assert [cover.count(r) for r in (0, 29, 30, 31, 99, 100, 200, 230)] == [3, 3, 3, 2, 2, 3, 3, 1]
+    assert cover.most([31, 230]) == 2 and cover.most([]) == 1
+    narrow = TraverseCover(positions, traverses, radius=1.0)  # the third traverse, 1.5 away, is beyond P
+    assert [narrow.count(r) for r in (0, 200, 230)] == [2, 1, 1]

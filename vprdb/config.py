@@ -124,7 +124,7 @@ class QuerySettings:
     mode: SelectionMode = "es+ps"
     matcher: str | None = None  # None: the map's matcher
     estimator: str | None = None  # mnn-ransac's geometric verifier; None: the default (fundamental)
-    top_c: int = 20  # per traverse of the map: a map of T traverses shortlists T x C places
+    top_c: int = 20  # for each traverse that sees the shortlist's places (copies of a route: T x C)
     top_x: int | None = None  # None: 10 for ps, X'-1 for es+ps
     clusters: tuple[int, ...] = ()  # for mode "clusters" (the Cluster Consistency baseline)
     threads: int = 2  # candidates verified in parallel (OpenCV releases the GIL)

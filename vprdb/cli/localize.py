@@ -75,8 +75,8 @@ def query(
     top_c: Annotated[
         int,
         typer.Option(
-            help="Candidates retrieved by the global descriptor, per traverse of the map (a map of T "
-            "traverses verifies T x C)."
+            help="Candidates retrieved by the global descriptor, for each traverse that sees their places "
+            "(a map of T traverses of one route verifies T x C; drives down other streets add none)."
         ),
     ] = QUERY_DEFAULTS.top_c,
     top_x: Annotated[
@@ -275,7 +275,11 @@ def eval_cmd(
         ),
     ] = "",
     top_c: Annotated[
-        int, typer.Option(help="Candidates per query and traverse of the map (T traverses: T x C).")
+        int,
+        typer.Option(
+            help="Candidates per query, for each traverse that sees their places (T traverses of one "
+            "route: T x C)."
+        ),
     ] = QUERY_DEFAULTS.top_c,
     traverse: Annotated[
         str | None,

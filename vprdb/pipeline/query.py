@@ -23,7 +23,7 @@ from ..models import Matcher
 from ..sources import Frame
 from ..store import MapStore
 from ..types import GlobalDescription, LocalFeatures, MatchResult
-from ..utility import keypoint_weights, weighted_inliers
+from ..utility import TraverseCover, keypoint_weights, weighted_inliers
 from .calibration import query_calibration
 from .components import build_encoder, build_extractor, build_matcher
 from .frames import prepare_frame
@@ -83,13 +83,8 @@ class Localizer:
         # view only, never retrieved without a utility row (reading both in one snapshot would hold a
         # DuckDB file, and keep other writers out, for the whole start-up)
         self.index = store.global_index()
-        # Each traverse is a condition the map has seen. One budget of C for the whole map split it
-        # between copies of the same route: a map of day_left + day_right answered GardensPoint's night
-        # frames worse than day_right alone (91.5 against 93.5 Recall@1); a budget of T x C, the nearest
-        # of the whole map, leaves room for each copy to bring as many candidates as its own map would.
-        traverses = sum(1 for t in store.traverses() if t.place_count)
-        self.top_c = query.top_c * max(1, traverses)
         self.view = store.utility_view()
+        self.cover = TraverseCover(self.view.positions, self.view.traverse_ids, self.settings.positive_radius)
         self.calibration = query_calibration(store, self.matcher, self.view)
         self.size = (self.settings.width, self.settings.height)
         self.traverse_names = {t.id: t.name for t in store.traverses()}
@@ -148,7 +143,23 @@ class Localizer:
     def shortlist(
         self, description: GlobalDescription, top_c: int | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        ids, dists = self.index.search(description.vlad, top_c or self.top_c)
+        """(place ids, global distances) of the nearest places, nearest first: `top_c` of them, or by
+        default C for each traverse that sees the places of the first C (`TraverseCover`).
+
+        Each traverse of a route is a condition the map has seen of its places. One budget of C split
+        it between the copies of the route: a map of day_left + day_right answered GardensPoint's night
+        frames worse than day_right alone (91.5 against 93.5 Recall@1). C for each copy lets each bring
+        as many candidates as its own map would; C for every traverse of the map would make a map of
+        many drives down other streets verify C for each of them.
+        """
+        if top_c is not None:
+            ids, dists = self.index.search(description.vlad, top_c)
+            return ids[0], dists[0]
+        c = self.query.top_c
+        ids, dists = self.index.search(description.vlad, c)
+        copies = self.cover.most(self.view.row[int(p)] for p in ids[0])
+        if copies > 1:
+            ids, dists = self.index.search(description.vlad, c * copies)
         return ids[0], dists[0]
 
     def match(

@@ -18,6 +18,7 @@ reader's snapshot). Pure numpy, no I/O.
 """
 
 from .incremental import IncrementalUtility
+from .neighbours import TraverseCover
 from .selection import DEFAULT_TOP_X, keypoint_mask, ps_ranking, select_clusters
 from .sums import (
     SLICE_KINDS,
@@ -37,6 +38,7 @@ __all__ = [
     "DEFAULT_TOP_X",
     "SLICE_KINDS",
     "IncrementalUtility",
+    "TraverseCover",
     "UtilityState",
     "UtilityUpdate",
     "UtilityView",

@@ -11,6 +11,8 @@ cell can hold (not finite, or too far out for a key) are always candidates.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 
 from .sums import negative_mask
@@ -79,6 +81,32 @@ class NearIndex:
         order = np.argsort(keys)  # near() sorts its candidates: ties need no order
         self._keys, self._rows, self._odd = keys[order], rows[order], np.flatnonzero(~ok)
         self._sorted = self._n
+
+
+class TraverseCover:
+    """How many traverses see a place: the distinct traverses among the places within P of it, its own
+    included. Traverses of one route in other conditions see the same places (a frames map's aligned
+    traverses share every position); drives down other streets do not.
+
+    positions: (N, 2) and traverse_ids: (N,), by row. Counts are kept once asked: a stream's shortlists
+    repeat their places.
+    """
+
+    def __init__(self, positions: np.ndarray, traverse_ids: np.ndarray, radius: float) -> None:
+        self._positions = np.asarray(positions, np.float64).reshape(-1, 2)
+        self._traverse_ids = np.asarray(traverse_ids)
+        self._near = NearIndex(radius / 2.0, self._positions)  # it answers within twice its radius: P
+        self._counts: dict[int, int] = {}
+
+    def count(self, row: int) -> int:
+        if row not in self._counts:
+            near = self._near.near(self._positions[row])
+            self._counts[row] = int(np.unique(self._traverse_ids[near]).size)
+        return self._counts[row]
+
+    def most(self, rows: Iterable[int]) -> int:
+        """The most traverses any of the rows is seen in; 1 for none."""
+        return max((self.count(int(r)) for r in rows), default=1)
 
 
 def _key(ix, iy):
