@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import duckdb
 import numpy as np
 import pytest
 from conftest import run_cli
@@ -168,6 +169,50 @@ def test_the_calibration_is_measured_again_once_the_map_has_grown_by_more_than_a
             "verifier": "mnn-ransac:fundamental",
             "places": 104,
         }
+
+
+DAMAGED_CALIBRATIONS = {
+    "not JSON": '{"level": 2.1, ',
+    "not an object": "[1, 2]",
+    "a number": "7",
+    "a key missing": '{"spread": 0.2, "floor": 3.0, "pairs": 120}',
+    "a value of the wrong type": '{"level": "high", "spread": 0.2, "floor": 3.0, "pairs": 120}',
+    "not finite": '{"level": NaN, "spread": 0.2, "floor": 3.0, "pairs": 120}',
+}
+
+
+def test_a_damaged_calibration_record_is_measured_again_by_query_and_ingest(street, street_map, tmp_path):
+    # the calibration is measured from the map alone: a record edited or damaged is measured again,
+    # never a traceback, and the places stay as they were
+    copy = tmp_path / "copy.vprdb"
+    run_cli("copy", str(street_map), str(copy))
+    with MapStore.open(copy, readonly=True) as store:
+        expected = scoring.Calibration.from_dict(store.calibration())
+    for damage, text in DAMAGED_CALIBRATIONS.items():
+        sql(copy, f"UPDATE map_meta SET calibration = '{text}'")
+        with MapStore.open(copy, readonly=True) as store:
+            localizer = Localizer(store, QuerySettings())
+            localizer.close()
+        assert localizer.calibration == dataclasses.replace(expected, sample_inliers=7), damage
+    frames = sorted(street.query.iterdir())[:2]
+    more = tmp_path / "more"
+    more.mkdir()
+    for frame in frames:
+        (more / frame.name).write_bytes(frame.read_bytes())
+    proc = run_cli("query", str(copy), str(more))
+    assert len(proc.stdout.splitlines()) == 2 and "Traceback" not in proc.stderr
+    proc = run_cli("ingest", str(copy), str(more), "--traverse", "dusk", "--frame-positions")
+    assert "wrong place pairs of the map verify with up to" in proc.stderr
+    with MapStore.open(copy, readonly=True) as store:
+        assert store.calibration()["places"] == store.place_count() == 26
+
+
+def sql(path, statement: str) -> None:
+    conn = duckdb.connect(str(path))
+    try:
+        conn.execute(statement)
+    finally:
+        conn.close()
 
 
 def test_a_query_ranks_by_a_calibration_its_own_verifier_measured(street_map, tmp_path):

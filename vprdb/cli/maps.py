@@ -154,6 +154,7 @@ def ingest(
     A VPR-methods `database/` folder (`@east@north@...@.jpg` names) gives metric positions by itself.
     """
     from ..pipeline import Ingestor, refresh_calibration
+    from ..pipeline.calibration import stored_record
     from ..sources import VPR_METHODS_TOLERANCE, detect_format, open_source
 
     with user_errors():
@@ -208,7 +209,7 @@ def ingest(
             )
             if store.index_due():
                 bar.console.print(index_line(*_store_index(store, bar, refit=False)))
-            if store.place_count() and (report.ingested or store.calibration() is None):
+            if store.place_count() and (report.ingested or stored_record(store)[0] is None):
                 calibration = refresh_calibration(store)
                 bar.console.print(
                     calibration_line(calibration) if calibration else kept_calibration_line(store)

@@ -19,6 +19,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .. import scoring
+from ..errors import MapDamagedError
 from ..models import Matcher
 from ..store import MapStore
 from ..utility import UtilityView
@@ -119,12 +120,12 @@ def refresh_calibration(store: MapStore, growth: float = RECALIBRATE_GROWTH) -> 
 
     The wrong pairs are a fixed-size sample of a statistic of the whole map, so a few new places among
     many do not move it, while measuring costs the same verifications and scattered keypoint reads at
-    any size (1.5 s at a million places). Due when none is stored, another verifier measured it, its map
-    was too small for the full sample, its size was not recorded, or the map has grown by more than
-    `growth` of that size since.
+    any size (1.5 s at a million places). Due when none is stored or it does not read, another verifier
+    measured it, its map was too small for the full sample, its size was not recorded, or the map has
+    grown by more than `growth` of that size since.
     """
     matcher = build_matcher(store.settings.matcher, store.settings)
-    stored = store.calibration() or {}
+    stored = stored_record(store)[0] or {}
     pairs, measured_at = (stored.get(key) for key in ("pairs", "places"))
     stands = (
         bool(stored)
@@ -137,14 +138,34 @@ def refresh_calibration(store: MapStore, growth: float = RECALIBRATE_GROWTH) -> 
     return None if stands else calibrate_map(store, matcher)
 
 
+def stored_record(store: MapStore) -> tuple[dict | None, bool]:
+    """(the map's stored calibration record if it reads as one, whether a record is stored at all).
+
+    The calibration is measured from the map alone, so a record that does not read (edited by hand,
+    damaged) is measured again rather than refused: by the next ingest, in memory by a query.
+    """
+    try:
+        record = store.calibration()
+    except MapDamagedError:  # not JSON
+        return None, True
+    if record is None:
+        return None, False
+    try:
+        calibration = scoring.Calibration.from_dict(record)
+    except (TypeError, KeyError, ValueError, AttributeError):
+        return None, True
+    usable = np.isfinite([calibration.level, calibration.spread, calibration.floor]).all()
+    return (record, True) if usable and calibration.pairs >= 0 else (None, True)
+
+
 def query_calibration(store: MapStore, matcher: Matcher, view: UtilityView) -> scoring.Calibration:
     """The calibration a query verifying with `matcher` ranks by: the stored one if that verifier
     measured it, one measured now if another did (in memory: a query opens the map read-only), and
     `NEUTRAL` for a map never calibrated (`vprdb calibrate` measures one)."""
-    stored = store.calibration()
-    if not stored:
+    stored, present = stored_record(store)
+    if not present:
         return scoring.NEUTRAL
-    if stored_verifier(stored, store.settings.matcher) == verifier_name(matcher):
+    if stored and stored_verifier(stored, store.settings.matcher) == verifier_name(matcher):
         calibration = scoring.Calibration.from_dict(stored)  # one stored before it recorded the sample
         return dataclasses.replace(calibration, sample_inliers=sample_inliers(matcher))
     return measure_calibration(store, matcher, view=view)
