@@ -350,7 +350,7 @@ def test_a_single_frame_query_stops_where_evaluation_says_it_does(street_map, st
                 # a stop reads the keypoints of the candidates it verifies, never those it leaves out
                 assert set(read) <= {c.place_id for c in result.candidates}
                 every = full.localize(image)
-                assert len(every.candidates) == full.top_c  # without the stop, all are verified
+                assert len(every.candidates) == settings.top_c  # without the stop, all are verified
                 ranked, verified = ranked_as_queried(
                     stopping, sorted(every.candidates, key=lambda c: c.global_distance)
                 )
@@ -363,7 +363,7 @@ def test_a_single_frame_query_stops_where_evaluation_says_it_does(street_map, st
         finally:
             stopping.close()
             full.close()
-    assert min(stopped_counts) < full.top_c  # the stop did cut some shortlists
+    assert min(stopped_counts) < settings.top_c  # the stop did cut some shortlists
 
 
 def test_a_stored_keypoint_count_that_is_no_count_leaves_the_chance_level_as_measured():

@@ -29,10 +29,10 @@ class NearIndex:
         # wider than 2P by a margin, so that rounding in the division never puts two points within 2P
         # more than one cell apart
         self._cell = 2.0 * self.radius * (1.0 + 1e-6)
-        positions = np.asarray(positions, np.float64).reshape(-1, 2)
-        self._n = len(positions)
-        self._positions = np.zeros((max(16, 2 * self._n), 2))
-        self._positions[: self._n] = positions
+        # the caller's array, never written to: the first add() copies it into room to grow (at 1M
+        # places a copy with room for as many again held 32 MB in every query)
+        self._positions = np.asarray(positions, np.float64).reshape(-1, 2)
+        self._n = len(self._positions)
         self._sort()
 
     @property
@@ -41,7 +41,9 @@ class NearIndex:
 
     def add(self, position: np.ndarray) -> None:
         if self._n == self._positions.shape[0]:
-            self._positions = np.vstack([self._positions, np.zeros_like(self._positions)])
+            grown = np.zeros((max(16, 2 * self._n), 2))
+            grown[: self._n] = self._positions[: self._n]
+            self._positions = grown
         self._positions[self._n] = np.asarray(position, np.float64).reshape(2)
         self._n += 1
         if self._n - self._sorted > max(_MIN_TAIL, self._sorted // 64):
