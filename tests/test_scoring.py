@@ -194,6 +194,7 @@ def test_a_damaged_calibration_record_is_measured_again_by_query_and_ingest(stre
             localizer = Localizer(store, QuerySettings())
             localizer.close()
         assert localizer.calibration == dataclasses.replace(expected, sample_inliers=7), damage
+    assert "scoring calibration: its record does not read" in run_cli("info", str(copy)).stderr
     frames = sorted(street.query.iterdir())[:2]
     more = tmp_path / "more"
     more.mkdir()
@@ -205,6 +206,8 @@ def test_a_damaged_calibration_record_is_measured_again_by_query_and_ingest(stre
     assert "wrong place pairs of the map verify with up to" in proc.stderr
     with MapStore.open(copy, readonly=True) as store:
         assert store.calibration()["places"] == store.place_count() == 26
+    info = json.loads(run_cli("info", str(copy), "--json").stdout)["calibration"]
+    assert info == {**info, "state": "measured", "places": 26, "verifier": "mnn-ransac:fundamental"}
 
 
 def sql(path, statement: str) -> None:

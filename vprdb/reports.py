@@ -6,7 +6,8 @@ import dataclasses
 
 import numpy as np
 
-from . import utility
+from . import scoring, utility
+from .errors import MapDamagedError
 from .store import EXACT_INDEX_BELOW, MapStore
 from .utility.estimator import batch_sampled, replay_sampled, staleness_bound
 
@@ -36,6 +37,7 @@ def map_info(target: str) -> dict:
             "clusters_per_place": float(view.presence.sum(1).mean()) if n else 0.0,
             "utility_estimator": store.utility_engine(),
             "global_index": global_index_info(store),
+            "calibration": calibration_info(store),
         }
 
 
@@ -46,6 +48,27 @@ def global_index_info(store: MapStore) -> dict:
     if n < EXACT_INDEX_BELOW:
         kind = "exact"
     return {"kind": kind, "fitted_at": fitted_at, "coded": coded, "exact_below": EXACT_INDEX_BELOW}
+
+
+def calibration_info(store: MapStore) -> dict:
+    """The stored scoring calibration: "measured" (at how many places, by which verifier, what chance
+    gives), "none" or "unreadable" (a query measures one in memory; the next ingest stores one)."""
+    try:
+        record = store.calibration()
+    except MapDamagedError:
+        record = []  # not JSON: as unreadable as a record of the wrong shape
+    if record is None:
+        return {"state": "none"}
+    calibration = scoring.Calibration.parse(record)
+    if calibration is None:
+        return {"state": "unreadable"}
+    return {
+        "state": "measured",
+        "places": record.get("places"),
+        "verifier": record.get("verifier"),
+        "pairs": calibration.pairs,
+        "floor_inliers": round(float(np.expm1(calibration.floor)), 1),
+    }
 
 
 def utility_report(target: str, recompute: bool = False) -> dict:

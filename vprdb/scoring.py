@@ -88,6 +88,17 @@ class Calibration:
             float(values.get("sample_inliers", 0.0)),
         )
 
+    @classmethod
+    def parse(cls, record: object) -> Calibration | None:
+        """A stored record as a calibration; None when it does not read as one (not an object, a key
+        missing, a value that is no number, or level, spread or floor not finite)."""
+        try:
+            calibration = cls.from_dict(record)  # type: ignore[arg-type]
+        except (TypeError, KeyError, ValueError, AttributeError):
+            return None
+        finite = np.isfinite([calibration.level, calibration.spread, calibration.floor]).all()
+        return calibration if finite and calibration.pairs >= 0 else None
+
 
 NEUTRAL = Calibration(level=0.0, spread=default_conf.min_spread, floor=0.0, pairs=0)
 

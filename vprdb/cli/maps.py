@@ -362,12 +362,32 @@ def info(
         )
     else:
         err.print("global index: compressed, fitted at each query start (`vprdb index MAP` stores it)")
+    err.print(calibration_summary(map, data["calibration"]))
     if data["es"]["values"]:
         err.print("ES bins (low-utility clusters): " + str(data["es"]["low_clusters"]))
         err.print(
             f"clusters present per place: {data['clusters_per_place']:.2f} "
             f"of {data['settings']['num_clusters']}"
         )
+
+
+def calibration_summary(map: str, calibration: dict) -> str:
+    if calibration["state"] == "none":
+        return (
+            f"scoring calibration: none yet (`vprdb calibrate {map}` measures it; until then a query's "
+            "shortlist is its only measure of chance)"
+        )
+    if calibration["state"] == "unreadable":
+        return (
+            "scoring calibration: its record does not read; queries measure one in memory, the next "
+            f"ingest or `vprdb calibrate {map}` stores a new one"
+        )
+    when = "" if calibration["places"] is None else f" at {calibration['places']} places"
+    by = "" if calibration["verifier"] is None else f" by {calibration['verifier']}"
+    return (
+        f"scoring calibration: measured{when}{by}; {calibration['pairs']} wrong place pairs verify with "
+        f"up to {calibration['floor_inliers']:.0f} inliers (95%)"
+    )
 
 
 # --------------------------------------------------------------------------------------------- utility

@@ -150,12 +150,7 @@ def stored_record(store: MapStore) -> tuple[dict | None, bool]:
         return None, True
     if record is None:
         return None, False
-    try:
-        calibration = scoring.Calibration.from_dict(record)
-    except (TypeError, KeyError, ValueError, AttributeError):
-        return None, True
-    usable = np.isfinite([calibration.level, calibration.spread, calibration.floor]).all()
-    return (record, True) if usable and calibration.pairs >= 0 else (None, True)
+    return (record if scoring.Calibration.parse(record) else None), True
 
 
 def query_calibration(store: MapStore, matcher: Matcher, view: UtilityView) -> scoring.Calibration:
