@@ -336,7 +336,8 @@ def _check_models(settings) -> None:
 def info(
     map: MapArg, as_json: Annotated[bool, typer.Option("--json", help="One JSON object on stdout.")] = False
 ) -> None:
-    """Traverses, places, bytes per table, settings and ES bins of a map."""
+    """Traverses, places, bytes per table, settings, global index, scoring calibration and ES bins of a
+    map."""
     from ..reports import map_info
 
     with user_errors():
