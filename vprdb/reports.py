@@ -55,8 +55,8 @@ def calibration_info(store: MapStore) -> dict:
     gives), "none" or "unreadable" (a query measures one in memory; the next ingest stores one)."""
     try:
         record = store.calibration()
-    except MapDamagedError:
-        record = []  # not JSON: as unreadable as a record of the wrong shape
+    except MapDamagedError:  # not JSON
+        return {"state": "unreadable"}
     if record is None:
         return {"state": "none"}
     calibration = scoring.Calibration.parse(record)

@@ -14,7 +14,8 @@ BLAS pass over the stored slices.
 
 Modules: `sums` (batch sums, values, ES bins), `incremental` (the exact engine of a growing map),
 `selection` (the kept clusters of each mode), `weighting` (the soft modes' inlier weights), `view` (a
-reader's snapshot). Pure numpy, no I/O.
+reader's snapshot), `neighbours` (the places near a position, the traverses that see a place). Pure
+numpy, no I/O.
 """
 
 from .incremental import IncrementalUtility

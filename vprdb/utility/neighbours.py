@@ -90,21 +90,21 @@ class TraverseCover:
     included. Traverses of one route in other conditions see the same places (a frames map's aligned
     traverses share every position); drives down other streets do not.
 
-    positions: (N, 2) and traverse_ids: (N,), by row. Counts are kept once asked: a stream's shortlists
-    repeat their places.
+    positions: (N, 2) and traverse_ids: (N,), by row. Counts are kept once asked (4 bytes a place): a
+    stream's shortlists repeat their places.
     """
 
     def __init__(self, positions: np.ndarray, traverse_ids: np.ndarray, radius: float) -> None:
         self._positions = np.asarray(positions, np.float64).reshape(-1, 2)
         self._traverse_ids = np.asarray(traverse_ids)
         self._near = NearIndex(radius / 2.0, self._positions)  # it answers within twice its radius: P
-        self._counts: dict[int, int] = {}
+        self._counts = np.zeros(len(self._positions), np.int32)  # 0: not counted yet
 
     def count(self, row: int) -> int:
-        if row not in self._counts:
+        if not self._counts[row]:
             near = self._near.near(self._positions[row])
-            self._counts[row] = int(np.unique(self._traverse_ids[near]).size)
-        return self._counts[row]
+            self._counts[row] = np.unique(self._traverse_ids[near]).size
+        return int(self._counts[row])
 
     def most(self, rows: Iterable[int]) -> int:
         """The most traverses any of the rows is seen in; 1 for none."""
