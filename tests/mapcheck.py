@@ -1,11 +1,13 @@
 """What the concurrency and fault tests (and their benchmarks) demand of a map after the fact.
 
-`map_problems` reads a map behind the store's back and lists what is not whole; `recompute_gap` is the
+`map_problems` reads a map behind the store's back and lists what is not whole (`edit_duckdb` edits one
+there); `recompute_gap` is the
 largest relative difference between the stored utility sums and a batch recompute of the places present.
 """
 
 from __future__ import annotations
 
+import duckdb
 import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.pool import NullPool
@@ -80,3 +82,12 @@ def create_small_map(target: str) -> str:
     """An empty map that is quick to fill: 320x240 working images, 128 keypoints, frame positions."""
     MapStore.create(target, SMALL).close()
     return target
+
+
+def edit_duckdb(path, statement: str) -> None:
+    """Run one statement on a DuckDB map's file behind vprdb's back (damage it, as a hand edit would)."""
+    conn = duckdb.connect(str(path))
+    try:
+        conn.execute(statement)
+    finally:
+        conn.close()

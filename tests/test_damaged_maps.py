@@ -21,7 +21,7 @@ import pytest
 from conftest import run_cli
 from datapaths import REPO
 from framefiles import write
-from mapcheck import SMALL, map_problems, recompute_gap, traverse_counts, write_traverses
+from mapcheck import SMALL, edit_duckdb, map_problems, recompute_gap, traverse_counts, write_traverses
 from typer.testing import CliRunner
 
 from vprdb.cli import app
@@ -58,14 +58,6 @@ def tiny_map(route, tmp_path_factory) -> Path:
     return path
 
 
-def sql(path: Path, statement: str) -> None:
-    conn = duckdb.connect(str(path))
-    try:
-        conn.execute(statement)
-    finally:
-        conn.close()
-
-
 def truncated(path: Path) -> None:
     with path.open("r+b") as f:
         f.truncate(path.stat().st_size // 2)
@@ -83,22 +75,22 @@ DAMAGE = {
     "cut to half its size": (truncated, "Could not read enough bytes"),
     "bytes flipped": (flipped, "checksum"),
     "settings row not JSON": (
-        lambda p: sql(p, "UPDATE map_meta SET settings = '{\"num_clusters\": 16, '"),
+        lambda p: edit_duckdb(p, "UPDATE map_meta SET settings = '{\"num_clusters\": 16, '"),
         "its settings record does not read",
     ),
     "settings row not an object": (
-        lambda p: sql(p, "UPDATE map_meta SET settings = '[1, 2]'"),
+        lambda p: edit_duckdb(p, "UPDATE map_meta SET settings = '[1, 2]'"),
         "its settings record does not read",
     ),
     "a setting of the wrong type": (
-        lambda p: sql(p, "UPDATE map_meta SET settings = replace(settings, '2.0', '\"far\"')"),
+        lambda p: edit_duckdb(p, "UPDATE map_meta SET settings = replace(settings, '2.0', '\"far\"')"),
         "positive_radius must be a finite number > 0 (got 'far')",
     ),
     "K changed": (
-        lambda p: sql(p, "UPDATE map_meta SET settings = replace(settings, ': 16', ': 32')"),
+        lambda p: edit_duckdb(p, "UPDATE map_meta SET settings = replace(settings, ': 16', ': 32')"),
         "its settings say K=32 but its ES sums hold 16 clusters",
     ),
-    "a table dropped": (lambda p: sql(p, "DROP TABLE keypoints"), "keypoints does not exist"),
+    "a table dropped": (lambda p: edit_duckdb(p, "DROP TABLE keypoints"), "keypoints does not exist"),
 }
 
 
@@ -145,7 +137,9 @@ def test_copy_keeps_the_places_of_a_damaged_map_that_read_whole_and_recomputes_t
 ):
     target = tmp_path / "city.vprdb"
     shutil.copy(tiny_map, target)
-    sql(target, "UPDATE keypoints SET count = count + 1 WHERE place_id = (SELECT min(id) FROM places)")
+    edit_duckdb(
+        target, "UPDATE keypoints SET count = count + 1 WHERE place_id = (SELECT min(id) FROM places)"
+    )
     copy = tmp_path / "saved.vprdb"
     code, lines = cli("copy", str(target), str(copy))
     assert code == 1
@@ -164,7 +158,7 @@ def test_copy_keeps_the_places_of_a_damaged_map_that_read_whole_and_recomputes_t
 def test_an_array_of_the_wrong_size_in_a_place_says_the_map_is_damaged(tiny_map, route, tmp_path):
     target = tmp_path / "city.vprdb"
     shutil.copy(tiny_map, target)
-    sql(target, "UPDATE places SET vlad = 'abc'::BLOB WHERE id = (SELECT min(id) FROM places)")
+    edit_duckdb(target, "UPDATE places SET vlad = 'abc'::BLOB WHERE id = (SELECT min(id) FROM places)")
     frame = str(sorted(Path(route).glob("*.jpg"))[0])
     for args in (["query", str(target), frame], ["utility", str(target), "--recompute", "--check"]):
         code, lines = cli(*args)
@@ -224,7 +218,7 @@ def test_a_map_made_meanwhile_by_another_process_is_never_overwritten(tmp_path):
 def test_a_copy_that_fails_midway_leaves_no_file(tiny_map, tmp_path):
     src = tmp_path / "src.vprdb"
     shutil.copy(tiny_map, src)
-    sql(src, "DROP TABLE keypoints")  # met after the other tables were copied
+    edit_duckdb(src, "DROP TABLE keypoints")  # met after the other tables were copied
     code, lines = cli("copy", str(src), str(tmp_path / "dst.vprdb"))
     assert code == 1 and lines[-1].startswith(f"error: {src} is damaged: "), lines
     assert sorted(p.name for p in tmp_path.iterdir()) == ["src.vprdb"]  # no hidden half copy either

@@ -5,10 +5,10 @@ from __future__ import annotations
 import dataclasses
 import json
 
-import duckdb
 import numpy as np
 import pytest
 from conftest import run_cli
+from mapcheck import edit_duckdb
 
 from vprdb import scoring
 from vprdb.config import QuerySettings, map_settings
@@ -189,7 +189,7 @@ def test_a_damaged_calibration_record_is_measured_again_by_query_and_ingest(stre
     with MapStore.open(copy, readonly=True) as store:
         expected = scoring.Calibration.from_dict(store.calibration())
     for damage, text in DAMAGED_CALIBRATIONS.items():
-        sql(copy, f"UPDATE map_meta SET calibration = '{text}'")
+        edit_duckdb(copy, f"UPDATE map_meta SET calibration = '{text}'")
         with MapStore.open(copy, readonly=True) as store:
             localizer = Localizer(store, QuerySettings())
             localizer.close()
@@ -208,14 +208,6 @@ def test_a_damaged_calibration_record_is_measured_again_by_query_and_ingest(stre
         assert store.calibration()["places"] == store.place_count() == 26
     info = json.loads(run_cli("info", str(copy), "--json").stdout)["calibration"]
     assert info == {**info, "state": "measured", "places": 26, "verifier": "mnn-ransac:fundamental"}
-
-
-def sql(path, statement: str) -> None:
-    conn = duckdb.connect(str(path))
-    try:
-        conn.execute(statement)
-    finally:
-        conn.close()
 
 
 def test_a_query_ranks_by_a_calibration_its_own_verifier_measured(street_map, tmp_path):
