@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -12,6 +15,7 @@ import pytest
 from vprdb.config import QuerySettings, map_settings
 from vprdb.images import decode_image, to_working
 from vprdb.pipeline import Ingestor, KeptKeypointCache, Localizer, TrajectoryTracker
+from vprdb.pipeline.query import StepReads
 from vprdb.sequence import AlignedFilter
 from vprdb.sources import open_source
 from vprdb.store import MapStore
@@ -59,6 +63,66 @@ def test_a_cached_stream_localizes_exactly_like_an_uncached_one(store, small_map
     finally:
         cached.close()
         uncached.close()
+
+
+def test_step_reads_read_the_first_step_at_once_and_the_next_ones_ahead_only_when_asked():
+    reader = ThreadPoolExecutor(1)
+    steps = [np.array([1, 2]), np.array([3]), np.array([4, 5])]
+    started = [threading.Event() for _ in steps]
+    threads: list[int] = []
+
+    def read(step: np.ndarray) -> list[int]:
+        threads.append(threading.get_ident())
+        started[len(threads) - 1].set()
+        return step.tolist()
+
+    try:
+        lazy = StepReads(reader, read, steps, ahead=False)
+        assert started[0].wait(5)  # the first step is read before anyone takes it
+        assert lazy.take() == [1, 2]
+        time.sleep(0.2)
+        assert not started[1].is_set()  # without `ahead`, a step is read only when taken
+        assert lazy.take() == [3] and lazy.take() == [4, 5]
+        with pytest.raises(IndexError):
+            lazy.take()
+        assert set(threads) == {threads[0]} != {threading.get_ident()}  # all in the read thread
+
+        threads.clear()
+        for event in started:
+            event.clear()
+        eager = StepReads(reader, read, steps, ahead=True)
+        assert eager.take() == [1, 2]
+        assert started[1].wait(5)  # the next step is read while the caller matches this one
+        eager.settle()
+        assert eager.waited_s >= 0
+    finally:
+        reader.shutdown(wait=True)
+
+
+def test_a_failed_read_is_raised_where_its_step_is_taken_and_dropped_when_not_needed():
+    reader = ThreadPoolExecutor(1)
+    release = threading.Event()
+
+    def read(step: np.ndarray) -> list[int]:
+        if step[0] == 2:
+            release.wait(5)
+            raise OSError("the disk went away")
+        return step.tolist()
+
+    try:
+        reads = StepReads(reader, read, [np.array([2]), np.array([3])], ahead=True)
+        with pytest.raises(OSError, match="went away"):
+            release.set()
+            reads.take()
+        # a read left running when the frame ends is waited for and its failure dropped
+        slow = StepReads(reader, read, [np.array([1]), np.array([2])], ahead=True)
+        release.clear()
+        assert slow.take() == [1]
+        threading.Timer(0.1, release.set).start()
+        slow.settle()
+        assert reader.submit(lambda: "free").result(timeout=5) == "free"  # nothing left in flight
+    finally:
+        reader.shutdown(wait=True)
 
 
 def test_the_tracker_restarts_every_n_frames_and_after_a_pause(store, small_map):

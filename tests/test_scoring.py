@@ -361,6 +361,42 @@ def test_a_single_frame_query_stops_where_evaluation_says_it_does(street_map, st
     assert min(stopped_counts) < settings.top_c  # the stop did cut some shortlists
 
 
+def test_a_frame_verifying_every_candidate_reads_them_ahead_and_answers_as_reading_them_at_once(
+    street_map, street
+):
+    """The sequence filter's path (every plausible candidate verified): its two reads, the second while
+    the first step is matched, give the answer of reading and verifying the whole shortlist in one."""
+    paths = sorted(street.query.glob("*.jpg"))[::6]
+    settings = QuerySettings(mode="es+ps", top_c=10, min_verified=4)  # steps of 4 and 6
+    with MapStore.open(street_map, readonly=True) as store:
+        localizer = Localizer(store, settings)
+        read: list[list[int]] = []
+        reads_keypoints = store.keypoints
+
+        def keypoints(place_ids, kept=None):
+            read.append([int(p) for p in place_ids])
+            return reads_keypoints(place_ids, kept)
+
+        store.keypoints = keypoints
+        try:
+            for path in paths:
+                image = to_working(decode_image(path.read_bytes(), path.name))
+                localizer.cache = type(localizer.cache)(store, localizer.kept_clusters, 0)  # read all
+                read.clear()
+                result = localizer.localize(image, plausible=lambda ids: np.ones(len(ids), bool))
+                assert [len(r) for r in read] == [4, 6]
+                description, features, _ = localizer.observe(image)
+                ids, dists = localizer.shortlist(description)
+                refs, weights = localizer.references(ids)
+                at_once, _ = localizer.verify(features, ids, dists, refs, weights=weights)
+                assert sorted((c.place_id, c.inliers) for c in result.candidates) == sorted(
+                    (c.place_id, c.inliers) for c in at_once
+                )
+                assert result.best.place_id == localizer.rank(at_once)[0].place_id
+        finally:
+            localizer.close()
+
+
 def test_a_stored_keypoint_count_that_is_no_count_leaves_the_chance_level_as_measured():
     for bad in (float("nan"), float("inf"), -5.0):
         record = {"level": 3.5, "spread": 0.2, "floor": 3.8, "pairs": 120, "keypoints": bad}

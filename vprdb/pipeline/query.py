@@ -10,8 +10,9 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -27,6 +28,8 @@ from ..utility import TraverseCover, keypoint_weights, weighted_inliers
 from .calibration import query_calibration
 from .components import build_encoder, build_extractor, build_matcher
 from .frames import prepare_frame
+
+T = TypeVar("T")
 
 
 @dataclass
@@ -90,6 +93,9 @@ class Localizer:
         self.traverse_names = {t.id: t.name for t in store.traverses()}
         self.cache = KeptKeypointCache(store, self.kept_clusters, query.cache_places)
         self._pool = ThreadPoolExecutor(max(1, query.threads))
+        # Every read of a frame's candidates runs in this one thread, a step ahead of the matching (see
+        # `StepReads`); one thread keeps the cache and the view's estimates to one reader at a time.
+        self._reader = ThreadPoolExecutor(1)
         # The pool verifies one candidate per thread; each mutual-NN product then ran OpenBLAS's own
         # threads on top (numpy's and OpenCV's copies), oversubscribing the cores: single-threaded BLAS
         # took a GardensPoint stream from 3.0 to 4.1 frames/s with USAC (RANSAC 1.42 -> 1.75).
@@ -115,6 +121,7 @@ class Localizer:
 
     def close(self) -> None:
         self._pool.shutdown(wait=True)
+        self._reader.shutdown(wait=True)
         if self._blas is not None:
             self._blas.restore_original_limits()
             self._blas = None
@@ -241,27 +248,22 @@ class Localizer:
         return {p: feats for p, (feats, _) in entries.items()}, self.reference_weights(entries)
 
     def verify_until_decisive(
-        self, features: LocalFeatures, ids: np.ndarray, dists: np.ndarray
-    ) -> tuple[list[Candidate], list[MatchResult], list[Candidate], float]:
-        """`verify` in retrieval order: the first `min_verified`, then `threads` at a time until one
-        candidate is decisive (`scoring.is_decisive`). Each step reads only its own candidates, so the
-        candidates never verified are never read: on a large map most are new to the cache, and each
-        costs a read of its keypoints (and, under the sampled estimator, of its slices). Returns the
-        verified candidates, their matches, the candidates left unverified (see `unverified_stand_ins`),
-        and the milliseconds spent reading."""
-        order = np.argsort(dists, kind="stable")
-        ids, dists = ids[order], dists[order]
+        self, features: LocalFeatures, ids: np.ndarray, dists: np.ndarray, reads: StepReads
+    ) -> tuple[list[Candidate], list[MatchResult], list[Candidate]]:
+        """`verify` in retrieval order (`ids` nearest first, read by `reads` in the steps of
+        `scoring.verification_steps`): the first `min_verified`, then `threads` at a time until one
+        candidate is decisive (`scoring.is_decisive`). Only the steps verified are read: on a large map
+        most candidates are new to the cache, and each costs a read of its keypoints (and, under the
+        sampled estimator, of its slices). Returns the verified candidates,
+        their matches and the candidates left unverified (see `unverified_stand_ins`)."""
         q = self.query
         refs: dict[int, LocalFeatures] = {}
         weights: dict[int, np.ndarray] | None = None
         results: list[MatchResult] = []
-        read_s = 0.0
         count = 0
         for count in scoring.verification_steps(len(ids), q.min_verified, q.threads):
             step = ids[len(results) : count]
-            t0 = time.perf_counter()
-            got, got_weights = self.references(step)
-            read_s += time.perf_counter() - t0
+            got, got_weights = reads.take()
             refs.update(got)
             if got_weights is not None:
                 weights = (weights or {}) | got_weights
@@ -272,7 +274,22 @@ class Localizer:
                 break
         verified = self.candidates(features, ids[:count], dists[:count], refs, results, weights)
         rest = [Candidate(int(i), float(d)) for i, d in zip(ids[count:], dists[count:], strict=True)]
-        return verified, results, self.unverified_stand_ins(verified, rest), read_s * 1e3
+        return verified, results, self.unverified_stand_ins(verified, rest)
+
+    def verify_in_steps(
+        self, features: LocalFeatures, ids: np.ndarray, dists: np.ndarray, reads: StepReads
+    ) -> tuple[list[Candidate], list[MatchResult]]:
+        """`verify` of every candidate, step by step as `reads` delivers them."""
+        refs: dict[int, LocalFeatures] = {}
+        weights: dict[int, np.ndarray] | None = None
+        results: list[MatchResult] = []
+        for step in reads.steps:
+            got, got_weights = reads.take()
+            refs.update(got)
+            if got_weights is not None:
+                weights = (weights or {}) | got_weights
+            results += self.match(features, step, refs)
+        return self.candidates(features, ids, dists, refs, results, weights), results
 
     def unverified_stand_ins(self, verified: list[Candidate], rest: list[Candidate]) -> list[Candidate]:
         """Copies of the candidates a stop left unverified, each with the chance inliers of the verified
@@ -336,30 +353,47 @@ class Localizer:
         unverified are left out the same way.
         """
         t0 = time.perf_counter()
-        description, features, t = self.observe(image)
+        description = self.encoder.encode(image[None])[0]
         t1 = time.perf_counter()
         ids, dists = self.shortlist(description)
         if plausible is not None:
             keep = plausible(ids)
             ids, dists = ids[keep], dists[keep]
+        order = np.argsort(dists, kind="stable")
+        ids, dists = ids[order], dists[order]
+        stops = self.stops_early(plausible)
+        q = self.query
+        counts = (
+            list(scoring.verification_steps(len(ids), q.min_verified, q.threads))
+            if stops
+            else sorted({min(q.min_verified, len(ids)), len(ids)} - {0})
+        )
         t2 = time.perf_counter()
-        unverified: list[Candidate] = []
-        if self.stops_early(plausible):
-            candidates, results, unverified, load_ms = self.verify_until_decisive(features, ids, dists)
-            ids = np.array([c.place_id for c in candidates], np.int64)
-        else:
-            refs, weights = self.references(ids)
-            load_ms = (time.perf_counter() - t2) * 1e3
-            candidates, results = self.verify(features, ids, dists, refs, weights=weights)
+        # the first step's keypoints are read while the local network runs
+        steps = np.split(ids, counts[:-1]) if counts else []
+        reads = StepReads(self._reader, self.references, steps, ahead=not stops)
+        try:
+            features = self.extractor.extract(image)
+            t3 = time.perf_counter()
+            unverified: list[Candidate] = []
+            if stops:
+                candidates, results, unverified = self.verify_until_decisive(features, ids, dists, reads)
+                ids = np.array([c.place_id for c in candidates], np.int64)
+            else:
+                candidates, results = self.verify_in_steps(features, ids, dists, reads)
+        finally:
+            reads.settle()
+        load_ms = reads.waited_s * 1e3
         t4 = time.perf_counter()
         ranked = self.rank(candidates, unverified)
         t5 = time.perf_counter()
         timings = {
             "decode": decode_ms,
-            **t,
+            "global": (t1 - t0) * 1e3,
+            "local": (t3 - t2) * 1e3,
             "retrieve": (t2 - t1) * 1e3,
             "load": load_ms,
-            "match": (t4 - t2) * 1e3 - load_ms,
+            "match": (t4 - t3) * 1e3 - load_ms,
             "score": (t5 - t4) * 1e3,
             "total": decode_ms + (t5 - t0) * 1e3,
         }
@@ -372,6 +406,60 @@ class Localizer:
             features if keep_matches else None,
             matches,
         )
+
+
+class StepReads:
+    """A frame's candidates read step by step in the localizer's read thread, ahead of the matching
+    where the step will be verified for certain.
+
+    The first step is always verified: it is read while the local network runs. With `ahead` (every
+    step will be verified) each next step is read while the step before is matched; without, a step is
+    read when it is taken, so a decisive stop never reads a candidate it does not verify. A read waits
+    on the disk where a map outgrows the page cache (a million places), and DuckDB and OpenCV both
+    release the GIL meanwhile.
+    """
+
+    def __init__(
+        self,
+        reader: ThreadPoolExecutor,
+        read: Callable[[np.ndarray], T],
+        steps: list[np.ndarray],
+        ahead: bool,
+    ) -> None:
+        self.steps = steps
+        self.waited_s = 0.0  # time spent waiting for reads: what the overlap did not hide
+        self._reader, self._read, self._ahead = reader, read, ahead
+        self._next = 0
+        self._pending: Future[T] | None = None
+        self._start_next()
+
+    def _start_next(self) -> None:
+        if self._next < len(self.steps):
+            self._pending = self._reader.submit(self._read, self.steps[self._next])
+            self._next += 1
+
+    def take(self) -> T:
+        """The next step's reads (a read's error is raised here)."""
+        if self._pending is None:
+            self._start_next()
+        pending, self._pending = self._pending, None
+        if pending is None:
+            raise IndexError("no step left to read")
+        t0 = time.perf_counter()
+        try:
+            return pending.result()
+        finally:
+            self.waited_s += time.perf_counter() - t0
+            if self._ahead:
+                self._start_next()
+
+    def settle(self) -> None:
+        """Wait for a read still running (a frame whose verification failed midway), so that the map,
+        the cache and the view have no reader left once the frame is done; its result and errors are
+        dropped (the step is not verified)."""
+        if self._pending is not None and not self._pending.cancel():
+            wait([self._pending])
+        self._pending = None
 
 
 class KeptKeypointCache:
