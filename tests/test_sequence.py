@@ -183,6 +183,53 @@ def test_a_kidnapping_across_traverses_is_recovered():
         assert seq_ok[100 + frames :].mean() >= 0.85
 
 
+def motion_one_state_at_a_time(belief: np.ndarray, chains, settings: SequenceSettings) -> np.ndarray:
+    """The motion model as the module docstring states it, state by state: speed change (the extreme
+    speeds reflect), a move by the speed (past a chain end: dropped), a slip of one place either way
+    (past an end: stays), and the uniform jump."""
+    rows, n = belief.shape
+    k, c, slip, j = settings.max_speed, settings.speed_change, settings.slip, settings.jump_probability
+    mixed = (1.0 - c) * belief
+    for r in range(rows):
+        for neighbour in (r - 1, r + 1):
+            mixed[min(max(neighbour, 0), rows - 1)] += 0.5 * c * belief[r]
+    moved = np.zeros_like(belief)
+    slipped = np.zeros_like(belief)
+    for r in range(rows):
+        speed = r - k
+        for i in range(n):
+            if -chains.before[i] <= speed <= chains.after[i]:
+                moved[r, i + speed] += mixed[r, i]
+        for i in range(n):
+            for step in (-1, 1):
+                to = i + int(np.clip(step, -chains.before[i], chains.after[i]))
+                slipped[r, to] += 0.5 * slip * moved[r, i]
+    return (1.0 - j) * ((1.0 - slip) * moved + slipped) + j / belief.size
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_motion_prior_moves_each_state_as_the_model_says(seed):
+    from vprdb.sequence import build_chains, build_moves, predict
+
+    rng = np.random.default_rng(seed)
+    lengths = rng.integers(1, 9, rng.integers(1, 4))  # chains shorter than the speeds too
+    route = Route([int(n) for n in lengths], seed)
+    settings = SequenceSettings(
+        max_speed=int(rng.integers(0, 4)), slip=float(rng.choice([0.0, 0.2])), speed_change=0.3
+    )
+    chains = build_chains(route.traverse, route.seq)
+    belief = rng.random((2 * settings.max_speed + 1, route.size))
+    belief /= belief.sum()
+    expected = motion_one_state_at_a_time(belief, chains, settings)
+    moves = build_moves(chains, settings.max_speed)
+    np.testing.assert_allclose(predict(belief, moves, settings), expected, rtol=1e-12, atol=1e-18)
+    # into given arrays, as the filter calls it every frame: the same prior, the belief untouched
+    before = belief.copy()
+    out, work = np.full_like(belief, np.nan), (np.full_like(belief, np.nan), np.full_like(belief, 7.0))
+    np.testing.assert_allclose(predict(belief, moves, settings, out, work), expected, rtol=1e-12, atol=1e-18)
+    np.testing.assert_array_equal(belief, before)
+
+
 def test_a_flat_motion_model_reduces_to_the_single_frame_answer():
     route = Route([300])
     steps, seq_ok, frame_ok = run(route, forward(0, 300), SequenceSettings(jump_probability=1.0))

@@ -91,52 +91,83 @@ def build_chains(traverse_ids: np.ndarray, seq_index: np.ndarray) -> Chains:
 
 @dataclass(frozen=True)
 class Moves:
-    """Flat (speed row * N + sorted position) targets of the motion model's three scatters."""
+    """Where the motion model's states may go, in sorted order (speeds -k..k as rows 0..2k)."""
 
-    speed: np.ndarray  # each state moved by its own speed; past a chain end: the sink, `size`
-    back: np.ndarray  # each state one place back (a slip), clamped
-    ahead: np.ndarray  # each state one place ahead, clamped
+    inside: np.ndarray  # (2k + 1, N) bool: the state's own speed keeps it on its chain
+    cut: np.ndarray  # sorted positions i whose next position, i + 1, starts another chain
+    first: np.ndarray  # the sorted positions that start a chain (a slip back stays there)
+    last: np.ndarray  # the sorted positions that end a chain (a slip ahead stays there)
 
 
 def build_moves(chains: Chains, max_speed: int) -> Moves:
-    """The targets of every (speed, place) state, speeds -k..k as rows 0..2k.
+    """The motion model's chain ends for every (speed, place) state.
 
-    A move past a chain end leaves the map (target `size`, a sink the scatter drops): clamping it to
-    the end instead piled every fast hypothesis near an end onto the end place, which then won at the
-    start of a stream. A slip past an end stays at the end.
+    A move past a chain end leaves the map (the state's mass is dropped): clamping it to the end
+    instead piled every fast hypothesis near an end onto the end place, which then won at the start of
+    a stream. A slip past an end stays at the end.
     """
-    n = chains.order.size
-    here = np.arange(n)
     speeds = np.arange(-max_speed, max_speed + 1)[:, None]
-    rows = (speeds + max_speed) * n
     inside = (speeds >= -chains.before) & (speeds <= chains.after)
-    moves = np.where(inside, rows + here + speeds, rows.size * n).ravel()
-
-    def slip(step: int) -> np.ndarray:
-        return (rows + here + np.clip(step, -chains.before, chains.after)).ravel()
-
-    return Moves(moves, slip(-1), slip(1))
+    cut = np.flatnonzero(chains.chain[1:] != chains.chain[:-1])
+    return Moves(inside, cut, np.flatnonzero(chains.before == 0), np.flatnonzero(chains.after == 0))
 
 
-def predict(belief: np.ndarray, moves: Moves, settings: SequenceSettings) -> np.ndarray:
-    """Motion prior over (speed, place) in sorted order: speed change, move, slip, uniform jump."""
+def predict(
+    belief: np.ndarray,
+    moves: Moves,
+    settings: SequenceSettings,
+    out: np.ndarray | None = None,
+    work: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """Motion prior over (speed, place) in sorted order: speed change, move, slip, uniform jump.
+
+    `out` and the two `work` arrays, of the belief's shape, are written over (new ones when not given):
+    at a million places a state array is 56 MB, and a fresh one a step cost more in page faults than
+    the arithmetic. Every state of a row moves by the row's speed, so a move is a shift of the row and a
+    slip a shift by one (each target has at most two sources, so the sums do not depend on the order).
+    """
+    out = np.empty_like(belief) if out is None else out
+    mixed, moved = (np.empty_like(belief), np.empty_like(belief)) if work is None else work
     c = settings.speed_change
-    mixed = (1.0 - c) * belief
-    mixed[1:] += 0.5 * c * belief[:-1]
-    mixed[:-1] += 0.5 * c * belief[1:]
-    mixed[0] += 0.5 * c * belief[0]  # the extreme speeds reflect
-    mixed[-1] += 0.5 * c * belief[-1]
-    size = belief.size
-    moved = np.bincount(moves.speed, mixed.ravel(), minlength=size + 1)[:size]  # the sink dropped
+    share = 0.5 * c
+    np.multiply(belief, 1.0 - c, out=mixed)
+    np.multiply(belief[:-1], share, out=moved[:-1])
+    mixed[1:] += moved[:-1]
+    np.multiply(belief[1:], share, out=moved[1:])
+    mixed[:-1] += moved[1:]
+    mixed[0] += share * belief[0]  # the extreme speeds reflect
+    mixed[-1] += share * belief[-1]
+    mixed *= moves.inside  # a move past its chain's end leaves the map
+    k, n = (belief.shape[0] - 1) // 2, belief.shape[1]
+    for row, speed in enumerate(range(-k, k + 1)):
+        if speed > 0:
+            moved[row, :speed] = 0.0
+            moved[row, speed:] = mixed[row, : n - speed]
+        elif speed < 0:
+            moved[row, speed:] = 0.0
+            moved[row, :speed] = mixed[row, -speed:]
+        else:
+            moved[row] = mixed[row]
     slip = settings.slip
-    prior = (1.0 - slip) * moved
+    np.multiply(moved, 1.0 - slip, out=out)
     if slip:
-        prior += 0.5 * slip * np.bincount(moves.back, moved, minlength=size)
-        prior += 0.5 * slip * np.bincount(moves.ahead, moved, minlength=size)
+        slipped = mixed  # free again
+        slipped[:, :-1] = moved[:, 1:]  # back: from the next place of the chain
+        slipped[:, -1] = 0.0
+        slipped[:, moves.cut] = 0.0
+        slipped[:, moves.first] += moved[:, moves.first]
+        slipped *= 0.5 * slip
+        out += slipped
+        slipped[:, 1:] = moved[:, :-1]  # ahead: from the place before
+        slipped[:, 0] = 0.0
+        slipped[:, moves.cut + 1] = 0.0
+        slipped[:, moves.last] += moved[:, moves.last]
+        slipped *= 0.5 * slip
+        out += slipped
     j = settings.jump_probability
-    prior *= 1.0 - j
-    prior += j / size
-    return prior.reshape(belief.shape)
+    out *= 1.0 - j
+    out += j / belief.size
+    return out
 
 
 def likelihood(
@@ -206,8 +237,13 @@ class PlaceFilter:
     def reset(self) -> None:
         """Forget the stream: a uniform belief, and no previous answer to have jumped from."""
         speeds = 2 * self.settings.max_speed + 1
-        self._belief = np.full((speeds, self.num_places), 1.0 / (speeds * self.num_places))
+        shape = (speeds, self.num_places)
+        self._belief = np.full(shape, 1.0 / (speeds * self.num_places))
         self._prior: np.ndarray | None = None  # this frame's motion prior, once asked for
+        # the prior is made in `_spare`, which then becomes the posterior: no state array is allocated
+        # a frame (see `predict`)
+        self._spare = np.empty(shape)
+        self._work = (np.empty(shape), np.empty(shape))
         self._last: int | None = None
 
     @property
@@ -224,7 +260,7 @@ class PlaceFilter:
     def prior(self) -> np.ndarray:
         """(2k + 1, N) the motion prior of the coming frame, in sorted order (computed once a frame)."""
         if self._prior is None:
-            self._prior = predict(self._belief, self._moves, self.settings)
+            self._prior = predict(self._belief, self._moves, self.settings, self._spare, self._work)
         return self._prior
 
     def plausible(self, candidate_places: np.ndarray) -> np.ndarray:
@@ -254,14 +290,15 @@ class PlaceFilter:
         places, scores = check_shortlist(candidate_places, scores, self.num_places)
         s = self.settings
         positions = self.chains.position[places]
-        prior, self._prior = self.prior(), None
+        posterior, self._prior = self.prior(), None
         like = likelihood(self.num_places, positions, scores, s.score_power, s.unlisted_likelihood)
-        posterior = prior * like
+        posterior *= like
         total = posterior.sum()
         if not total > 0.0:  # the belief underflowed: restart from this frame's evidence alone
-            posterior = np.broadcast_to(like, prior.shape).copy()
+            posterior[:] = like
             total = posterior.sum()
-        self._belief = posterior / total
+        posterior /= total
+        self._belief, self._spare = posterior, self._belief
         return self._answer(int(places[np.argmax(scores)]))
 
     def _answer(self, frame_place: int) -> FilterStep:
