@@ -254,7 +254,7 @@ def test_reset_makes_the_belief_uniform():
     assert filt.belief.max() > 10 / route.size
     np.testing.assert_allclose(filt.belief.sum(), 1.0)
     filt.reset()
-    np.testing.assert_allclose(filt.belief, 1 / route.size, rtol=1e-12)
+    np.testing.assert_allclose(filt.belief, 1 / route.size, rtol=1e-6)  # float32 states
     assert not filt.update(*noisy_frame(route, route.place(1, 40), rng)).jumped
 
 

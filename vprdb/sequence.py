@@ -173,15 +173,16 @@ def predict(
 def likelihood(
     n: int, positions: np.ndarray, scores: np.ndarray, power: float, unlisted: float
 ) -> np.ndarray:
-    """Relative observation likelihood of every place (sorted order): score over the shortlist median."""
-    like = np.full(n, unlisted)
+    """Relative observation likelihood of every place (sorted order): score over the shortlist median,
+    scaled so that the most likely place has 1 (made from logarithms: no power overflows)."""
+    log_like = np.full(n, np.log(unlisted))
     positive = scores[scores > 0]
     if positive.size == 0:  # nothing matched anywhere: the frame says nothing about the shortlist
-        like[positions] = 1.0
-        return like
-    chance = max(float(np.median(scores)), float(positive.min()))
-    like[positions] = np.maximum(scores / chance, 1.0) ** power
-    return like
+        log_like[positions] = 0.0
+    else:
+        chance = max(float(np.median(scores)), float(positive.min()))
+        log_like[positions] = power * np.log(np.maximum(scores / chance, 1.0))
+    return np.exp(log_like - log_like.max()).astype(STATE)
 
 
 def _is_count(value: object, low: int) -> bool:
@@ -189,6 +190,10 @@ def _is_count(value: object, low: int) -> bool:
 
 
 MAX_SPEED = 1000  # places per frame; the filter holds (2 max_speed + 1) x places beliefs
+# The belief's precision. A million places hold 7 million states; in float32 a frame's prior and update
+# took 66 ms against 129 in float64, and GardensPoint's streams (forward, reversed, every 2nd frame, at
+# 640x480 and 160x120) and Nordland's got the same answers from either.
+STATE = np.float32
 
 
 def check_settings(settings: SequenceSettings) -> None:
@@ -232,24 +237,24 @@ class PlaceFilter:
         self.chains = build_chains(traverse_ids, seq_index)
         self.num_places = self.chains.order.size
         self._moves = build_moves(self.chains, settings.max_speed)
+        shape = (2 * settings.max_speed + 1, self.num_places)
+        self._belief = np.empty(shape, STATE)
+        # the prior is made in `_spare`, which then becomes the posterior: no state array is allocated
+        # a frame (see `predict`)
+        self._spare = np.empty(shape, STATE)
+        self._work = (np.empty(shape, STATE), np.empty(shape, STATE))
         self.reset()
 
     def reset(self) -> None:
         """Forget the stream: a uniform belief, and no previous answer to have jumped from."""
-        speeds = 2 * self.settings.max_speed + 1
-        shape = (speeds, self.num_places)
-        self._belief = np.full(shape, 1.0 / (speeds * self.num_places))
+        self._belief[:] = 1.0 / self._belief.size
         self._prior: np.ndarray | None = None  # this frame's motion prior, once asked for
-        # the prior is made in `_spare`, which then becomes the posterior: no state array is allocated
-        # a frame (see `predict`)
-        self._spare = np.empty(shape)
-        self._work = (np.empty(shape), np.empty(shape))
         self._last: int | None = None
 
     @property
     def belief(self) -> np.ndarray:
         """(N,) float64 posterior over places (summed over speeds), in the map's place order."""
-        return self._belief.sum(axis=0)[self.chains.position]
+        return self._belief.sum(axis=0, dtype=np.float64)[self.chains.position]
 
     def within_reach(self, a: int, b: int) -> bool:
         """Whether places a and b (map indices) lie on one chain within max_speed places of each other."""
