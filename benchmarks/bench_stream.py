@@ -30,7 +30,7 @@ from vprdb.store import MapStore
 from .bench_pipeline import dataset, reference_map
 from .common import machine, print_targets, target, write_json
 
-STAGES = ("decode", "global", "local", "retrieve", "load", "match", "score", "total")
+STAGES = ("decode", "global", "local", "retrieve", "track", "load", "match", "score", "total")
 
 
 @dataclass(frozen=True)
@@ -114,7 +114,7 @@ def main() -> None:
     frames = list(open_source(args.queries))[: args.frames]
     runs = {c.name: Run() for c in CONFIGS}
     state: dict = {}
-    with MapStore.open(args.map, readonly=True) as store, store.hold():
+    with MapStore.open(args.map, readonly=True) as store:  # each read opens the map, as `vprdb query` does
         try:
             for lo in range(0, len(frames), args.chunk):
                 for config in CONFIGS:

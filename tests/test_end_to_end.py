@@ -9,7 +9,7 @@ import shutil
 
 from conftest import run_cli
 
-STAGES = {"decode", "global", "local", "retrieve", "load", "match", "score", "total"}
+STAGES = {"decode", "global", "local", "retrieve", "track", "load", "match", "score", "total"}
 
 
 def test_info_shows_the_ingested_traverse(street_map):

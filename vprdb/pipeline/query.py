@@ -356,6 +356,7 @@ class Localizer:
         description = self.encoder.encode(image[None])[0]
         t1 = time.perf_counter()
         ids, dists = self.shortlist(description)
+        t_track = time.perf_counter()
         if plausible is not None:
             keep = plausible(ids)
             ids, dists = ids[keep], dists[keep]
@@ -391,7 +392,8 @@ class Localizer:
             "decode": decode_ms,
             "global": (t1 - t0) * 1e3,
             "local": (t3 - t2) * 1e3,
-            "retrieve": (t2 - t1) * 1e3,
+            "retrieve": (t_track - t1) * 1e3,
+            "track": (t2 - t_track) * 1e3,  # the sequence filter's motion prior, what it finds plausible
             "load": load_ms,
             "match": (t4 - t3) * 1e3 - load_ms,
             "score": (t5 - t4) * 1e3,
