@@ -254,8 +254,8 @@ class Localizer:
         `scoring.verification_steps`): the first `min_verified`, then `threads` at a time until one
         candidate is decisive (`scoring.is_decisive`). Only the steps verified are read: on a large map
         most candidates are new to the cache, and each costs a read of its keypoints (and, under the
-        sampled estimator, of its slices). Returns the verified candidates,
-        their matches and the candidates left unverified (see `unverified_stand_ins`)."""
+        sampled estimator, of its slices). Returns the verified candidates, their matches and the
+        candidates left unverified (see `unverified_stand_ins`)."""
         q = self.query
         refs: dict[int, LocalFeatures] = {}
         weights: dict[int, np.ndarray] | None = None
