@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import duckdb
+import numpy as np
 import pytest
 from conftest import run_cli
 from datapaths import REPO
@@ -267,6 +268,37 @@ def test_a_map_replaced_during_an_ingest_stops_it_and_the_new_file_is_untouched(
         ingest.run(frames_then(route, lambda: os.replace(replacement, target)), "night")
     store.close()
     assert target.read_bytes() == before
+
+
+@pytest.mark.parametrize("change", ["deleted", "replaced"])
+def test_a_map_gone_while_a_query_reads_it_ends_the_frame_with_the_maps_error(
+    route, tiny_map, tmp_path, change
+):
+    """The candidates are read in the localizer's read thread: the map's error still reaches the caller,
+    and the localizer is free for the next frame and for closing."""
+    from vprdb.config import QuerySettings
+    from vprdb.images import decode_image, to_working
+    from vprdb.pipeline import Localizer
+
+    target = tmp_path / "city.vprdb"
+    shutil.copy(tiny_map, target)
+    frame = sorted(Path(route).glob("*.jpg"))[1]
+    image = to_working(decode_image(frame.read_bytes(), frame.name))
+    with MapStore.open(target, readonly=True) as store:
+        localizer = Localizer(store, QuerySettings(cache_places=0))  # every frame reads its candidates
+        try:
+            assert localizer.localize(image).candidates
+            if change == "deleted":
+                target.unlink()
+            else:
+                other = tmp_path / "other.vprdb"
+                shutil.copy(tiny_map, other)
+                os.replace(other, target)
+            for plausible in (None, lambda ids: np.ones(len(ids), bool)):  # a single frame, a sequence's
+                with pytest.raises(VprdbError, match="was deleted or replaced while in use"):
+                    localizer.localize(image, plausible=plausible)
+        finally:
+            localizer.close()
 
 
 def test_lat_lon_positions_into_an_xy_map_are_refused_and_nothing_is_left(route, tmp_path):
