@@ -10,7 +10,7 @@ speed (a move past a chain end leaves the map: clamping it there made the ends a
 with probability `slip` it lands one place short of or past that (half each way): real streams run at
 non-integer speed ratios against the map. On top, `jump_probability` of the mass is spread uniformly
 over all states, the only way mass crosses traverses: a kidnapping, a wrong start, a gap in the stream.
-Each step is a few bincounts over the (2k + 1) x N state: O(N * k).
+Each step is a few shifts of the (2k + 1) x N state's rows: O(N * k).
 
 Observation: most of a frame's C candidates are wrong places, so the shortlist's median score is the
 chance level of this frame's matching (it varies with the query's texture and keypoint count, and with
@@ -41,6 +41,12 @@ import numpy as np
 
 from .config import SequenceSettings
 from .errors import VprdbError
+
+# The belief's precision. A million places hold 7 million states; in float32 a frame's prior and update
+# took 66 ms against 129 in float64 (AMD EPYC 2-core machine), and GardensPoint's streams (forward,
+# reversed, every 2nd frame, at 640x480 and 160x120) and Nordland's got the same answers from either
+# (docs/map-size.md).
+STATE = np.float32
 
 
 @dataclass(frozen=True)
@@ -190,10 +196,6 @@ def _is_count(value: object, low: int) -> bool:
 
 
 MAX_SPEED = 1000  # places per frame; the filter holds (2 max_speed + 1) x places beliefs
-# The belief's precision. A million places hold 7 million states; in float32 a frame's prior and update
-# took 66 ms against 129 in float64, and GardensPoint's streams (forward, reversed, every 2nd frame, at
-# 640x480 and 160x120) and Nordland's got the same answers from either.
-STATE = np.float32
 
 
 def check_settings(settings: SequenceSettings) -> None:
