@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -184,25 +185,54 @@ class Ingestor:
             batches = _batches(prepared, self.batch_size)
 
         offset = 0
-        for batch in batches:
-            feats = None
-            if pending_feats is not None and offset < len(pending_feats):
-                feats = pending_feats[offset : offset + len(batch)]
-                offset += len(batch)
-            descriptions = self._describe(batch, feats)
-            locals_ = [self.extractor.extract(p.image) for p in batch]
-            records = [self._record(p, d, f) for p, d, f in zip(batch, descriptions, locals_, strict=True)]
-            try:
-                state.commit(self.store, records, (traverse, conditions), self.pending_origin)
-            except EngineMovedError:  # rolled back: the batch goes again under the map's engine now
-                state = load_state(self.store)
-                state.commit(self.store, records, (traverse, conditions), self.pending_origin)
-            self.pending_origin = None
-            report.ingested += len(records)
-            self.events("batch", {"ingested": report.ingested, "places": state.n})
-            state = self._switched(state)
+        # A batch's transaction (its utility update, its rows, DuckDB's checkpoint as it closes) runs in
+        # a thread of its own while the next batch goes through the networks; the next transaction
+        # starts once it has ended, from the state it left. Only that thread writes meanwhile.
+        committing: Future[MapUtilityState | SampledMapState] | None = None
+        committed = 0
+        with ThreadPoolExecutor(1) as writer:
+            for batch in batches:
+                feats = None
+                if pending_feats is not None and offset < len(pending_feats):
+                    feats = pending_feats[offset : offset + len(batch)]
+                    offset += len(batch)
+                descriptions = self._describe(batch, feats)
+                locals_ = [self.extractor.extract(p.image) for p in batch]
+                records = [
+                    self._record(p, d, f) for p, d, f in zip(batch, descriptions, locals_, strict=True)
+                ]
+                if committing is not None:
+                    state = self._committed(committing.result(), committed, report)
+                origin, self.pending_origin = self.pending_origin, None
+                committing = writer.submit(self._commit, state, records, (traverse, conditions), origin)
+                committed = len(records)
+            if committing is not None:
+                self._committed(committing.result(), committed, report)
         report.seconds = time.perf_counter() - start
         return report
+
+    def _commit(
+        self,
+        state: MapUtilityState | SampledMapState,
+        records: list[PlaceRecord],
+        traverse: tuple[str, str],
+        origin: tuple[float, float] | None,
+    ) -> MapUtilityState | SampledMapState:
+        """One batch's transaction; the state it leaves."""
+        try:
+            state.commit(self.store, records, traverse, origin)
+        except EngineMovedError:  # rolled back: the batch goes again under the map's engine now
+            state = load_state(self.store)
+            state.commit(self.store, records, traverse, origin)
+        return state
+
+    def _committed(
+        self, state: MapUtilityState | SampledMapState, count: int, report: IngestReport
+    ) -> MapUtilityState | SampledMapState:
+        """Count a stored batch and say so; the state to go on with."""
+        report.ingested += count
+        self.events("batch", {"ingested": report.ingested, "places": state.n})
+        return self._switched(state)
 
     def _switched(self, state: MapUtilityState | SampledMapState) -> MapUtilityState | SampledMapState:
         """The state to go on with: an exact map that reached its switch size moves to the estimator."""
