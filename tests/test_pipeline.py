@@ -94,7 +94,6 @@ def test_step_reads_read_the_first_step_at_once_and_the_next_ones_ahead_only_whe
         assert eager.take() == [1, 2]
         assert started[1].wait(5)  # the next step is read while the caller matches this one
         eager.settle()
-        assert eager.waited_s >= 0
     finally:
         reader.shutdown(wait=True)
 

@@ -367,7 +367,8 @@ def test_a_frame_verifying_every_candidate_reads_them_ahead_and_answers_as_readi
     """The sequence filter's path (every plausible candidate verified): its two reads, the second while
     the first step is matched, give the answer of reading and verifying the whole shortlist in one."""
     paths = sorted(street.query.glob("*.jpg"))[::6]
-    settings = QuerySettings(mode="es+ps", top_c=10, min_verified=4)  # steps of 4 and 6
+    # steps of 4 and 6; no cache, so that every frame reads all its candidates
+    settings = QuerySettings(mode="es+ps", top_c=10, min_verified=4, cache_places=0)
     with MapStore.open(street_map, readonly=True) as store:
         localizer = Localizer(store, settings)
         read: list[list[int]] = []
@@ -381,7 +382,6 @@ def test_a_frame_verifying_every_candidate_reads_them_ahead_and_answers_as_readi
         try:
             for path in paths:
                 image = to_working(decode_image(path.read_bytes(), path.name))
-                localizer.cache = type(localizer.cache)(store, localizer.kept_clusters, 0)  # read all
                 read.clear()
                 result = localizer.localize(image, plausible=lambda ids: np.ones(len(ids), bool))
                 assert [len(r) for r in read] == [4, 6]
