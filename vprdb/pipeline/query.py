@@ -247,39 +247,18 @@ class Localizer:
             entries = self.cache.entries([int(i) for i in ids])
         return {p: feats for p, (feats, _) in entries.items()}, self.reference_weights(entries)
 
-    def verify_until_decisive(
-        self, features: LocalFeatures, ids: np.ndarray, dists: np.ndarray, reads: StepReads
+    def verify_steps(
+        self, features: LocalFeatures, ids: np.ndarray, dists: np.ndarray, reads: StepReads, stop: bool
     ) -> tuple[list[Candidate], list[MatchResult], list[Candidate]]:
-        """`verify` in retrieval order (`ids` nearest first, read by `reads` in the steps of
-        `scoring.verification_steps`): the first `min_verified`, then `threads` at a time until one
-        candidate is decisive (`scoring.is_decisive`). Only the steps verified are read: on a large map
-        most candidates are new to the cache, and each costs a read of its keypoints (and, under the
-        sampled estimator, of its slices). Returns the verified candidates, their matches and the
-        candidates left unverified (see `unverified_stand_ins`)."""
-        q = self.query
-        refs: dict[int, LocalFeatures] = {}
-        weights: dict[int, np.ndarray] | None = None
-        results: list[MatchResult] = []
-        count = 0
-        for count in scoring.verification_steps(len(ids), q.min_verified, q.threads):
-            step = ids[len(results) : count]
-            got, got_weights = reads.take()
-            refs.update(got)
-            if got_weights is not None:
-                weights = (weights or {}) | got_weights
-            results += self.match(features, step, refs)
-            inliers = np.array([r.num_inliers for r in results])
-            n_ref = np.array([len(refs[int(i)]) for i in ids[:count]])
-            if scoring.is_decisive(inliers, self.calibration, n_ref, float(q.decisive_z)):
-                break
-        verified = self.candidates(features, ids[:count], dists[:count], refs, results, weights)
-        rest = [Candidate(int(i), float(d)) for i, d in zip(ids[count:], dists[count:], strict=True)]
-        return verified, results, self.unverified_stand_ins(verified, rest)
+        """`verify` in retrieval order (`ids` nearest first), step by step as `reads` delivers them.
 
-    def verify_in_steps(
-        self, features: LocalFeatures, ids: np.ndarray, dists: np.ndarray, reads: StepReads
-    ) -> tuple[list[Candidate], list[MatchResult]]:
-        """`verify` of every candidate, step by step as `reads` delivers them."""
+        With `stop` (the steps of `scoring.verification_steps`: the first `min_verified`, then `threads`
+        at a time) it ends at the first step where a candidate is decisive (`scoring.is_decisive`), and
+        only the steps verified are read: on a large map most candidates are new to the cache, and each
+        costs a read of its keypoints (and, under the sampled estimator, of its slices). Returns the
+        verified candidates, their matches and the candidates left unverified (see
+        `unverified_stand_ins`).
+        """
         refs: dict[int, LocalFeatures] = {}
         weights: dict[int, np.ndarray] | None = None
         results: list[MatchResult] = []
@@ -289,7 +268,15 @@ class Localizer:
             if got_weights is not None:
                 weights = (weights or {}) | got_weights
             results += self.match(features, step, refs)
-        return self.candidates(features, ids, dists, refs, results, weights), results
+            if stop:
+                inliers = np.array([r.num_inliers for r in results])
+                n_ref = np.array([len(refs[int(i)]) for i in ids[: len(results)]])
+                if scoring.is_decisive(inliers, self.calibration, n_ref, float(self.query.decisive_z)):
+                    break
+        count = len(results)
+        verified = self.candidates(features, ids[:count], dists[:count], refs, results, weights)
+        rest = [Candidate(int(i), float(d)) for i, d in zip(ids[count:], dists[count:], strict=True)]
+        return verified, results, self.unverified_stand_ins(verified, rest)
 
     def unverified_stand_ins(self, verified: list[Candidate], rest: list[Candidate]) -> list[Candidate]:
         """Copies of the candidates a stop left unverified, each with the chance inliers of the verified
@@ -376,12 +363,8 @@ class Localizer:
         try:
             features = self.extractor.extract(image)
             t3 = time.perf_counter()
-            unverified: list[Candidate] = []
-            if stops:
-                candidates, results, unverified = self.verify_until_decisive(features, ids, dists, reads)
-                ids = np.array([c.place_id for c in candidates], np.int64)
-            else:
-                candidates, results = self.verify_in_steps(features, ids, dists, reads)
+            candidates, results, unverified = self.verify_steps(features, ids, dists, reads, stops)
+            ids = np.array([c.place_id for c in candidates], np.int64)
         finally:
             reads.settle()
         load_ms = reads.waited_s * 1e3
