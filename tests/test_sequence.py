@@ -209,7 +209,7 @@ def motion_one_state_at_a_time(belief: np.ndarray, chains, settings: SequenceSet
 
 @pytest.mark.parametrize("seed", range(12))
 def test_the_motion_prior_moves_each_state_as_the_model_says(seed):
-    from vprdb.sequence import build_chains, build_moves, predict
+    from vprdb.sequence import build_chains, build_moves, predict, prior_work
 
     rng = np.random.default_rng(seed)
     lengths = rng.integers(1, 9, rng.integers(1, 4))  # chains shorter than the speeds too
@@ -225,9 +225,13 @@ def test_the_motion_prior_moves_each_state_as_the_model_says(seed):
     np.testing.assert_allclose(predict(belief, moves, settings), expected, rtol=1e-12, atol=1e-18)
     # into given arrays, as the filter calls it every frame: the same prior, the belief untouched
     before = belief.copy()
-    out, work = np.full_like(belief, np.nan), (np.full_like(belief, np.nan), np.full_like(belief, 7.0))
+    out = np.full_like(belief, np.nan)
+    work = tuple(np.full_like(w, 7.0) for w in prior_work(belief.shape, belief.dtype))
     np.testing.assert_allclose(predict(belief, moves, settings, out, work), expected, rtol=1e-12, atol=1e-18)
     np.testing.assert_array_equal(belief, before)
+    # made a few columns at a time, with blocks that start and end anywhere on the chains: bit for bit
+    for block in (1, 2, 3, 5):
+        np.testing.assert_array_equal(predict(belief, moves, settings, block=block), out)
 
 
 def test_a_flat_motion_model_reduces_to_the_single_frame_answer():

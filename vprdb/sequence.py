@@ -118,22 +118,74 @@ def build_moves(chains: Chains, max_speed: int) -> Moves:
     return Moves(inside, cut, np.flatnonzero(chains.before == 0), np.flatnonzero(chains.after == 0))
 
 
+# Columns of the state the prior is made in at a time. At a million places every whole-array pass of the
+# prior went to memory (a 28 MB state and its working arrays); a block's rows and working arrays stay in
+# the CPU's cache (docs/map-size.md).
+BLOCK = 65536
+
+
+def prior_work(
+    shape: tuple[int, int], dtype: type = STATE, block: int = BLOCK
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The three working arrays `predict` needs for a belief of `shape` (the filter keeps them: fresh
+    arrays a frame cost page faults)."""
+    rows, n = shape
+    width = min(block, n) + 2 * ((rows - 1) // 2 + 1)
+    return tuple(np.empty((rows, width), dtype) for _ in range(3))
+
+
 def predict(
     belief: np.ndarray,
     moves: Moves,
     settings: SequenceSettings,
     out: np.ndarray | None = None,
-    work: tuple[np.ndarray, np.ndarray] | None = None,
+    work: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    block: int = BLOCK,
 ) -> np.ndarray:
     """Motion prior over (speed, place) in sorted order: speed change, move, slip, uniform jump.
 
-    `out` and the two `work` arrays, of the belief's shape, are written over (new ones when not given):
-    at a million places a state array is 56 MB, and a fresh one a step cost more in page faults than
-    the arithmetic. Every state of a row moves by the row's speed, so a move is a shift of the row and a
-    slip a shift by one (each target has at most two sources, so the sums do not depend on the order).
+    Made `block` columns at a time into `out` (a new array when not given), with `work` from
+    `prior_work`: a block's prior needs the belief up to k + 1 places beyond it, so each block is
+    computed over that wider window and only its own columns kept. Every element goes through the
+    same operations in the same order whatever the block, so the prior does not depend on it.
     """
+    rows, n = belief.shape
     out = np.empty_like(belief) if out is None else out
-    mixed, moved = (np.empty_like(belief), np.empty_like(belief)) if work is None else work
+    work = prior_work(belief.shape, belief.dtype, block) if work is None else work
+    halo = (rows - 1) // 2 + 1
+    j = settings.jump_probability
+    for a in range(0, n, block):
+        b = min(a + block, n)
+        lo, hi = max(a - halo, 0), min(b + halo, n)
+        mixed, moved, made = (w[:, : hi - lo] for w in work)
+        _move(belief[:, lo:hi], _window(moves, lo, hi), settings, mixed, moved, made)
+        np.multiply(made[:, a - lo : b - lo], 1.0 - j, out=out[:, a:b])
+        out[:, a:b] += j / belief.size
+    return out
+
+
+def _window(moves: Moves, lo: int, hi: int) -> Moves:
+    """The chain ends among columns lo..hi - 1, in the window's own coordinates."""
+
+    def within(positions: np.ndarray, end: int) -> np.ndarray:
+        return positions[np.searchsorted(positions, lo) : np.searchsorted(positions, end)] - lo
+
+    cut, first, last = within(moves.cut, hi - 1), within(moves.first, hi), within(moves.last, hi)
+    return Moves(moves.inside[:, lo:hi], cut, first, last)
+
+
+def _move(
+    belief: np.ndarray,
+    moves: Moves,
+    settings: SequenceSettings,
+    mixed: np.ndarray,
+    moved: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """Speed change, move and slip of a window of columns into `out`; `mixed` and `moved` are written
+    over. Every state of a row moves by the row's speed, so a move is a shift of the row and a slip a
+    shift by one (each target has at most two sources, so the sums do not depend on the order). The
+    columns within k + 1 of a window edge that is no chain end lack their sources beyond it."""
     c = settings.speed_change
     share = 0.5 * c
     np.multiply(belief, 1.0 - c, out=mixed)
@@ -170,25 +222,29 @@ def predict(
         slipped[:, moves.last] += moved[:, moves.last]
         slipped *= 0.5 * slip
         out += slipped
-    j = settings.jump_probability
-    out *= 1.0 - j
-    out += j / belief.size
-    return out
 
 
 def likelihood(
     n: int, positions: np.ndarray, scores: np.ndarray, power: float, unlisted: float
 ) -> np.ndarray:
     """Relative observation likelihood of every place (sorted order): score over the shortlist median,
-    scaled so that the most likely place has 1 (made from logarithms: no power overflows)."""
-    log_like = np.full(n, np.log(unlisted))
+    scaled so that the most likely place has 1 (made from logarithms: no power overflows).
+
+    Every unlisted place has the same value, so only the shortlist's and that one are exponentiated
+    (at a million places exponentiating each place's took 11 ms a frame).
+    """
     positive = scores[scores > 0]
     if positive.size == 0:  # nothing matched anywhere: the frame says nothing about the shortlist
-        log_like[positions] = 0.0
+        listed = np.zeros(positions.size)
     else:
         chance = max(float(np.median(scores)), float(positive.min()))
-        log_like[positions] = power * np.log(np.maximum(scores / chance, 1.0))
-    return np.exp(log_like - log_like.max()).astype(STATE)
+        listed = power * np.log(np.maximum(scores / chance, 1.0))
+    logs = np.r_[np.log(unlisted), listed]
+    top = logs.max() if positions.size < n else listed.max()
+    values = np.exp(logs - top).astype(STATE)
+    like = np.full(n, values[0], STATE)
+    like[positions] = values[1:]
+    return like
 
 
 def _is_count(value: object, low: int) -> bool:
@@ -244,7 +300,7 @@ class PlaceFilter:
         # the prior is made in `_spare`, which then becomes the posterior: no state array is allocated
         # a frame (see `predict`)
         self._spare = np.empty(shape, STATE)
-        self._work = (np.empty(shape, STATE), np.empty(shape, STATE))
+        self._work = prior_work(shape)
         self.reset()
 
     def reset(self) -> None:
