@@ -226,12 +226,15 @@ def test_the_motion_prior_moves_each_state_as_the_model_says(seed):
     # into given arrays, as the filter calls it every frame: the same prior, the belief untouched
     before = belief.copy()
     out = np.full_like(belief, np.nan)
-    work = tuple(np.full_like(w, 7.0) for w in prior_work(belief.shape, belief.dtype))
+    work = [tuple(np.full_like(w, 7.0) for w in lane) for lane in prior_work(belief.shape, belief.dtype)]
     np.testing.assert_allclose(predict(belief, moves, settings, out, work), expected, rtol=1e-12, atol=1e-18)
     np.testing.assert_array_equal(belief, before)
-    # made a few columns at a time, with blocks that start and end anywhere on the chains: bit for bit
+    # made a few columns at a time, with blocks that start and end anywhere on the chains, in one
+    # thread or shared between two: bit for bit
     for block in (1, 2, 3, 5):
-        np.testing.assert_array_equal(predict(belief, moves, settings, block=block), out)
+        for lanes in (1, 2):
+            work = prior_work(belief.shape, belief.dtype, block, lanes)
+            np.testing.assert_array_equal(predict(belief, moves, settings, work=work, block=block), out)
 
 
 def test_a_flat_motion_model_reduces_to_the_single_frame_answer():

@@ -35,6 +35,8 @@ held out; docs/sequence-tuning.md has the figures. The ones not tuned, and why:
 from __future__ import annotations
 
 import dataclasses
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -122,16 +124,19 @@ def build_moves(chains: Chains, max_speed: int) -> Moves:
 # prior went to memory (a 28 MB state and its working arrays); a block's rows and working arrays stay in
 # the CPU's cache (docs/map-size.md).
 BLOCK = 65536
+# Threads the blocks are shared between, each with working arrays of its own (numpy releases the GIL
+# while it computes): 18 -> 11 ms a frame at 1M places on 2 cores.
+LANES = min(2, os.cpu_count() or 1)
+Work = tuple[np.ndarray, np.ndarray, np.ndarray]
+_helpers: ThreadPoolExecutor | None = None
 
 
-def prior_work(
-    shape: tuple[int, int], dtype: type = STATE, block: int = BLOCK
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The three working arrays `predict` needs for a belief of `shape` (the filter keeps them: fresh
-    arrays a frame cost page faults)."""
+def prior_work(shape: tuple[int, int], dtype: type = STATE, block: int = BLOCK, lanes: int = 1) -> list[Work]:
+    """The working arrays `predict` needs for a belief of `shape`, three a lane (the filter keeps them:
+    fresh arrays a frame cost page faults)."""
     rows, n = shape
     width = min(block, n) + 2 * ((rows - 1) // 2 + 1)
-    return tuple(np.empty((rows, width), dtype) for _ in range(3))
+    return [tuple(np.empty((rows, width), dtype) for _ in range(3)) for _ in range(lanes)]
 
 
 def predict(
@@ -139,29 +144,46 @@ def predict(
     moves: Moves,
     settings: SequenceSettings,
     out: np.ndarray | None = None,
-    work: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    work: list[Work] | None = None,
     block: int = BLOCK,
 ) -> np.ndarray:
     """Motion prior over (speed, place) in sorted order: speed change, move, slip, uniform jump.
 
     Made `block` columns at a time into `out` (a new array when not given), with `work` from
     `prior_work`: a block's prior needs the belief up to k + 1 places beyond it, so each block is
-    computed over that wider window and only its own columns kept. Every element goes through the
-    same operations in the same order whatever the block, so the prior does not depend on it.
+    computed over that wider window and only its own columns kept. With several lanes of `work`, lane
+    i makes blocks i, i + lanes, ... in a thread of its own. Every element goes through the same
+    operations in the same order whatever the blocks and lanes, so the prior depends on neither.
     """
     rows, n = belief.shape
     out = np.empty_like(belief) if out is None else out
     work = prior_work(belief.shape, belief.dtype, block) if work is None else work
     halo = (rows - 1) // 2 + 1
     j = settings.jump_probability
-    for a in range(0, n, block):
-        b = min(a + block, n)
-        lo, hi = max(a - halo, 0), min(b + halo, n)
-        mixed, moved, made = (w[:, : hi - lo] for w in work)
-        _move(belief[:, lo:hi], _window(moves, lo, hi), settings, mixed, moved, made)
-        np.multiply(made[:, a - lo : b - lo], 1.0 - j, out=out[:, a:b])
-        out[:, a:b] += j / belief.size
+    starts = range(0, n, block)
+    lanes = max(1, min(len(work), len(starts)))
+
+    def make(lane: int) -> None:
+        for a in starts[lane::lanes]:
+            b = min(a + block, n)
+            lo, hi = max(a - halo, 0), min(b + halo, n)
+            mixed, moved, made = (w[:, : hi - lo] for w in work[lane])
+            _move(belief[:, lo:hi], _window(moves, lo, hi), settings, mixed, moved, made)
+            np.multiply(made[:, a - lo : b - lo], 1.0 - j, out=out[:, a:b])
+            out[:, a:b] += j / belief.size
+
+    others = [_helper_threads().submit(make, lane) for lane in range(1, lanes)]
+    make(0)
+    for other in others:
+        other.result()
     return out
+
+
+def _helper_threads() -> ThreadPoolExecutor:
+    global _helpers
+    if _helpers is None:
+        _helpers = ThreadPoolExecutor(max(1, LANES - 1), thread_name_prefix="vprdb-prior")
+    return _helpers
 
 
 def _window(moves: Moves, lo: int, hi: int) -> Moves:
@@ -300,7 +322,7 @@ class PlaceFilter:
         # the prior is made in `_spare`, which then becomes the posterior: no state array is allocated
         # a frame (see `predict`)
         self._spare = np.empty(shape, STATE)
-        self._work = prior_work(shape)
+        self._work = prior_work(shape, lanes=LANES)
         self.reset()
 
     def reset(self) -> None:
