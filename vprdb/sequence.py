@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -146,6 +147,7 @@ def predict(
     out: np.ndarray | None = None,
     work: list[Work] | None = None,
     block: int = BLOCK,
+    marginal: np.ndarray | None = None,
 ) -> np.ndarray:
     """Motion prior over (speed, place) in sorted order: speed change, move, slip, uniform jump.
 
@@ -154,35 +156,47 @@ def predict(
     computed over that wider window and only its own columns kept. With several lanes of `work`, lane
     i makes blocks i, i + lanes, ... in a thread of its own. Every element goes through the same
     operations in the same order whatever the blocks and lanes, so the prior depends on neither.
+    `marginal` (N,), when given, receives the prior summed over speeds, block by block.
     """
     rows, n = belief.shape
     out = np.empty_like(belief) if out is None else out
     work = prior_work(belief.shape, belief.dtype, block) if work is None else work
     halo = (rows - 1) // 2 + 1
     j = settings.jump_probability
+
+    def make(lane: int, a: int, b: int) -> None:
+        lo, hi = max(a - halo, 0), min(b + halo, n)
+        mixed, moved, made = (w[:, : hi - lo] for w in work[lane])
+        _move(belief[:, lo:hi], _window(moves, lo, hi), settings, mixed, moved, made)
+        np.multiply(made[:, a - lo : b - lo], 1.0 - j, out=out[:, a:b])
+        out[:, a:b] += j / belief.size
+        if marginal is not None:
+            np.sum(out[:, a:b], axis=0, out=marginal[a:b])
+
+    in_blocks(n, make, len(work), block)
+    return out
+
+
+def in_blocks(n: int, task: Callable[[int, int, int], None], lanes: int, block: int = BLOCK) -> None:
+    """task(lane, a, b) for the column blocks [a, b) of 0..n; lane i takes blocks i, i + lanes, ..., lane
+    0 in this thread and the others in helper threads. The tasks must not depend on one another."""
     starts = range(0, n, block)
-    lanes = max(1, min(len(work), len(starts)))
+    lanes = max(1, min(lanes, len(starts)))
 
-    def make(lane: int) -> None:
+    def run(lane: int) -> None:
         for a in starts[lane::lanes]:
-            b = min(a + block, n)
-            lo, hi = max(a - halo, 0), min(b + halo, n)
-            mixed, moved, made = (w[:, : hi - lo] for w in work[lane])
-            _move(belief[:, lo:hi], _window(moves, lo, hi), settings, mixed, moved, made)
-            np.multiply(made[:, a - lo : b - lo], 1.0 - j, out=out[:, a:b])
-            out[:, a:b] += j / belief.size
+            task(lane, a, min(a + block, n))
 
-    others = [_helper_threads().submit(make, lane) for lane in range(1, lanes)]
-    make(0)
+    others = [_helper_threads().submit(run, lane) for lane in range(1, lanes)]
+    run(0)
     for other in others:
         other.result()
-    return out
 
 
 def _helper_threads() -> ThreadPoolExecutor:
     global _helpers
     if _helpers is None:
-        _helpers = ThreadPoolExecutor(max(1, LANES - 1), thread_name_prefix="vprdb-prior")
+        _helpers = ThreadPoolExecutor(max(1, LANES - 1), thread_name_prefix="vprdb-filter")
     return _helpers
 
 
@@ -323,6 +337,8 @@ class PlaceFilter:
         # a frame (see `predict`)
         self._spare = np.empty(shape, STATE)
         self._work = prior_work(shape, lanes=LANES)
+        self._prior_marginal = np.empty(self.num_places, STATE)  # the prior summed over speeds
+        self._marginal = np.empty(self.num_places, STATE)  # the posterior's
         self.reset()
 
     def reset(self) -> None:
@@ -345,7 +361,14 @@ class PlaceFilter:
     def prior(self) -> np.ndarray:
         """(2k + 1, N) the motion prior of the coming frame, in sorted order (computed once a frame)."""
         if self._prior is None:
-            self._prior = predict(self._belief, self._moves, self.settings, self._spare, self._work)
+            self._prior = predict(
+                self._belief,
+                self._moves,
+                self.settings,
+                self._spare,
+                self._work,
+                marginal=self._prior_marginal,
+            )
         return self._prior
 
     def plausible(self, candidate_places: np.ndarray) -> np.ndarray:
@@ -359,7 +382,8 @@ class PlaceFilter:
         s, chains = self.settings, self.chains
         if s.verify_reach is None:
             return np.ones(places.size, bool)
-        marginal = self.prior().sum(axis=0)
+        self.prior()
+        marginal = self._prior_marginal
         peak = int(np.argmax(marginal))
         lo = peak - min(s.max_speed, int(chains.before[peak]))
         hi = peak + min(s.max_speed, int(chains.after[peak]))
@@ -377,18 +401,27 @@ class PlaceFilter:
         positions = self.chains.position[places]
         posterior, self._prior = self.prior(), None
         like = likelihood(self.num_places, positions, scores, s.score_power, s.unlisted_likelihood)
-        posterior *= like
+        n = self.num_places
+
+        def weigh(lane: int, a: int, b: int) -> None:
+            posterior[:, a:b] *= like[a:b]
+
+        def normalize(lane: int, a: int, b: int) -> None:
+            posterior[:, a:b] /= total
+            np.sum(posterior[:, a:b], axis=0, out=self._marginal[a:b])
+
+        in_blocks(n, weigh, LANES)
         total = posterior.sum()
         if not total > 0.0:  # the belief underflowed: restart from this frame's evidence alone
             posterior[:] = like
             total = posterior.sum()
-        posterior /= total
+        in_blocks(n, normalize, LANES)
         self._belief, self._spare = posterior, self._belief
         return self._answer(int(places[np.argmax(scores)]))
 
     def _answer(self, frame_place: int) -> FilterStep:
         k, chains = self.settings.max_speed, self.chains
-        marginal = self._belief.sum(axis=0)
+        marginal = self._marginal
         i = int(np.argmax(marginal))
         lo, hi = i - min(k, int(chains.before[i])), i + min(k, int(chains.after[i]))
         mass = float(marginal[lo : hi + 1].sum())
