@@ -91,8 +91,9 @@ def test_step_reads_read_the_first_step_at_once_and_the_next_ones_ahead_only_whe
         for event in started:
             event.clear()
         eager = StepReads(reader, read, steps, ahead=True)
-        assert eager.take() == [1, 2]
-        assert started[1].wait(5)  # the next step is read while the caller matches this one
+        # with `ahead` every step is read back to back, before any is taken
+        assert all(event.wait(5) for event in started)
+        assert eager.take() == [1, 2] and eager.take() == [3] and eager.take() == [4, 5]
         eager.settle()
     finally:
         reader.shutdown(wait=True)
@@ -114,11 +115,11 @@ def test_a_failed_read_is_raised_where_its_step_is_taken_and_dropped_when_not_ne
             release.set()
             reads.take()
         # a read left running when the frame ends is waited for and its failure dropped
-        slow = StepReads(reader, read, [np.array([1]), np.array([2])], ahead=True)
         release.clear()
+        slow = StepReads(reader, read, [np.array([1]), np.array([2]), np.array([3])], ahead=True)
         assert slow.take() == [1]
         threading.Timer(0.1, release.set).start()
-        slow.settle()
+        slow.settle()  # the failing read and the one queued behind it
         assert reader.submit(lambda: "free").result(timeout=5) == "free"  # nothing left in flight
     finally:
         reader.shutdown(wait=True)

@@ -397,6 +397,58 @@ def test_a_frame_verifying_every_candidate_reads_them_ahead_and_answers_as_readi
             localizer.close()
 
 
+def test_a_frame_verifying_every_candidate_matches_those_in_memory_first_and_ranks_as_at_once(
+    street_map, street
+):
+    """With some of a frame's candidates in the cache, those are matched first while the others are
+    read (their reads alone go to the map), and the ranking is the one of verifying the whole shortlist
+    in retrieval order."""
+    paths = sorted(street.query.glob("*.jpg"))[::3]
+    settings = QuerySettings(mode="es+ps", top_c=10, min_verified=4)
+    with MapStore.open(street_map, readonly=True) as store:
+        localizer = Localizer(store, settings)
+        read: list[list[int]] = []
+        reads_keypoints = store.keypoints
+
+        def keypoints(place_ids, kept=None):
+            read.append([int(p) for p in place_ids])
+            return reads_keypoints(place_ids, kept)
+
+        store.keypoints = keypoints
+        matched: list[list[int]] = []
+        matches = localizer.match
+
+        def match(features, ids, refs, matcher=None):
+            matched.append([int(i) for i in ids])
+            return matches(features, ids, refs, matcher)
+
+        localizer.match = match
+        mixed = 0
+        try:
+            for path in paths:
+                image = to_working(decode_image(path.read_bytes(), path.name))
+                description, features, _ = localizer.observe(image)
+                ids, dists = localizer.shortlist(description)
+                in_memory = [int(i) for i in ids if int(i) in localizer.cache]
+                read.clear()
+                matched.clear()
+                result = localizer.localize(image, plausible=lambda ids: np.ones(len(ids), bool))
+                new = [int(i) for i in ids if int(i) not in in_memory]
+                assert sorted(p for r in read for p in r) == sorted(new)  # only the others are read
+                if in_memory:
+                    assert matched[0] == in_memory  # matched first, in retrieval order
+                mixed += bool(in_memory) and bool(new)
+                refs, weights = localizer.references(ids)
+                at_once, _ = localizer.verify(features, ids, dists, refs, weights=weights)
+                ranked = localizer.rank(at_once)
+                assert [(c.place_id, c.inliers, c.score) for c in result.candidates] == [
+                    (c.place_id, c.inliers, c.score) for c in ranked
+                ]
+        finally:
+            localizer.close()
+    assert mixed >= 2  # frames with candidates both in memory and not
+
+
 def test_a_stored_keypoint_count_that_is_no_count_leaves_the_chance_level_as_measured():
     for bad in (float("nan"), float("inf"), -5.0):
         record = {"level": 3.5, "spread": 0.2, "floor": 3.8, "pairs": 120, "keypoints": bad}

@@ -8,7 +8,7 @@ slices of new candidates and their neighbours, whose PS values are estimated whe
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
@@ -351,11 +351,19 @@ class Localizer:
         ids, dists = ids[order], dists[order]
         stops = self.stops_early(plausible)
         q = self.query
-        counts = (
-            list(scoring.verification_steps(len(ids), q.min_verified, q.threads))
-            if stops
-            else sorted({min(q.min_verified, len(ids)), len(ids)} - {0})
-        )
+        if stops:
+            counts = list(scoring.verification_steps(len(ids), q.min_verified, q.threads))
+            verify_order = np.arange(len(ids))
+        else:
+            # Every candidate is verified: those in memory go first, so that matching them hides the
+            # reads of the rest (on a map larger than the page cache a new candidate waits on the disk),
+            # and the rest in two steps, each read while the steps before it are matched. No read of
+            # this frame has started, so the cache can be asked here.
+            in_memory = np.array([int(i) in self.cache for i in ids], bool)
+            verify_order = np.argsort(~in_memory, kind="stable")
+            ids, dists = ids[verify_order], dists[verify_order]
+            first = int(in_memory.sum())
+            counts = sorted({first, first + min(q.min_verified, len(ids) - first), len(ids)} - {0})
         t2 = time.perf_counter()
         # the first step's keypoints are read while the local network runs
         steps = np.split(ids, counts[:-1]) if counts else []
@@ -364,9 +372,11 @@ class Localizer:
             features = self.extractor.extract(image)
             t3 = time.perf_counter()
             candidates, results, unverified = self.verify_steps(features, ids, dists, reads, stops)
-            ids = np.array([c.place_id for c in candidates], np.int64)
         finally:
             reads.settle()
+        back = np.argsort(verify_order[: len(candidates)])  # to retrieval order, in which ties are ranked
+        candidates, results = [candidates[j] for j in back], [results[j] for j in back]
+        ids = np.array([c.place_id for c in candidates], np.int64)
         load_ms = reads.waited_s * 1e3
         t4 = time.perf_counter()
         ranked = self.rank(candidates, unverified)
@@ -398,10 +408,10 @@ class StepReads:
     where the step will be verified for certain.
 
     The first step is always verified: it is read while the local network runs. With `ahead` (every
-    step will be verified) each next step is read while the step before is matched; without, a step is
-    read when it is taken, so a decisive stop never reads a candidate it does not verify. A read waits
-    on the disk where a map outgrows the page cache (a million places), and DuckDB and OpenCV both
-    release the GIL meanwhile.
+    step will be verified) the steps are read back to back from the start, each while the ones before
+    it are matched; without, a step is read when it is taken, so a decisive stop never reads a
+    candidate it does not verify. A read waits on the disk where a map outgrows the page cache (a
+    million places), and DuckDB and OpenCV both release the GIL meanwhile.
     """
 
     def __init__(
@@ -413,38 +423,37 @@ class StepReads:
     ) -> None:
         self.steps = steps
         self.waited_s = 0.0  # time spent waiting for reads: what the overlap did not hide
-        self._reader, self._read, self._ahead = reader, read, ahead
+        self._reader, self._read = reader, read
         self._next = 0
-        self._pending: Future[T] | None = None
-        self._start_next()
+        self._pending: deque[Future[T]] = deque()
+        for _ in steps if ahead else steps[:1]:
+            self._start_next()
 
     def _start_next(self) -> None:
         if self._next < len(self.steps):
-            self._pending = self._reader.submit(self._read, self.steps[self._next])
+            self._pending.append(self._reader.submit(self._read, self.steps[self._next]))
             self._next += 1
 
     def take(self) -> T:
         """The next step's reads (a read's error is raised here)."""
-        if self._pending is None:
+        if not self._pending:
             self._start_next()
-        pending, self._pending = self._pending, None
-        if pending is None:
+        if not self._pending:
             raise IndexError("no step left to read")
+        pending = self._pending.popleft()
         t0 = time.perf_counter()
         try:
             return pending.result()
         finally:
             self.waited_s += time.perf_counter() - t0
-            if self._ahead:
-                self._start_next()
 
     def settle(self) -> None:
-        """Wait for a read still running (a frame whose verification failed midway), so that the map,
-        the cache and the view have no reader left once the frame is done; its result and errors are
-        dropped (the step is not verified)."""
-        if self._pending is not None and not self._pending.cancel():
-            wait([self._pending])
-        self._pending = None
+        """Wait for the reads still queued or running (a frame whose verification failed midway), so
+        that the map, the cache and the view have no reader left once the frame is done; their results
+        and errors are dropped (their steps are not verified)."""
+        running = [p for p in self._pending if not p.cancel()]
+        wait(running)
+        self._pending.clear()
 
 
 class KeptKeypointCache:
@@ -462,6 +471,9 @@ class KeptKeypointCache:
 
     def __len__(self) -> int:
         return len(self._items)
+
+    def __contains__(self, place_id: int) -> bool:
+        return place_id in self._items
 
     def get(self, place_ids: list[int]) -> dict[int, LocalFeatures]:
         """Each place's kept keypoints."""
