@@ -250,7 +250,8 @@ class Localizer:
     def verify_steps(
         self, features: LocalFeatures, ids: np.ndarray, dists: np.ndarray, reads: StepReads, stop: bool
     ) -> tuple[list[Candidate], list[MatchResult], list[Candidate]]:
-        """`verify` in retrieval order (`ids` nearest first), step by step as `reads` delivers them.
+        """`verify` in the order of `ids` (nearest first where it may `stop`), step by step as `reads`
+        delivers them.
 
         With `stop` (the steps of `scoring.verification_steps`: the first `min_verified`, then `threads`
         at a time) it ends at the first step where a candidate is decisive (`scoring.is_decisive`), and
