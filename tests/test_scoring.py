@@ -361,6 +361,19 @@ def test_a_single_frame_query_stops_where_evaluation_says_it_does(street_map, st
     assert min(stopped_counts) < settings.top_c  # the stop did cut some shortlists
 
 
+def record_keypoint_reads(store: MapStore) -> list[list[int]]:
+    """The place ids of each keypoint read the store makes from now on (the reads themselves happen)."""
+    read: list[list[int]] = []
+    reads_keypoints = store.keypoints
+
+    def keypoints(place_ids, kept=None):
+        read.append([int(p) for p in place_ids])
+        return reads_keypoints(place_ids, kept)
+
+    store.keypoints = keypoints
+    return read
+
+
 def test_a_frame_verifying_every_candidate_reads_them_ahead_and_answers_as_reading_them_at_once(
     street_map, street
 ):
@@ -371,14 +384,7 @@ def test_a_frame_verifying_every_candidate_reads_them_ahead_and_answers_as_readi
     settings = QuerySettings(mode="es+ps", top_c=10, min_verified=4, cache_places=0)
     with MapStore.open(street_map, readonly=True) as store:
         localizer = Localizer(store, settings)
-        read: list[list[int]] = []
-        reads_keypoints = store.keypoints
-
-        def keypoints(place_ids, kept=None):
-            read.append([int(p) for p in place_ids])
-            return reads_keypoints(place_ids, kept)
-
-        store.keypoints = keypoints
+        read = record_keypoint_reads(store)
         try:
             for path in paths:
                 image = to_working(decode_image(path.read_bytes(), path.name))
@@ -407,14 +413,7 @@ def test_a_frame_verifying_every_candidate_matches_those_in_memory_first_and_ran
     settings = QuerySettings(mode="es+ps", top_c=10, min_verified=4)
     with MapStore.open(street_map, readonly=True) as store:
         localizer = Localizer(store, settings)
-        read: list[list[int]] = []
-        reads_keypoints = store.keypoints
-
-        def keypoints(place_ids, kept=None):
-            read.append([int(p) for p in place_ids])
-            return reads_keypoints(place_ids, kept)
-
-        store.keypoints = keypoints
+        read = record_keypoint_reads(store)
         matched: list[list[int]] = []
         matches = localizer.match
 
