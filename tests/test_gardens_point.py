@@ -23,25 +23,31 @@ def gardens(tmp_path_factory):
     return root, tmp, gt
 
 
-def test_the_reference_traverse_ingests_into_200_places_with_consistent_utility(gardens):
+@pytest.fixture(scope="module")
+def day_left_map(gardens):
+    """The reference traverse ingested once; both tests read it (an ingest is half a minute)."""
     root, tmp, _ = gardens
     path = tmp / "day_left.vprdb"
     run_cli("ingest", str(path), str(root / "reference"), "--traverse", "day_left", "--frame-positions")
-    info = json.loads(run_cli("info", str(path), "--json").stdout)
+    return path
+
+
+def test_the_reference_traverse_ingests_into_200_places_with_consistent_utility(day_left_map):
+    info = json.loads(run_cli("info", str(day_left_map), "--json").stdout)
     assert info["places"] == 200
     assert info["traverses"][0]["places"] == 200
     assert info["clusters_per_place"] > 14  # on GardensPoint ~15.9 of the 16 clusters appear in a 30x40 map
-    check = json.loads(run_cli("utility", str(path), "--json", "--recompute", "--check").stdout)
+    check = json.loads(run_cli("utility", str(day_left_map), "--json", "--recompute", "--check").stdout)
     assert check["max_relative_difference"] < 1e-6
 
 
-def test_vanilla_matching_beats_global_retrieval_day_right_to_night(gardens):
-    root, tmp, gt = gardens
-    path = tmp / "day_right.vprdb"
-    run_cli("ingest", str(path), str(root / "day_right"), "--traverse", "day_right", "--frame-positions")
+def test_vanilla_matching_beats_global_retrieval_day_left_to_night(gardens, day_left_map):
+    # the held-out pair, a day-to-night and a lateral change at once: retrieval alone gets about 44% of
+    # the night frames, vanilla matching about 84% (README)
+    root, _, gt = gardens
     proc = run_cli(
         "eval",
-        str(path),
+        str(day_left_map),
         str(root / "query"),
         "--gt",
         str(gt),
@@ -50,7 +56,7 @@ def test_vanilla_matching_beats_global_retrieval_day_right_to_night(gardens):
         "--modes",
         "vanilla",
         "--every",
-        "2",
+        "4",
         "--json",
     )
     rows = {r["mode"]: r for r in json.loads(proc.stdout)["rows"]}
