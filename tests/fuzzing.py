@@ -47,6 +47,8 @@ FOREIGN_LOG_SIGNS = (
     "Premature end of JPEG",
     "TIFFRead",
 )
+# How vprdb's own stderr lines about one input start.
+VPRDB_LINE_STARTS = ("skipped ", "error: ")
 REPO = Path(__file__).resolve().parents[1]
 
 # ------------------------------------------------------------------------------------------ the rules
@@ -77,7 +79,13 @@ def output_problems(run: Run, bound_s: float) -> list[str]:
     if "internal error" in run.stderr:
         problems.append("an internal error: " + _line_with(run.stderr, "internal error"))
     lines = [line for line in run.stderr.strip().splitlines() if line.strip()]
-    noise = [line for line in lines if any(sign in line for sign in FOREIGN_LOG_SIGNS)]
+    # vprdb's own lines may quote a decoder's reason ("skipped a.jpg: cannot decode PNG data (libpng
+    # error: ...)"); a library's own line starts with what the library writes
+    noise = [
+        line
+        for line in lines
+        if not line.startswith(VPRDB_LINE_STARTS) and any(sign in line for sign in FOREIGN_LOG_SIGNS)
+    ]
     if noise:
         problems.append(f"another library's log line on stderr: {noise[0][:200]}")
     errors = [line for line in lines if line.startswith("error:")]

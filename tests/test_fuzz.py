@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 from fuzzing import (
+    Run,
     World,
     check_case,
     csv_findings,
@@ -24,6 +25,7 @@ from fuzzing import (
     image_findings,
     live_case,
     number_case,
+    output_problems,
     run_in_process,
     source_case,
 )
@@ -90,3 +92,15 @@ def test_hostile_runs_keep_every_rule(world, kind, make, budget_s, least):
             runs += 1
     print(f"{kind}: {runs} runs")
     assert found == []
+
+
+def test_a_decoder_line_is_a_finding_and_vprdb_quoting_its_reason_is_not():
+    reason = "cannot decode PNG data (libpng error: Not enough image data)"
+
+    def problems(stderr: str, code: int = 0) -> list[str]:
+        return output_problems(Run(["vprdb"], code, "", stderr, 1.0), 60.0)
+
+    assert problems(f"skipped a.jpg: {reason}\ningested 1, skipped 1\n") == []
+    assert problems(f"error: a.jpg: {reason}\n", 1) == []
+    raw = problems(f"libpng error: Not enough image data\nskipped a.jpg: {reason}\n")
+    assert raw == ["another library's log line on stderr: libpng error: Not enough image data"]
