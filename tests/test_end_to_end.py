@@ -68,8 +68,12 @@ def test_query_with_sequence_follows_the_stream_and_takes_its_settings_by_name(s
         "5",
         input="\n".join(map(str, frames)) + "\n",
     )
-    steps = [json.loads(line)["sequence"] for line in proc.stdout.splitlines()]
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    steps = [line["sequence"] for line in lines]
     assert len(steps) == 12
+    # an untrusted track answers what the frame alone does (its fused top-1)
+    untrusted = [line for line in lines if line["sequence"]["trusted"] == "frame"]
+    assert untrusted and all(line["sequence"]["answer"] == line["place"] for line in untrusted)
     assert set(steps[0]) == {"place", "answer", "confidence", "mass", "speed", "trusted", "jumped", "reset"}
     assert all(0 <= s["confidence"] <= 1 for s in steps)
     # Settled, the track follows the stream. Its first frames do not count: five candidates of a

@@ -281,6 +281,22 @@ def test_bad_shortlists_are_refused_with_the_reason(places, scores, reason):
         filt.update(places, scores)
 
 
+@pytest.mark.parametrize("aligned", [False, True])
+def test_an_untrusted_track_answers_the_frames_own_answer_not_its_top_score(aligned):
+    # the query ranks by a fused score and feeds the filter the paper's: an untrusted track must give the
+    # query's own top-1 back, not the candidate of highest paper score
+    seq = np.arange(300)
+    filt = AlignedFilter(seq) if aligned else PlaceFilter(np.zeros(300, int), seq)
+    places, scores = np.array([70, 20, 150]), np.array([0.1, 0.3, 0.2])
+    assert filt.update(places, scores).answer == 20  # no answer given: the top-scoring candidate
+    filt.reset()
+    step = filt.update(places, scores, frame_answer=70)
+    assert step.trusted == "frame" and step.frame_place == 70 and step.answer == 70
+    for wrong in (3, -1, 20.0, True):
+        with pytest.raises(VprdbError, match="frame_answer must be one of candidate_places"):
+            filt.update(places, scores, frame_answer=wrong)
+
+
 def test_out_of_range_settings_are_refused():
     with pytest.raises(VprdbError, match="jump_probability"):
         PlaceFilter(np.zeros(10, int), np.arange(10), SequenceSettings(jump_probability=1.5))
@@ -391,3 +407,63 @@ def test_a_settled_aligned_track_verifies_both_copies_of_its_spot_and_no_far_pla
     assert keep[len(first) :].tolist() == [False, True, True, False]  # spot 31 on either traverse
     assert filt.within_reach(route.place(0, 30), route.place(1, 31))
     assert not filt.within_reach(route.place(0, 30), route.place(1, 60))
+
+
+def stream_frame(route: Route, truth: int, rng: np.random.Generator, c: int = 20):
+    """A shortlist like a real stream's: the truth's neighbours on the route verify too, a little weaker
+    (consecutive frames look alike); the truth fails to verify 20% of the time, a decoy scores like a
+    right match 30% of the time."""
+    i = route.seq[truth] // 10
+    near = [route.place(0, i + d) for d in (-1, 1, -2, 2) if 0 <= i + d < route.size]
+    pool = np.setdiff1d(np.arange(route.size), [truth, *near])
+    places = np.r_[truth, near, rng.choice(pool, c - 1 - len(near), replace=False)]
+    scores = 0.004 + rng.exponential(0.002, c)
+    scores[0] = rng.uniform(0.015, 0.04)
+    scores[1 : 1 + len(near)] = scores[0] * rng.uniform(0.5, 0.95, len(near))
+    if rng.random() < 0.3:
+        scores[-1] = rng.uniform(0.015, 0.04)
+    if rng.random() < 0.2:
+        scores[0] = 0.004
+    order = rng.permutation(c)
+    return places[order], scores[order]
+
+
+def run_stream(route: Route, speed: int, seed: int) -> tuple[PlaceFilter, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    filt = PlaceFilter(route.traverse, route.seq, SETTINGS)
+    seq_ok, frame_ok = [], []
+    for i in range(0, route.size, speed):
+        step = filt.update(*stream_frame(route, route.place(0, i), rng))
+        seq_ok.append(route.correct(step.answer, 0, i))
+        frame_ok.append(route.correct(step.frame_place, 0, i))
+    return filt, np.array(seq_ok), np.array(frame_ok)
+
+
+def test_a_stream_one_place_a_frame_faster_than_the_motion_model_is_followed_not_lagged():
+    # max_speed 3 against 4 places a frame (a camera at a quarter of the map's frame rate): the track ran
+    # at speed 3 plus slips and fell behind while trusting itself, below the single frames (0.79-0.83
+    # against 0.81-0.87 here); its speeds now widen to 6
+    route = Route([1200])
+    for seed in SEEDS:
+        filt, seq_ok, frame_ok = run_stream(route, 4, seed)
+        assert filt.speeds == 2 * SETTINGS.max_speed, f"seed {seed}"
+        assert seq_ok[20:].mean() >= 0.95 and seq_ok.mean() >= frame_ok.mean() + 0.1, f"seed {seed}"
+        filt.reset()
+        assert filt.speeds == SETTINGS.max_speed
+
+
+@pytest.mark.parametrize("speed", [1, 2])
+def test_a_stream_within_the_motion_model_keeps_its_speeds(speed):
+    route = Route([600])
+    for seed in SEEDS:
+        filt, seq_ok, _ = run_stream(route, speed, seed)
+        assert filt.speeds == SETTINGS.max_speed and seq_ok[20:].mean() >= 0.95, f"seed {seed}"
+
+
+def test_a_stream_far_faster_than_the_motion_model_answers_as_its_frames_do():
+    # 6 places a frame: no track forms, so nothing widens, and the answers are the frames' own
+    route = Route([1200])
+    for seed in SEEDS:
+        filt, seq_ok, frame_ok = run_stream(route, 6, seed)
+        assert filt.speeds == SETTINGS.max_speed
+        assert seq_ok.mean() >= frame_ok.mean() - 0.03, f"seed {seed}"

@@ -23,7 +23,9 @@ nothing.
 The defaults were picked on GardensPoint day_right -> night_right, with day_left -> night_right
 held out; docs/sequence-tuning.md has the figures. The ones not tuned, and why:
 - max_speed = 3: a query may run at up to three times the map's frame rate (a dropped frame in two is
-  2), and the belief must still follow a stream that stops (0) or reverses (-1).
+  2), and the belief must still follow a stream that stops (0) or reverses (-1). A trusted track that
+  keeps running at the fastest speed widens the speeds once (3 -> 6): a stream just faster than the
+  model otherwise lags behind its own track while trusting it.
 - jump_probability = 0.05: caps how far a wrong belief can bury any state; a kidnapped stream's old
   track loses against the new place by the new place's score ratio on each informative frame, so
   recovery takes log((1 - j) N (2k + 1) / j) / log(ratio) such frames (tests/test_sequence.py bounds it).
@@ -59,7 +61,7 @@ class FilterStep:
     place: int  # argmax of the posterior over places (summed over speeds)
     mass: float  # posterior mass within +-max_speed places of `place` on its chain
     speed: int  # the most probable speed at `place`, in places per frame along its chain
-    frame_place: int  # the single-frame answer: the top-scoring candidate
+    frame_place: int  # the single-frame answer: the frame's own, else the top-scoring candidate
     trusted: str  # "sequence" when mass >= trust_mass, else "frame"
     answer: int  # place if trusted == "sequence" else frame_place
     jumped: bool  # place moved > 2 * max_speed along its chain, or changed chain, since the last step
@@ -288,6 +290,11 @@ def _is_count(value: object, low: int) -> bool:
 
 
 MAX_SPEED = 1000  # places per frame; the filter holds (2 max_speed + 1) x places beliefs
+# A track at the fastest speed for this many frames running doubles the speeds, once (`PlaceFilter._widen`):
+# 3 -> 6 by default. Widening again (to 12) lost 2.5 points on day_right's every 5th night frame (87.5
+# against 90.0, docs/sequence-tuning.md).
+WIDEN_AFTER = 3
+WIDEN_LIMIT = 2
 
 
 def check_settings(settings: SequenceSettings) -> None:
@@ -330,22 +337,55 @@ class PlaceFilter:
         self.settings = settings
         self.chains = build_chains(traverse_ids, seq_index)
         self.num_places = self.chains.order.size
-        self._moves = build_moves(self.chains, settings.max_speed)
-        shape = (2 * settings.max_speed + 1, self.num_places)
-        self._belief = np.empty(shape, STATE)
-        # the prior is made in `_spare`, which then becomes the posterior: no state array is allocated
-        # a frame (see `predict`)
-        self._spare = np.empty(shape, STATE)
-        self._work = prior_work(shape, lanes=LANES)
         self._prior_marginal = np.empty(self.num_places, STATE)  # the prior summed over speeds
         self._marginal = np.empty(self.num_places, STATE)  # the posterior's
+        self.speeds = -1  # the motion model's fastest speed, max_speed until a stream outruns it
         self.reset()
 
+    def _allocate(self, speeds: int) -> None:
+        """The state arrays for speeds -speeds..speeds; the belief's values are left to the caller."""
+        if speeds != self.speeds:
+            self.speeds = speeds
+            self._moves = build_moves(self.chains, speeds)
+            shape = (2 * speeds + 1, self.num_places)
+            self._belief = np.empty(shape, STATE)
+            # the prior is made in `_spare`, which then becomes the posterior: no state array is
+            # allocated a frame (see `predict`)
+            self._spare = np.empty(shape, STATE)
+            self._work = prior_work(shape, lanes=LANES)
+
     def reset(self) -> None:
-        """Forget the stream: a uniform belief, and no previous answer to have jumped from."""
+        """Forget the stream: a uniform belief over max_speed's speeds, and no previous answer to have
+        jumped from."""
+        self._allocate(self.settings.max_speed)
         self._belief[:] = 1.0 / self._belief.size
         self._prior: np.ndarray | None = None  # this frame's motion prior, once asked for
         self._last: int | None = None
+        self._at_fastest = 0  # frames in a row whose track ran at the fastest speed
+
+    def _widen(self, step: FilterStep) -> None:
+        """Double the speeds once a track (half the trusted mass or more) has run at the fastest of them
+        for `WIDEN_AFTER` frames running, up to `WIDEN_LIMIT` x max_speed. A stream faster than the model
+        follows its track at the fastest speed plus slips and falls further behind it each frame while
+        still trusting it (GardensPoint's night frames, every 4th against max_speed 3: 62% right against
+        92% single frame). Each new speed starts with the belief of the fastest one on its side: from
+        where the track is, the next frame's evidence chooses among them."""
+        k = self.speeds
+        limit = WIDEN_LIMIT * self.settings.max_speed
+        forming = step.mass >= 0.5 * self.settings.trust_mass  # a track, trusted or about to be
+        fastest = forming and k > 0 and abs(step.speed) == k
+        self._at_fastest = self._at_fastest + 1 if fastest else 0
+        if self._at_fastest < WIDEN_AFTER or k >= limit:
+            return
+        wide = min(2 * k, limit)
+        old = self._belief
+        self._allocate(wide)
+        belief = self._belief
+        belief[wide - k : wide + k + 1] = old
+        belief[: wide - k] = old[0]
+        belief[wide + k + 1 :] = old[-1]
+        belief /= belief.sum(dtype=np.float64)
+        self._at_fastest = 0
 
     @property
     def belief(self) -> np.ndarray:
@@ -394,9 +434,17 @@ class PlaceFilter:
         keep[: s.verify_first] = True
         return keep
 
-    def update(self, candidate_places: np.ndarray, scores: np.ndarray) -> FilterStep:
-        """Predict with the motion model, correct with this frame's shortlist, and answer."""
+    def update(
+        self, candidate_places: np.ndarray, scores: np.ndarray, frame_answer: int | None = None
+    ) -> FilterStep:
+        """Predict with the motion model, correct with this frame's shortlist, and answer.
+
+        `frame_answer` is the frame's own answer among the candidates, what an untrusted track answers
+        (default: the top-scoring candidate). The query ranks its candidates by a fused score, not by
+        the scores the filter weighs, so it passes its own top-1.
+        """
         places, scores = check_shortlist(candidate_places, scores, self.num_places)
+        frame_place = check_frame_answer(frame_answer, places, scores)
         s = self.settings
         positions = self.chains.position[places]
         posterior, self._prior = self.prior(), None
@@ -417,7 +465,9 @@ class PlaceFilter:
             total = posterior.sum()
         in_blocks(n, normalize, LANES)
         self._belief, self._spare = posterior, self._belief
-        return self._answer(int(places[np.argmax(scores)]))
+        step = self._answer(frame_place)
+        self._widen(step)
+        return step
 
     def _answer(self, frame_place: int) -> FilterStep:
         k, chains = self.settings.max_speed, self.chains
@@ -425,7 +475,7 @@ class PlaceFilter:
         i = int(np.argmax(marginal))
         lo, hi = i - min(k, int(chains.before[i])), i + min(k, int(chains.after[i]))
         mass = float(marginal[lo : hi + 1].sum())
-        speed = int(np.argmax(self._belief[:, i])) - k
+        speed = int(np.argmax(self._belief[:, i])) - self.speeds
         last, self._last = self._last, i
         jumped = last is not None and (chains.chain[i] != chains.chain[last] or abs(i - last) > 2 * k)
         place = int(chains.order[i])
@@ -454,6 +504,16 @@ def check_shortlist(
     if not (np.isfinite(scores).all() and (scores >= 0).all()):
         raise VprdbError("scores must be finite and >= 0")
     return places, scores
+
+
+def check_frame_answer(frame_answer: int | None, places: np.ndarray, scores: np.ndarray) -> int:
+    """The frame's own answer: `frame_answer`, which must be one of the candidates, or the top-scoring
+    candidate."""
+    if frame_answer is None:
+        return int(places[np.argmax(scores)])
+    if not _is_count(frame_answer, 0) or int(frame_answer) not in places:
+        raise VprdbError(f"frame_answer must be one of candidate_places (got {frame_answer!r})")
+    return int(frame_answer)
 
 
 class AlignedFilter:
@@ -488,18 +548,20 @@ class AlignedFilter:
         """(C,) bool: the candidates worth verifying, as `PlaceFilter.plausible` says of their spots."""
         return self.filter.plausible(self.spot_of[np.asarray(candidate_places, np.int64)])
 
-    def update(self, candidate_places: np.ndarray, scores: np.ndarray) -> FilterStep:
+    def update(
+        self, candidate_places: np.ndarray, scores: np.ndarray, frame_answer: int | None = None
+    ) -> FilterStep:
         places, scores = check_shortlist(candidate_places, scores, self.num_places)
+        frame_place = check_frame_answer(frame_answer, places, scores)
         spots = self.spot_of[places]
         order = np.lexsort((-scores, spots))  # by spot, best score first within each
         first = order[np.r_[True, spots[order][1:] != spots[order][:-1]]]
-        step = self.filter.update(spots[first], scores[first])
+        step = self.filter.update(spots[first], scores[first], frame_answer=int(self.spot_of[frame_place]))
         best = dict(zip(spots[first].tolist(), places[first].tolist(), strict=True))
 
         def place_at(spot: int) -> int:
             return best.get(spot, int(self._first[spot]))
 
-        frame_place = int(places[np.argmax(scores)])
         place = place_at(step.place)
         answer = place if step.trusted == "sequence" else frame_place
         return dataclasses.replace(step, place=place, frame_place=frame_place, answer=answer)

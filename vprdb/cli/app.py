@@ -196,7 +196,11 @@ SourceArg = Annotated[
 SEQ_DEFAULTS = SequenceSettings()
 QUERY_DEFAULTS = QuerySettings()
 MaxSpeedOpt = Annotated[
-    int, typer.Option(help="Sequence filter: places per frame the stream may move, either way.")
+    int,
+    typer.Option(
+        help="Sequence filter: places per frame the stream may move, either way, at first; a track that "
+        "keeps running at that speed doubles it once."
+    ),
 ]
 JumpOpt = Annotated[
     float, typer.Option(help="Sequence filter: belief spread uniformly each frame (re-localization).")

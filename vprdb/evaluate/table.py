@@ -105,7 +105,7 @@ def filter_traces(
                 frame_confidence = scoring.answer_confidence(
                     fused[top], inliers[top], calibration, n_ref=kept
                 )
-        step = place_filter.update(rows, scores)
+        step = place_filter.update(rows, scores, frame_answer=int(rows[0]))  # the frame's own top-1
         top = np.argsort(-place_filter.belief, kind="stable")[: max(RECALL_AT)]
         ranked = [step.answer, *[int(i) for i in top if i != step.answer]][: max(RECALL_AT)]
         out.append(view.place_ids[ranked])

@@ -60,7 +60,8 @@ class TrajectoryTracker:
         self.last_time = now
         view = self.localizer.view
         rows = np.array([view.row[c.place_id] for c in result.candidates], int)
-        out = self.filter.update(rows, np.array([c.paper_score for c in result.candidates]))
+        scores = np.array([c.paper_score for c in result.candidates])
+        out = self.filter.update(rows, scores, frame_answer=int(rows[0]))  # the frame's own top-1
         meta = self.localizer.place_meta
         confidence = scoring.sequence_confidence(
             out.mass,
