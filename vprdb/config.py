@@ -161,8 +161,8 @@ class QuerySettings:
 class SequenceSettings:
     """The causal place filter (`--sequence`); why these values: vprdb/sequence.py's docstring."""
 
-    # the fastest the stream may move along the map, in places per frame, either way; a trusted track
-    # that keeps running at it doubles it once (`vprdb.sequence.PlaceFilter`)
+    # the fastest the stream may move along the map, in places per frame, either way; a track that
+    # keeps running at it doubles it once (`vprdb.sequence.PlaceFilter`)
     max_speed: int = 3
     speed_change: float = 0.1  # per frame, the chance the speed steps to a neighbouring one
     slip: float = 0.2  # per frame, the chance the stream lands one place short of or past its speed

@@ -23,9 +23,9 @@ nothing.
 The defaults were picked on GardensPoint day_right -> night_right, with day_left -> night_right
 held out; docs/sequence-tuning.md has the figures. The ones not tuned, and why:
 - max_speed = 3: a query may run at up to three times the map's frame rate (a dropped frame in two is
-  2), and the belief must still follow a stream that stops (0) or reverses (-1). A trusted track that
-  keeps running at the fastest speed widens the speeds once (3 -> 6): a stream just faster than the
-  model otherwise lags behind its own track while trusting it.
+  2), and the belief must still follow a stream that stops (0) or reverses (-1). A track that keeps
+  running at the fastest speed widens the speeds once (3 -> 6): a stream just faster than the model
+  otherwise lags behind its own track while trusting it.
 - jump_probability = 0.05: caps how far a wrong belief can bury any state; a kidnapped stream's old
   track loses against the new place by the new place's score ratio on each informative frame, so
   recovery takes log((1 - j) N (2k + 1) / j) / log(ratio) such frames (tests/test_sequence.py bounds it).
@@ -64,7 +64,7 @@ class FilterStep:
     frame_place: int  # the single-frame answer: the frame's own, else the top-scoring candidate
     trusted: str  # "sequence" when mass >= trust_mass, else "frame"
     answer: int  # place if trusted == "sequence" else frame_place
-    jumped: bool  # place moved > 2 * max_speed along its chain, or changed chain, since the last step
+    jumped: bool  # place moved > 2 * fastest speed along its chain, or changed chain, since the last step
 
 
 @dataclass(frozen=True)
@@ -477,7 +477,9 @@ class PlaceFilter:
         mass = float(marginal[lo : hi + 1].sum())
         speed = int(np.argmax(self._belief[:, i])) - self.speeds
         last, self._last = self._last, i
-        jumped = last is not None and (chains.chain[i] != chains.chain[last] or abs(i - last) > 2 * k)
+        jumped = last is not None and (
+            chains.chain[i] != chains.chain[last] or abs(i - last) > 2 * self.speeds
+        )
         place = int(chains.order[i])
         trusted = "sequence" if mass >= self.settings.trust_mass else "frame"
         answer = place if trusted == "sequence" else frame_place
