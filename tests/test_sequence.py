@@ -56,13 +56,21 @@ def noisy_frame(route: Route, truth: int, rng: np.random.Generator, c: int = 20)
     return places[order], scores[order]
 
 
-def run(route: Route, truth: list[tuple[int, int]], settings=SETTINGS, seed: int = 1):
-    """Feed a stream of (traverse, index) truths; return the steps and per-frame correctness."""
+def run(
+    route: Route,
+    truth: list[tuple[int, int]],
+    settings=SETTINGS,
+    seed: int = 1,
+    frame=noisy_frame,
+    filt: PlaceFilter | None = None,
+):
+    """Feed a stream of (traverse, index) truths, each frame's shortlist made by `frame`, to `filt` (a
+    fresh filter when not given); return the steps and per-frame correctness."""
     rng = np.random.default_rng(seed)
-    filt = PlaceFilter(route.traverse, route.seq, settings)
+    filt = PlaceFilter(route.traverse, route.seq, settings) if filt is None else filt
     steps, seq_ok, frame_ok = [], [], []
     for traverse, i in truth:
-        step = filt.update(*noisy_frame(route, route.place(traverse, i), rng))
+        step = filt.update(*frame(route, route.place(traverse, i), rng))
         steps.append(step)
         seq_ok.append(route.correct(step.answer, traverse, i))
         frame_ok.append(route.correct(step.frame_place, traverse, i))
@@ -429,14 +437,12 @@ def stream_frame(route: Route, truth: int, rng: np.random.Generator, c: int = 20
 
 
 def run_stream(route: Route, speed: int, seed: int) -> tuple[PlaceFilter, np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(seed)
+    """`run` of a stream along traverse 0 at `speed` places a frame, with real-stream shortlists; the
+    filter is returned too."""
     filt = PlaceFilter(route.traverse, route.seq, SETTINGS)
-    seq_ok, frame_ok = [], []
-    for i in range(0, route.size, speed):
-        step = filt.update(*stream_frame(route, route.place(0, i), rng))
-        seq_ok.append(route.correct(step.answer, 0, i))
-        frame_ok.append(route.correct(step.frame_place, 0, i))
-    return filt, np.array(seq_ok), np.array(frame_ok)
+    truth = forward(0, route.size, speed)
+    _, seq_ok, frame_ok = run(route, truth, seed=seed, frame=stream_frame, filt=filt)
+    return filt, seq_ok, frame_ok
 
 
 def test_a_stream_one_place_a_frame_faster_than_the_motion_model_is_followed_not_lagged():
