@@ -577,6 +577,39 @@ def test_ctrl_c_at_any_moment_of_an_ingest_exits_130_and_leaves_the_map_whole(ti
     print("exit codes after Ctrl-C:", codes)
 
 
+# `vprdb ingest` as the CLI runs it, with a Ctrl-C sent the moment the ingest's networks are done and
+# the map is read again: where OpenVINO has left the thread an alternate signal stack it freed.
+CTRL_C_AFTER_THE_NETWORKS = """
+import os, signal, sys
+from vprdb.store.mapstore import MapStore
+count = MapStore.place_count
+def interrupted_count(self):
+    os.kill(os.getpid(), signal.SIGINT)
+    return count(self)
+MapStore.place_count = interrupted_count
+from vprdb.cli import app
+sys.argv = ["vprdb", *sys.argv[1:]]
+app()
+"""
+
+
+def test_ctrl_c_after_the_networks_ran_is_an_interrupt_not_a_crash(tiny_map, route, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+
+    from datapaths import REPO
+
+    target = tmp_path / "m.vprdb"
+    shutil.copy(tiny_map, target)
+    argv = ["ingest", str(target), route, "--traverse", "night", "--frame-positions"]
+    run = subprocess.run(
+        [sys.executable, "-c", CTRL_C_AFTER_THE_NETWORKS, *argv], capture_output=True, text=True, cwd=REPO
+    )
+    assert run.returncode == 130, run.stderr  # was -11 (SIGSEGV): the signal had no stack to run on
+    assert run.stderr.strip().splitlines()[-1] == "interrupted"
+
+
 def test_a_reader_of_stdout_that_goes_away_ends_the_query_quietly(tiny_map, route):
     import subprocess
     import sys

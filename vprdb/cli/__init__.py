@@ -6,9 +6,10 @@ Commands live by what they act on: `maps` (make, fill, inspect, maintain), `loca
 """
 
 import os
-import signal
 import sys
 import threading
+
+from .interrupts import on_ctrl_c
 
 
 def _interrupted_while_loading(signum, frame) -> None:
@@ -20,7 +21,7 @@ def _interrupted_while_loading(signum, frame) -> None:
 if threading.current_thread() is threading.main_thread() and (
     os.path.basename(sys.argv[0]) == "vprdb" or sys.argv[0].endswith(os.path.join("vprdb", "__main__.py"))
 ):
-    signal.signal(signal.SIGINT, _interrupted_while_loading)
+    on_ctrl_c(_interrupted_while_loading)
 
 from .app import app  # noqa: E402
 

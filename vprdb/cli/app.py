@@ -24,6 +24,7 @@ from typer.core import TyperGroup
 
 from ..config import QuerySettings, SequenceSettings
 from ..errors import VprdbError
+from .interrupts import on_ctrl_c
 
 # Characters that would act on the terminal instead of showing (ESC sequences, carriage returns, bidi
 # overrides that reorder what follows, line breaks inside a one-line message) and lone surrogates, which
@@ -77,7 +78,7 @@ class VprdbGroup(TyperGroup):
         if not any(isinstance(h, _LibraryLog) for h in root.handlers):
             root.addHandler(_LibraryLog(logging.WARNING))
         if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C is KeyboardInterrupt again
+            on_ctrl_c(signal.default_int_handler)  # Ctrl-C is KeyboardInterrupt again
         try:
             code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except (typer.Abort, KeyboardInterrupt):

@@ -42,6 +42,7 @@ from .app import (
     styled,
     user_errors,
 )
+from .interrupts import on_ctrl_c
 
 # ----------------------------------------------------------------------------------------------- query
 
@@ -190,7 +191,7 @@ def query(
         streaming = isinstance(frames, LiveFrames)
         previous = signal.getsignal(signal.SIGINT)
         if follow or streaming:
-            signal.signal(signal.SIGINT, lambda *_: stop.set())
+            on_ctrl_c(lambda *_: stop.set())
         try:
             for answer in answer_stream(localizer, frames, tracker=tracker, with_top=top, keep_matches=view):
                 emit(answer.line)
@@ -208,7 +209,7 @@ def query(
                 )
                 progress_shown.set()
         finally:
-            signal.signal(signal.SIGINT, previous)
+            on_ctrl_c(previous)
             end_progress_line()
             if streaming:
                 frames.close()
