@@ -1,11 +1,12 @@
 """Ctrl-C handlers that run on the interrupted thread's own stack.
 
 Python installs every signal handler with SA_ONSTACK: the kernel runs it on the thread's alternate
-signal stack where it has one. OpenVINO's CPU plugin gives the thread that compiles a network an
-alternate stack and frees that memory when the network is released, but leaves it installed. A Ctrl-C
-after that, in `vprdb ingest` once its networks were done, found no stack to run its handler on and
-the kernel killed the process with SIGSEGV. Cleared of SA_ONSTACK, a handler runs on the ordinary stack
-of whichever thread the signal lands in, whatever alternate stack that thread was left.
+signal stack where it has one. Each network OpenVINO compiles gives the thread an alternate stack of
+its own and, when released, frees it and puts back the one it found. Two networks released in the
+order they were made (A, B made; A released, then B) leave the thread the stack A freed. A Ctrl-C after
+that, in `vprdb ingest` once its networks were done, found no stack to run its handler on and the
+kernel killed the process with SIGSEGV. Cleared of SA_ONSTACK, a handler runs on the ordinary stack of
+whichever thread the signal lands in, whatever alternate stack that thread was left.
 """
 
 from __future__ import annotations
