@@ -150,3 +150,33 @@ def test_a_connection_cut_inside_a_write_is_a_one_line_error_and_rolls_back(pg_d
     assert message.startswith(f"map {pg_database}: the database connection failed (") and "\n" not in message
     assert traverse_counts(pg_database) == {}  # the open transaction was rolled back
     store.close()
+
+
+def test_a_connection_cut_inside_a_staged_update_is_the_connection_error(pg_database):
+    """The cut lands between staging the deltas and applying them: the error is the cut's, not that of
+    cleaning up after it on the dead connection."""
+    import numpy as np
+
+    from vprdb.errors import VprdbError
+    from vprdb.store.engine import database_errors
+    from vprdb.store.schema import place_clusters
+    from vprdb.store.writer import apply_deltas
+
+    create_small_map(pg_database)
+    engine = sa.create_engine(pg_database, poolclass=sa.pool.NullPool)
+    admin = sa.create_engine(pg_database, poolclass=sa.pool.NullPool)
+
+    def cut_before_the_staged_rows(conn, cursor, statement, *_):
+        if statement.startswith("INSERT INTO vprdb_stage_"):
+            with admin.connect() as other:
+                other.execute(sa.text("SELECT pg_terminate_backend(:pid)"), {"pid": conn.info["pid"]})
+
+    sa.event.listen(engine, "before_cursor_execute", cut_before_the_staged_rows)
+    stage = {"place_id": np.array([1]), "cluster": np.array([0]), "delta": np.array([0.5])}
+    writing = database_errors(pg_database)
+    with pytest.raises(VprdbError) as err, writing, engine.connect() as conn, conn.begin():
+        conn.info["pid"] = conn.execute(sa.text("SELECT pg_backend_pid()")).scalar()
+        apply_deltas(conn, place_clusters, "ps_sum", stage)
+    engine.dispose()
+    admin.dispose()
+    assert str(err.value).startswith(f"map {pg_database}: the database connection failed (")

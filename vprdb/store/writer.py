@@ -524,16 +524,17 @@ def _apply_generic(
         prefixes=["TEMPORARY"],
     )
     tmp.create(conn)
-    try:
-        columns = {key: stage[key].tolist() for key in stage}
-        conn.execute(
-            sa.insert(tmp),
-            [dict(zip(columns, row, strict=True)) for row in zip(*columns.values(), strict=True)],
-        )
-        conn.execute(
-            sa.update(table)
-            .values({column: table.c[column] + tmp.c.delta if add else tmp.c.delta})
-            .where(*(table.c[key] == tmp.c[key] for key in keys))
-        )
-    finally:
-        tmp.drop(conn)
+    columns = {key: stage[key].tolist() for key in stage}
+    conn.execute(
+        sa.insert(tmp),
+        [dict(zip(columns, row, strict=True)) for row in zip(*columns.values(), strict=True)],
+    )
+    conn.execute(
+        sa.update(table)
+        .values({column: table.c[column] + tmp.c.delta if add else tmp.c.delta})
+        .where(*(table.c[key] == tmp.c[key] for key in keys))
+    )
+    # Not on error: the transaction rolls back and the table with it (PostgreSQL's DDL is transactional),
+    # and a DROP on a connection the server cut would replace its error by "can't reconnect until
+    # invalid transaction is rolled back".
+    tmp.drop(conn)
