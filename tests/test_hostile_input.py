@@ -604,7 +604,11 @@ def test_ctrl_c_after_the_networks_ran_is_an_interrupt_not_a_crash(tiny_map, rou
     shutil.copy(tiny_map, target)
     argv = ["ingest", str(target), route, "--traverse", "night", "--frame-positions"]
     run = subprocess.run(
-        [sys.executable, "-c", CTRL_C_AFTER_THE_NETWORKS, *argv], capture_output=True, text=True, cwd=REPO
+        [sys.executable, "-c", CTRL_C_AFTER_THE_NETWORKS, *argv],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
     )
     assert run.returncode == 130, run.stderr  # was -11 (SIGSEGV): the signal had no stack to run on
     assert run.stderr.strip().splitlines()[-1] == "interrupted"
